@@ -1,0 +1,310 @@
+"""Online exemplar clustering: the paper's Algorithm 1, as the authors' code runs it.
+
+Tao, Triebel, Cremers, "Semi-supervised Online Learning for Efficient
+Classification of Objects in 3D Data Streams", IROS 2015, Sec. V; the
+reference behaviour is ``Galaxy::nearest_neighbors_insert`` ("Variant A",
+REFERENCE.md §1.3), which reproduces every conformance partition of the C++.
+
+Where the paper and the code differ, the default follows the code:
+
+===================================  =============================  ==========================
+point                                paper                          default here (= C++ A)
+===================================  =============================  ==========================
+ω_t (Eq. 9)                          ω(1 − e^{−τt})                 ceil(ω(1 − e^{−τ_ω i} + 1e−52)),
+                                                                    i = 0-based index, so ω_t ≥ 1
+q (Eq. 10, line 4)                   the ⌊q_t·C_t⌋ most similar     every center with
+                                     centers                        s(v,c) > q_t·s(v,c_max), q_t =
+                                                                    q(1 − e^{−τ_q i} + 1e−52);
+                                                                    ``selection="fraction"`` gives
+                                                                    the paper's reading
+z̄ (line 5)                           t / C_t                        t (with v) / C (before v)
+Eq. 8 right-hand side                s(u, ĉ)                        s(u, ĉ) as *stored* on u when
+                                                                    it was last attached
+Recluster (lines 12–13)              inside the loop, whenever      only once the new cluster
+                                     z̄ > ω_t                        exists; for every selected
+                                                                    center except an untouched
+                                                                    c_max, ascending id, target =
+                                                                    closest current center (v
+                                                                    included), cascading
+Recluster bound                      ω_min                          ω_t
+start-up                             silent                         vertex 0 is a center; a new
+                                                                    center needs ≥ ω_t marked
+                                                                    satellites and z̄ > ω_t
+===================================  =============================  ==========================
+
+Two deliberate departures from the C++, both invisible on its conformance streams:
+
+* ties: the C++ keys centers by distance in an ordered map, so of two centers at
+  exactly the same distance the later one survives and the other vanishes from
+  that insertion; here centers are sorted stably (ties keep id order, none is
+  dropped, and c_max is the lowest id among the closest);
+* the Recluster target search starts from +inf, not from the C++'s 1e5 cap.
+
+Similarities enter only through the kernel's dissimilarity δ = 1/s (for the
+inverse city block, δ = L1 + ξ); every test of Algorithm 1 is a ratio test and
+reads the same in δ (see :mod:`oscl_core.kernels`).
+
+Example
+-------
+>>> import numpy as np
+>>> X = np.array([[0.0], [0.1], [5.0], [5.1], [0.05]])
+>>> oc = ExemplarClusterer(omega=1, dtype="float64", xi=0.0)
+>>> [(e.vertex, str(e.role), e.center) for e in map(oc.insert, X)]
+[(0, 'center', 0), (1, 'satellite', 0), (2, 'satellite', 0), (3, 'center', 3), (4, 'satellite', 0)]
+>>> oc.satellites(3)
+[2]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._graph import StreamGraph, to_similarity
+from ._validation import Flag, Options, Param, validate_params
+from .events import Dissolved, InsertEvent, Move, Role
+from .kernels import InverseCityBlock
+
+__all__ = ["ExemplarClusterer"]
+
+# Slack on the triangle-inequality bound so that float rounding can never prune
+# a satellite that the exact Eq. (8) test would mark. Distances are summed in
+# float64 from exact float32/float64 differences: relative error ≲ 1e-11.
+_PRUNE_SLACK = 1e-9
+
+
+class ExemplarClusterer(StreamGraph):
+    """The paper's online exemplar clustering (Algorithm 1, Variant A of the C++).
+
+    Parameters
+    ----------
+    omega : ω_min, the lower bound on the average cluster size (paper: 25).
+    q : the nearest-center ratio q of Eq. (10) (paper: 0.9).
+    tau_omega, tau_q : the damping τ of Eqs. (9) and (10) (paper and code: 0.0002).
+    selection : ``"ratio"`` (code: s(v,c) > q_t·s(v,c_max)) or ``"fraction"``
+        (paper's text: the ⌊q_t·C⌋ most similar centers, at least one).
+    kernel, xi, sigma : similarity kernel (``icb``, ``gaussian``, ``cosine``) and its parameter.
+    dtype : storage precision of the vectors (``float32`` or ``float64``).
+    capacity : expected number of vectors (only a hint; the store grows without copies).
+    prune : skip distance computations that L1's triangle inequality proves cannot
+        pass Eq. (8) (exact: same results with or without; ICB kernel only).
+    backend : ``numba`` (fused, multi-core) or ``numpy`` (plain reference).
+    """
+
+    _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {
+        "omega": Param(int, 1),
+        "q": Param(float, 0.0, 1.0, low_open=True),
+        "tau_omega": Param(float, 0.0),
+        "tau_q": Param(float, 0.0),
+        "selection": Options(("ratio", "fraction")),
+        "prune": Flag(),
+    }
+
+    def __init__(
+        self,
+        omega: int = 25,
+        q: float = 0.9,
+        tau_omega: float = 2e-4,
+        tau_q: float = 2e-4,
+        *,
+        selection: str = "ratio",
+        kernel: str = "icb",
+        xi: float = 1e-6,
+        sigma: float = 1.0,
+        dtype: str = "float32",
+        capacity: int = 0,
+        prune: bool = True,
+        backend: str = "numba",
+    ) -> None:
+        self.omega = omega
+        self.q = q
+        self.tau_omega = tau_omega
+        self.tau_q = tau_q
+        self.selection = selection
+        self.prune = prune
+        validate_params(
+            self._parameter_table,
+            {
+                "omega": omega,
+                "q": q,
+                "tau_omega": tau_omega,
+                "tau_q": tau_q,
+                "selection": selection,
+                "prune": prune,
+            },
+        )
+        super().__init__(
+            kernel=kernel, xi=xi, sigma=sigma, dtype=dtype, capacity=capacity, backend=backend
+        )
+        self._l1_prunable = isinstance(self.kernel, InverseCityBlock)
+
+    def _params(self) -> dict[str, Any]:
+        return {
+            **super()._params(),
+            "omega": self.omega,
+            "q": self.q,
+            "tau_omega": self.tau_omega,
+            "tau_q": self.tau_q,
+            "selection": self.selection,
+            "prune": self.prune,
+        }
+
+    # ------------------------------------------------------------- schedules
+    def omega_t(self, i: int) -> int:
+        """Eq. (9) with the code's ceiling: ω_t = ⌈ω(1 − e^{−τ_ω i} + 1e−52)⌉ ≥ 1 for i ≥ 1."""
+        return math.ceil(self.omega * (1.0 - math.exp(-self.tau_omega * i) + 1e-52))
+
+    def q_t(self, i: int) -> float:
+        """Eq. (10): q_t = q(1 − e^{−τ_q i} + 1e−52); ≈ 0 early (all centers examined)."""
+        return self.q * (1.0 - math.exp(-self.tau_q * i) + 1e-52)
+
+    # ------------------------------------------------------------- selection
+    def _n_selected(self, d_sorted: NDArray[np.float64], qf: float) -> int:
+        """How many of the centers, sorted by ascending δ, MostSimilarExemplars keeps.
+
+        The one hook where the paper's and the code's reading of q differ.
+        """
+        if self.selection == "fraction":
+            return max(1, math.floor(qf * d_sorted.shape[0]))
+        # s(v,c) > q_t·s(v,c_max)  ⇔  δ(v,c) < δ_min / q_t (strict), c_max always kept.
+        threshold = d_sorted[0] / qf
+        return max(1, int(np.searchsorted(d_sorted, threshold, side="left")))
+
+    # ------------------------------------------------------------- insertion
+    def insert(self, x: Any) -> InsertEvent:
+        """Insert one vector (Algorithm 1) and return what changed.
+
+        Raises :class:`~oscl_core.exceptions.InvalidInputError` (wrong length,
+        NaN/inf, not a vector) before anything is stored.
+        """
+        xv = self._accept(x)
+        v = self._append(xv)
+        if v == 0:
+            self._make_center(0)
+            self._queried.a[0] = True
+            return InsertEvent(vertex=0, role=Role.CENTER, center=0, queries=(0,), selected=0)
+
+        assert self._store is not None
+        X = self._store.view()
+        i, t = v, v + 1
+        omega_t = self.omega_t(i)
+        centers = self._centers
+        attr_flag = omega_t * centers.shape[0] < t  # z̄ = t / C > ω_t  (line 5)
+
+        dc = self.kernel.dissimilarity(xv, X, centers)
+        order = np.argsort(dc, kind="stable")
+        d_sorted = dc[order]
+        d_min = float(d_sorted[0])
+        c_max = int(centers[order[0]])
+        m = self._n_selected(d_sorted, self.q_t(i))
+        sel_pos = order[:m]
+
+        # Lines 7–11, Eqs. (7)/(8): mark u iff δ(v,u)·δ(v,ĉ)/δ_min < δ(u,ĉ) (stored).
+        marked, d_marked, losers = self._mark(xv, X, centers, dc, sel_pos, d_min)
+
+        if attr_flag and marked.shape[0] + 1 > omega_t:  # line 14
+            return self._new_cluster(v, X, marked, d_marked, losers, centers[sel_pos], c_max,
+                                     omega_t, m)
+        # Lines 20–21: nothing marked is changed; v joins c_max.
+        self._attach(v, c_max, d_min)
+        return InsertEvent(vertex=v, role=Role.SATELLITE, center=c_max, selected=m)
+
+    def _mark(
+        self,
+        xv: NDArray[Any],
+        X: NDArray[Any],
+        centers: NDArray[np.int64],
+        dc: NDArray[np.float64],
+        sel_pos: NDArray[np.intp],
+        d_min: float,
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], set[int]]:
+        """Marked satellites, their δ to v, and the selected centers that lose some."""
+        groups = [(int(centers[p]), float(dc[p])) for p in sel_pos if self._sats[int(centers[p])]]
+        if not groups:
+            return np.empty(0, np.int64), np.empty(0, np.float64), set()
+        sats = np.fromiter(
+            (u for c, _ in groups for u in self._sats[c]),
+            dtype=np.int64,
+            count=sum(len(self._sats[c]) for c, _ in groups),
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # r = δ(v,ĉ)/δ_min ≥ 1 (NaN when δ_min = 0 = δ(v,ĉ): then nothing is marked)
+            r = np.repeat(
+                np.array([d / d_min for _, d in groups]),
+                [len(self._sats[c]) for c, _ in groups],
+            )
+        owner = np.repeat(np.array([c for c, _ in groups], dtype=np.int64),
+                          [len(self._sats[c]) for c, _ in groups])
+        stored = self._stored.a[sats]
+        candidates = np.arange(sats.shape[0])
+        if self.prune and self._l1_prunable:
+            # L1 is a metric: δ(v,u) − ξ ≥ |δ(v,ĉ) − δ(u,ĉ)|. If even that lower bound
+            # fails Eq. (8), u cannot be marked and its distance is not needed.
+            xi = float(self.kernel.params()["xi"])
+            d_vc = np.repeat(np.array([d for _, d in groups]), [len(self._sats[c]) for c, _ in groups])
+            with np.errstate(invalid="ignore"):
+                bound = (np.abs(d_vc - stored) + xi) * r
+                keep = ~(bound > stored * (1.0 + _PRUNE_SLACK))
+            candidates = np.flatnonzero(keep)
+        d_vu = self.kernel.dissimilarity(xv, X, sats[candidates])
+        with np.errstate(invalid="ignore"):
+            hit = d_vu * r[candidates] < stored[candidates]
+        chosen = candidates[hit]
+        order = np.argsort(sats[chosen], kind="stable")
+        return sats[chosen][order], d_vu[hit][order], {int(c) for c in owner[chosen]}
+
+    def _new_cluster(
+        self,
+        v: int,
+        X: NDArray[Any],
+        marked: NDArray[np.int64],
+        d_marked: NDArray[np.float64],
+        losers: set[int],
+        selected: NDArray[np.int64],
+        c_max: int,
+        omega_t: int,
+        n_selected: int,
+    ) -> InsertEvent:
+        """Lines 15–17 (DisconnectAllMarked, MakeNewCluster), then Recluster (12–13)."""
+        self._make_center(v)
+        self._queried.a[v] = True
+        moves: list[Move] = []
+        for u, d in zip(marked.tolist(), d_marked.tolist(), strict=True):
+            old = self._detach(u)
+            self._attach(u, v, d)
+            moves.append(Move(u, old, v, to_similarity(d)))
+
+        # Every selected center but c_max has a marked-list entry; c_max only if it lost one.
+        candidates = sorted({int(c) for c in selected if c != c_max} | ({c_max} & losers))
+        dissolved: list[Dissolved] = []
+        for c in candidates:
+            if len(self._sats[c]) + 1 < omega_t:
+                dissolved.append(self._dissolve(c, X, moves))
+        return InsertEvent(
+            vertex=v,
+            role=Role.CENTER,
+            center=v,
+            moved=tuple(moves),
+            dissolved=tuple(dissolved),
+            queries=(v,),
+            selected=n_selected,
+        )
+
+    def _dissolve(self, c: int, X: NDArray[Any], moves: list[Move]) -> Dissolved:
+        """Recluster: c and all its satellites join the closest remaining center."""
+        self._unmake_center(c)
+        centers = self._centers
+        d = self.kernel.dissimilarity(X[c], X, centers)
+        j = int(np.argmin(d))  # first minimum: lowest id among the closest
+        target, d_ct = int(centers[j]), float(d[j])
+        members = sorted(self._sats.pop(c))
+        self._attach(c, target, d_ct)
+        if members:
+            d_s = self.kernel.dissimilarity(X[target], X, np.asarray(members, dtype=np.int64))
+            for u, du in zip(members, d_s.tolist(), strict=True):
+                self._attach(u, target, du)
+                moves.append(Move(u, c, target, to_similarity(du)))
+        return Dissolved(c, target, to_similarity(d_ct))
