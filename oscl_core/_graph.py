@@ -128,9 +128,14 @@ class StreamGraph:
             v = int(vertex)
         except (TypeError, ValueError) as exc:
             raise UnknownVertexError(f"vertex id must be an integer, got {vertex!r}") from exc
-        if not 0 <= v < len(self) or self._center.a[v] < 0:
+        if not 0 <= v < len(self):
             raise UnknownVertexError(f"unknown vertex {vertex!r} (the graph has {len(self)})")
+        if self._is_deleted(v):
+            raise UnknownVertexError(f"vertex {v} was deleted")
         return v
+
+    def _is_deleted(self, vertex: int) -> bool:
+        return False
 
     def role(self, vertex: int) -> Role:
         v = self._check_vertex(vertex)
@@ -277,7 +282,7 @@ class StreamGraph:
         n = center.shape[0]
         if stored.shape != (n,) or queried.shape != (n,) or (n and X.shape[0] != n):
             raise StateError("state arrays disagree on the number of vertices")
-        if n and (center.min() < 0 or center.max() >= n):
+        if n and (center.min() < -1 or center.max() >= n):
             raise StateError("state holds a center id out of range")
         obj = cls(**params)
         if n:
@@ -288,11 +293,12 @@ class StreamGraph:
         obj._queried.load(queried)
         ids = np.arange(n)
         is_center = center == ids
-        if n and not np.all(is_center[center]):
+        attached = ~is_center & (center >= 0)  # -1: no center (a deleted OSC vertex)
+        if not np.all(is_center[center[attached]]):
             raise StateError("state assigns a satellite to a vertex that is not a center")
         obj._centers = ids[is_center].astype(np.int64)
         obj._sats = {int(c): set() for c in obj._centers}
-        for v in np.flatnonzero(~is_center).tolist():
+        for v in np.flatnonzero(attached).tolist():
             obj._sats[int(center[v])].add(v)
         obj._load_extra_state(state)
         return obj
