@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-__all__ = ["Dissolved", "InsertEvent", "Move", "Role"]
+__all__ = ["Dissolved", "InsertEvent", "Move", "Promoted", "Role"]
 
 
 class Role(IntEnum):
@@ -49,6 +49,14 @@ class Dissolved:
 
 
 @dataclass(frozen=True, slots=True)
+class Promoted:
+    """Vertex ``vertex`` became a center; it was a satellite of ``source`` (-1: of none)."""
+
+    vertex: int
+    source: int
+
+
+@dataclass(frozen=True, slots=True)
 class InsertEvent:
     """What one insertion did to the graph.
 
@@ -69,7 +77,7 @@ class InsertEvent:
     center: int
     moved: tuple[Move, ...] = ()
     dissolved: tuple[Dissolved, ...] = ()
-    promoted: tuple[int, ...] = ()
+    promoted: tuple[Promoted, ...] = ()
     queries: tuple[int, ...] = ()
     selected: int = 0
 
@@ -80,7 +88,7 @@ class InsertEvent:
 
     def touched(self) -> set[int]:
         """Every vertex whose role or center this insertion may have changed."""
-        out = {self.vertex, *self.promoted}
+        out = {self.vertex, *(p.vertex for p in self.promoted)}
         out.update(m.vertex for m in self.moved)
         out.update(d.center for d in self.dissolved)
         return out

@@ -50,9 +50,9 @@ Example
 >>> X = np.array([[0.0], [0.1], [5.0], [5.1], [0.05]])
 >>> oc = ExemplarClusterer(omega=1, dtype="float64", xi=0.0)
 >>> [(e.vertex, str(e.role), e.center) for e in map(oc.insert, X)]
-[(0, 'center', 0), (1, 'satellite', 0), (2, 'satellite', 0), (3, 'center', 3), (4, 'satellite', 0)]
->>> oc.satellites(3)
-[2]
+[(0, 'center', 0), (1, 'satellite', 0), (2, 'satellite', 0), (3, 'center', 3), (4, 'center', 4)]
+>>> oc.satellites(3), oc.satellites(4)
+([2], [1])
 """
 
 from __future__ import annotations

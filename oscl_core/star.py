@@ -27,9 +27,9 @@ Example
 >>> X = np.array([[0.0], [0.1], [0.2], [5.0]])
 >>> osc = OnlineStarClustering(theta=2.0, dtype="float64", xi=0.0)
 >>> [e.queries for e in map(osc.insert, X)]
-[(0,), (), (1,), (3,)]
+[(0,), (), (), (3,)]
 >>> osc.partition().tolist()
-[1, 1, 1, 3]
+[0, 0, 0, 3]
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from ._graph import StreamGraph, to_similarity
 from ._validation import Flag, Options, Param, validate_params
-from .events import Dissolved, InsertEvent, Move, Role
+from .events import Dissolved, InsertEvent, Move, Promoted, Role
 from .exceptions import StateError
 
 __all__ = ["OnlineStarClustering"]
@@ -268,7 +268,7 @@ class OnlineStarClustering(StreamGraph):
         for v, old in sorted(self._before.items()):
             new = int(center[v])
             if new == v and old != v and v != a:
-                promoted.append(v)
+                promoted.append(Promoted(v, old))
             elif new != v and new != old and v != a and old != v:
                 moved.append(Move(v, old, new, to_similarity(float(self._stored.a[v]))))
         dissolved = tuple(

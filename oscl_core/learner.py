@@ -1,0 +1,377 @@
+"""The labelling loop: a clusterer, a human who answers late, and derived labels.
+
+:class:`Learner` joins a clusterer with the questions a service must answer:
+
+* ``insert(x)`` adds a vector and says whether to ask a human about it (or about
+  other vertices, for OSC) — it never asks by itself;
+* ``answer(vertex, label)`` records a human label whenever it arrives, in any
+  order, long after the insertion;
+* ``label(vertex)`` is the current label with its source: ``human`` (a person
+  said so), ``propagated`` (derived from the graph) or ``pending`` (nobody knows yet).
+
+A human label is never overwritten by propagation. Derived labels follow the
+graph at once: when satellites move or a cluster dissolves, every affected
+label changes in the same call, and the call returns those changes.
+
+Two propagation rules, chosen by the ``propagation`` hook object:
+
+* :class:`CenterCopy` (the paper's method, Sec. V-C): a satellite's label is its
+  center's human label;
+* :class:`GraphPropagation` (the OSC+LP baseline, Eqs. 5–6): Jacobi label
+  propagation over the OSC graph from every human-labelled vertex, recomputed
+  lazily when a label is read after the graph or the answers changed.
+
+Example
+-------
+>>> import numpy as np
+>>> from oscl_core.exemplar import ExemplarClusterer
+>>> lr = Learner(ExemplarClusterer(omega=1, dtype="float64"))
+>>> lr.insert(np.array([0.0])).ask, lr.insert(np.array([0.1])).ask
+(True, False)
+>>> lr.label(1)
+Label(value=None, source='pending')
+>>> [(c.vertex, c.new.value, c.new.source) for c in lr.answer(0, "mug")]
+[(0, 'mug', 'human'), (1, 'mug', 'propagated')]
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._graph import Clusterer, StreamGraph
+from .events import InsertEvent
+from .exceptions import InvalidInputError, StateError
+from .exemplar import ExemplarClusterer
+from .propagation import LabelPropagation, affinity_from_edges
+from .star import OnlineStarClustering
+
+__all__ = [
+    "CenterCopy",
+    "GraphPropagation",
+    "Insertion",
+    "Label",
+    "LabelChange",
+    "Learner",
+    "Propagation",
+]
+
+Source = Literal["human", "propagated", "pending"]
+MAX_LABEL_LENGTH = 200
+_CLUSTERERS: dict[str, type[StreamGraph]] = {
+    "ExemplarClusterer": ExemplarClusterer,
+    "OnlineStarClustering": OnlineStarClustering,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Label:
+    """A vertex's current label; ``value`` is None exactly when ``source == "pending"``."""
+
+    value: str | None
+    source: Source
+
+
+PENDING = Label(None, "pending")
+
+
+@dataclass(frozen=True, slots=True)
+class LabelChange:
+    vertex: int
+    old: Label
+    new: Label
+
+
+@dataclass(frozen=True, slots=True)
+class Insertion:
+    """The result of :meth:`Learner.insert`."""
+
+    event: InsertEvent
+    label: Label
+    changes: tuple[LabelChange, ...]
+
+    @property
+    def vertex(self) -> int:
+        return self.event.vertex
+
+    @property
+    def ask(self) -> bool:
+        return self.event.ask
+
+    @property
+    def queries(self) -> tuple[int, ...]:
+        return self.event.queries
+
+
+class Propagation(Protocol):
+    """How labels flow from the human-labelled vertices to the others."""
+
+    name: str
+
+    def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
+        """The propagated label of a vertex without a human label, or None."""
+        ...
+
+    def invalidate(self) -> None:
+        """The graph or the answers changed."""
+        ...
+
+    @property
+    def incremental(self) -> bool:
+        """True if the affected vertices of an event are all a change can touch."""
+        ...
+
+    def params(self) -> dict[str, Any]: ...
+
+
+class CenterCopy:
+    """Sec. V-C: every satellite is linked to exactly one center, so Eq. (6) is a copy."""
+
+    name = "center-copy"
+    incremental = True
+
+    def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
+        return human.get(clusterer.center_of(vertex))
+
+    def invalidate(self) -> None:
+        return None
+
+    def params(self) -> dict[str, Any]:
+        return {"propagation": self.name}
+
+
+class GraphPropagation:
+    """Eqs. (5)–(6) over the OSC graph from the human-labelled vertices.
+
+    ``graph="threshold"`` uses every edge of G_ϑ with its similarity (the
+    authors' "threshold" variant); ``"star"`` only the center–satellite edges.
+    A vertex that no label reaches is pending.
+    """
+
+    name = "label-propagation"
+    incremental = False
+
+    def __init__(
+        self,
+        alpha: float = 0.001,
+        epsilon: float = 0.7,
+        graph: str = "threshold",
+        tol: float = 1e-5,
+        max_iter: int = 1000,
+    ) -> None:
+        if graph not in ("threshold", "star"):
+            raise InvalidInputError(f"graph must be 'threshold' or 'star', got {graph!r}")
+        self.lp = LabelPropagation(alpha=alpha, epsilon=epsilon, tol=tol, max_iter=max_iter)
+        self.graph = graph
+        self._cache: list[str | None] | None = None
+
+    def invalidate(self) -> None:
+        self._cache = None
+
+    def params(self) -> dict[str, Any]:
+        lp = self.lp.get_params()
+        return {
+            "propagation": self.name,
+            "alpha": lp["alpha"],
+            "epsilon": lp["epsilon"],
+            "graph": self.graph,
+            "tol": lp["tol"],
+            "max_iter": lp["max_iter"],
+        }
+
+    def _affinity(self, clusterer: Clusterer) -> Any:
+        n = len(clusterer)
+        if self.graph == "threshold" and isinstance(clusterer, OnlineStarClustering):
+            return affinity_from_edges(n, *clusterer.edges())
+        part = clusterer.partition()
+        sats = np.flatnonzero((part >= 0) & (part != np.arange(n)))
+        assert isinstance(clusterer, StreamGraph)
+        w = np.array([clusterer.stored_similarity(int(s)) for s in sats], dtype=np.float64)
+        return affinity_from_edges(n, sats, part[sats], w)
+
+    def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
+        if self._cache is None or len(self._cache) != len(clusterer):
+            self._cache = self._propagate(clusterer, human)
+        return self._cache[vertex]
+
+    def _propagate(self, clusterer: Clusterer, human: Mapping[int, str]) -> list[str | None]:
+        n = len(clusterer)
+        if not human:
+            return [None] * n
+        names = sorted(set(human.values()))
+        index = {name: k for k, name in enumerate(names)}
+        vertices = np.fromiter(human.keys(), dtype=np.int64, count=len(human))
+        classes = np.array([index[human[int(v)]] for v in vertices], dtype=np.int64)
+        pred = self.lp.fit_predict(self._affinity(clusterer), vertices, classes)
+        return [names[p] if p >= 0 else None for p in pred.tolist()]
+
+
+def _check_label(label: Any) -> str:
+    if not isinstance(label, str) or not label.strip():
+        raise InvalidInputError(f"a label must be a non-empty string, got {label!r}")
+    if len(label) > MAX_LABEL_LENGTH:
+        raise InvalidInputError(f"a label may have at most {MAX_LABEL_LENGTH} characters")
+    return label
+
+
+class Learner:
+    """A clusterer plus human answers plus propagated labels (the online labelling loop).
+
+    Parameters
+    ----------
+    clusterer : an :class:`~oscl_core.exemplar.ExemplarClusterer` or
+        :class:`~oscl_core.star.OnlineStarClustering` (empty or already filled).
+    propagation : :class:`CenterCopy` (default) or :class:`GraphPropagation`.
+    """
+
+    def __init__(self, clusterer: StreamGraph, propagation: Propagation | None = None) -> None:
+        self.clusterer = clusterer
+        self.propagation: Propagation = propagation if propagation is not None else CenterCopy()
+        self._human: dict[int, str] = {}
+
+    def __len__(self) -> int:
+        return len(self.clusterer)
+
+    # ------------------------------------------------------------------ read
+    def label(self, vertex: int) -> Label:
+        """The current label of ``vertex`` and where it comes from."""
+        v = self.clusterer._check_vertex(vertex)
+        if v in self._human:
+            return Label(self._human[v], "human")
+        value = self.propagation.derived(self.clusterer, self._human, v)
+        return PENDING if value is None else Label(value, "propagated")
+
+    def labels(self) -> list[Label]:
+        """``label(v)`` for every vertex, in id order (deleted OSC vertices are pending)."""
+        out = []
+        for v in range(len(self)):
+            try:
+                out.append(self.label(v))
+            except KeyError:
+                out.append(PENDING)
+        return out
+
+    def human_labels(self) -> dict[int, str]:
+        return dict(self._human)
+
+    def unanswered(self) -> list[int]:
+        """Vertices a label was asked for that no human has labelled yet, ascending."""
+        asked = np.flatnonzero(self.clusterer.queried()).tolist()
+        return [v for v in asked if v not in self._human]
+
+    # ---------------------------------------------------------------- mutate
+    def insert(self, x: Any) -> Insertion:
+        """Insert one vector; returns the event, the new vertex's label and every label change."""
+        before = self._snapshot_before()
+        event = self.clusterer.insert(x)
+        self.propagation.invalidate()
+        changes = self._changes(event, before)
+        return Insertion(event, self.label(event.vertex), changes)
+
+    def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
+        """Record a human label for ``vertex`` (a center, or a correction of any vertex)."""
+        v = self.clusterer._check_vertex(vertex)
+        value = _check_label(label)
+        return self._set_human(v, value)
+
+    def forget(self, vertex: int) -> tuple[LabelChange, ...]:
+        """Withdraw the human label of ``vertex`` (undo); derived labels follow."""
+        v = self.clusterer._check_vertex(vertex)
+        if v not in self._human:
+            return ()
+        return self._set_human(v, None)
+
+    def _set_human(self, v: int, value: str | None) -> tuple[LabelChange, ...]:
+        if self.propagation.incremental:
+            affected = [v]
+            if self.clusterer.center_of(v) == v:
+                affected += self.clusterer.satellites(v)
+            old = {u: self.label(u) for u in affected}
+        else:
+            old = dict(enumerate(self.labels()))
+        if value is None:
+            del self._human[v]
+        else:
+            self._human[v] = value
+        self.propagation.invalidate()
+        return self._diff(old)
+
+    # ------------------------------------------------------- change tracking
+    def _snapshot_before(self) -> dict[int, Label] | None:
+        if self.propagation.incremental:
+            return None
+        return dict(enumerate(self.labels()))
+
+    def _label_under(self, u: int, center: int) -> Label:
+        """What center-copy gave u when its center was ``center`` (−1: none)."""
+        if u in self._human:
+            return Label(self._human[u], "human")
+        value = self._human.get(center) if center >= 0 else None
+        return PENDING if value is None else Label(value, "propagated")
+
+    def _changes(self, event: InsertEvent, before: dict[int, Label] | None) -> tuple[LabelChange, ...]:
+        if before is not None:
+            return self._diff(before)
+        old: dict[int, Label] = {event.vertex: PENDING}
+        for m in event.moved:
+            old.setdefault(m.vertex, self._label_under(m.vertex, m.source))
+        for d in event.dissolved:
+            old.setdefault(d.center, self._label_under(d.center, d.center))
+        for p in event.promoted:
+            old.setdefault(p.vertex, self._label_under(p.vertex, p.source))
+        return self._diff(old)
+
+    def _diff(self, old: Mapping[int, Label]) -> tuple[LabelChange, ...]:
+        out = []
+        for u in sorted(old):
+            try:
+                new = self.label(u)
+            except KeyError:
+                new = PENDING
+            if new != old[u]:
+                out.append(LabelChange(u, old[u], new))
+        return tuple(out)
+
+    # ------------------------------------------------------------------ state
+    def get_state(self) -> dict[str, NDArray[Any]]:
+        """Everything as plain arrays: the clusterer's (prefixed ``clusterer.``) and the answers."""
+        state = {f"clusterer.{k}": v for k, v in self.clusterer.get_state().items()}
+        verts = np.array(sorted(self._human), dtype=np.int64)
+        state["learner.human_vertex"] = verts
+        state["learner.human_label"] = np.array([self._human[int(v)] for v in verts], dtype=str)
+        state["learner.propagation"] = np.array(json.dumps(self.propagation.params()))
+        return state
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, NDArray[Any]]) -> Learner:
+        """Rebuild a learner from :meth:`get_state` (``np.load(..., allow_pickle=False)`` works)."""
+        sub = {k[len("clusterer.") :]: v for k, v in state.items() if k.startswith("clusterer.")}
+        try:
+            kind = _CLUSTERERS[str(sub["class"])]
+            verts = np.asarray(state["learner.human_vertex"], dtype=np.int64)
+            labs = np.asarray(state["learner.human_label"]).astype(str)
+            prop = json.loads(str(state["learner.propagation"]))
+        except KeyError as exc:
+            raise StateError(f"learner state lacks {exc}") from exc
+        clusterer = kind.from_state(sub)
+        name = prop.pop("propagation")
+        propagation: Propagation = CenterCopy() if name == CenterCopy.name else GraphPropagation(**prop)
+        learner = cls(clusterer, propagation)
+        if verts.shape != labs.shape:
+            raise StateError("human label arrays differ in length")
+        if verts.size and (verts.min() < 0 or verts.max() >= len(clusterer)):
+            raise StateError("a human label refers to a vertex out of range")
+        learner._human = dict(zip(verts.tolist(), labs.tolist(), strict=True))
+        return learner
+
+    def answer_many(self, answers: Iterable[tuple[int, str]]) -> tuple[LabelChange, ...]:
+        """Several answers in one call; the changes of all of them, in order."""
+        out: list[LabelChange] = []
+        for v, lab in answers:
+            out.extend(self.answer(v, lab))
+        return tuple(out)
