@@ -117,8 +117,8 @@ class Propagation(Protocol):
         """The propagated label of a vertex without a human label, or None."""
         ...
 
-    def invalidate(self) -> None:
-        """The graph or the answers changed."""
+    def invalidate(self, answers: bool = True) -> None:
+        """The answers (``answers=True``) or only the graph changed."""
         ...
 
     @property
@@ -138,7 +138,7 @@ class CenterCopy:
     def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
         return human.get(clusterer.center_of(vertex))
 
-    def invalidate(self) -> None:
+    def invalidate(self, answers: bool = True) -> None:
         return None
 
     def params(self) -> dict[str, Any]:
@@ -151,6 +151,13 @@ class GraphPropagation:
     ``graph="threshold"`` uses every edge of G_ϑ with its similarity (the
     authors' "threshold" variant); ``"star"`` only the center–satellite edges.
     A vertex that no label reaches is pending.
+
+    Label propagation is a global computation. With ``refresh_every = 1`` every
+    read after a change re-runs it (exact, costly on long streams). With
+    ``refresh_every = k`` the scores are re-run after an answer, on
+    :meth:`Learner.refresh`, or once k insertions have passed; in between, a new
+    vertex gets one Eq. (6) step from its neighbours' last scores — the online
+    estimate a robot can be given at once.
     """
 
     name = "label-propagation"
@@ -163,15 +170,24 @@ class GraphPropagation:
         graph: str = "threshold",
         tol: float = 1e-5,
         max_iter: int = 1000,
+        refresh_every: int = 1,
     ) -> None:
         if graph not in ("threshold", "star"):
             raise InvalidInputError(f"graph must be 'threshold' or 'star', got {graph!r}")
+        if not isinstance(refresh_every, int) or refresh_every < 1:
+            raise InvalidInputError(f"refresh_every must be an integer >= 1, got {refresh_every!r}")
         self.lp = LabelPropagation(alpha=alpha, epsilon=epsilon, tol=tol, max_iter=max_iter)
         self.graph = graph
-        self._cache: list[str | None] | None = None
+        self.refresh_every = refresh_every
+        self._scores: NDArray[np.float64] | None = None  # (n_run, K) from the last run
+        self._names: list[str] = []
+        self._pending_inserts = 0
 
-    def invalidate(self) -> None:
-        self._cache = None
+    def invalidate(self, answers: bool = True) -> None:
+        if answers:
+            self._scores = None
+        else:
+            self._pending_inserts += 1
 
     def params(self) -> dict[str, Any]:
         lp = self.lp.get_params()
@@ -182,6 +198,7 @@ class GraphPropagation:
             "graph": self.graph,
             "tol": lp["tol"],
             "max_iter": lp["max_iter"],
+            "refresh_every": self.refresh_every,
         }
 
     def _affinity(self, clusterer: Clusterer) -> Any:
@@ -194,21 +211,42 @@ class GraphPropagation:
         w = np.array([clusterer.stored_similarity(int(s)) for s in sats], dtype=np.float64)
         return affinity_from_edges(n, sats, part[sats], w)
 
-    def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
-        if self._cache is None or len(self._cache) != len(clusterer):
-            self._cache = self._propagate(clusterer, human)
-        return self._cache[vertex]
-
-    def _propagate(self, clusterer: Clusterer, human: Mapping[int, str]) -> list[str | None]:
+    def refresh(self, clusterer: Clusterer, human: Mapping[int, str]) -> None:
+        """Run label propagation on the current graph and answers."""
         n = len(clusterer)
+        self._pending_inserts = 0
+        self._names = sorted(set(human.values()))
         if not human:
-            return [None] * n
-        names = sorted(set(human.values()))
-        index = {name: k for k, name in enumerate(names)}
+            self._scores = np.zeros((n, 1))
+            return
+        index = {name: k for k, name in enumerate(self._names)}
         vertices = np.fromiter(human.keys(), dtype=np.int64, count=len(human))
         classes = np.array([index[human[int(v)]] for v in vertices], dtype=np.int64)
-        pred = self.lp.fit_predict(self._affinity(clusterer), vertices, classes)
-        return [names[p] if p >= 0 else None for p in pred.tolist()]
+        self._scores = self.lp.fit(self._affinity(clusterer), vertices, classes)
+
+    def _pick(self, row: NDArray[np.float64]) -> str | None:
+        if not self._names or not np.abs(row).max() > 0.0:
+            return None
+        return self._names[int(np.argmax(row))]
+
+    def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
+        if self._scores is None or self._pending_inserts >= self.refresh_every:
+            self.refresh(clusterer, human)
+        assert self._scores is not None
+        if vertex < self._scores.shape[0]:
+            return self._pick(self._scores[vertex])
+        # Not in the last run: one Eq. (6) step from the neighbours' scores.
+        if isinstance(clusterer, OnlineStarClustering) and self.graph == "threshold":
+            nb = {u: w for u, w in clusterer.neighbours(vertex).items() if u < self._scores.shape[0]}
+        else:
+            c = clusterer.center_of(vertex)
+            nb = {c: 1.0} if c != vertex and c < self._scores.shape[0] else {}
+        if not nb:
+            return None
+        ids = np.fromiter(nb.keys(), dtype=np.int64)
+        w = np.fromiter(nb.values(), dtype=np.float64)
+        w[~np.isfinite(w)] = 1.0
+        return self._pick(w @ self._scores[ids])
 
 
 def _check_label(label: Any) -> str:
@@ -233,6 +271,7 @@ class Learner:
         self.clusterer = clusterer
         self.propagation: Propagation = propagation if propagation is not None else CenterCopy()
         self._human: dict[int, str] = {}
+        self._published: list[Label] = []  # labels as of the last refresh (graph propagation)
 
     def __len__(self) -> int:
         return len(self.clusterer)
@@ -266,12 +305,30 @@ class Learner:
 
     # ---------------------------------------------------------------- mutate
     def insert(self, x: Any) -> Insertion:
-        """Insert one vector; returns the event, the new vertex's label and every label change."""
-        before = self._snapshot_before()
+        """Insert one vector; returns the event, the new vertex's label and every label change.
+
+        With center copy the changes are exact and complete. With graph
+        propagation (global) they are not tracked per insertion: call
+        :meth:`refresh` to re-run it and get every change since the last refresh.
+        """
         event = self.clusterer.insert(x)
-        self.propagation.invalidate()
-        changes = self._changes(event, before)
+        self.propagation.invalidate(answers=False)
+        changes = self._changes(event) if self.propagation.incremental else ()
         return Insertion(event, self.label(event.vertex), changes)
+
+    def refresh(self) -> tuple[LabelChange, ...]:
+        """Re-derive every label now; the changes since the last refresh (graph propagation)."""
+        if self.propagation.incremental:
+            return ()
+        before = self._published
+        self.propagation.invalidate(answers=True)
+        now = self.labels()
+        self._published = now
+        return tuple(
+            LabelChange(v, before[v] if v < len(before) else PENDING, lab)
+            for v, lab in enumerate(now)
+            if lab != (before[v] if v < len(before) else PENDING)
+        )
 
     def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
         """Record a human label for ``vertex`` (a center, or a correction of any vertex)."""
@@ -287,26 +344,23 @@ class Learner:
         return self._set_human(v, None)
 
     def _set_human(self, v: int, value: str | None) -> tuple[LabelChange, ...]:
-        if self.propagation.incremental:
-            affected = [v]
-            if self.clusterer.center_of(v) == v:
-                affected += self.clusterer.satellites(v)
-            old = {u: self.label(u) for u in affected}
-        else:
-            old = dict(enumerate(self.labels()))
+        if not self.propagation.incremental:
+            if value is None:
+                del self._human[v]
+            else:
+                self._human[v] = value
+            return self.refresh()
+        affected = [v]
+        if self.clusterer.center_of(v) == v:
+            affected += self.clusterer.satellites(v)
+        old = {u: self.label(u) for u in affected}
         if value is None:
             del self._human[v]
         else:
             self._human[v] = value
-        self.propagation.invalidate()
         return self._diff(old)
 
     # ------------------------------------------------------- change tracking
-    def _snapshot_before(self) -> dict[int, Label] | None:
-        if self.propagation.incremental:
-            return None
-        return dict(enumerate(self.labels()))
-
     def _label_under(self, u: int, center: int) -> Label:
         """What center-copy gave u when its center was ``center`` (−1: none)."""
         if u in self._human:
@@ -314,9 +368,7 @@ class Learner:
         value = self._human.get(center) if center >= 0 else None
         return PENDING if value is None else Label(value, "propagated")
 
-    def _changes(self, event: InsertEvent, before: dict[int, Label] | None) -> tuple[LabelChange, ...]:
-        if before is not None:
-            return self._diff(before)
+    def _changes(self, event: InsertEvent) -> tuple[LabelChange, ...]:
         old: dict[int, Label] = {event.vertex: PENDING}
         for m in event.moved:
             old.setdefault(m.vertex, self._label_under(m.vertex, m.source))
