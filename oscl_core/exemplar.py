@@ -60,13 +60,14 @@ from __future__ import annotations
 import math
 from typing import Any, ClassVar
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from ._graph import StreamGraph, to_similarity
 from ._validation import Flag, Options, Param, validate_params
 from .events import Dissolved, InsertEvent, Move, Role
-from .kernels import InverseCityBlock
+from .kernels import _FASTMATH, _PARALLEL_MIN_WORK, InverseCityBlock, _l1, all_rows
 
 __all__ = ["ExemplarClusterer"]
 
@@ -74,6 +75,39 @@ __all__ = ["ExemplarClusterer"]
 # a satellite that the exact Eq. (8) test would mark. Distances are summed in
 # float64 from exact float32/float64 differences: relative error ≲ 1e-11.
 _PRUNE_SLACK = 1e-9
+
+
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _mark_one(
+    X: Any, x: Any, u: int, r: float, stored: float, d_min: float, xi: float, prune: bool
+) -> tuple[bool, float]:  # pragma: no cover - compiled
+    """Eq. (8) for one satellite u: mark iff δ(v,u)·r < δ(u,ĉ) (stored).
+
+    With ``prune``, L1's triangle inequality δ(v,u) − ξ ≥ |δ(v,ĉ) − δ(u,ĉ)| first
+    bounds the left side from below; if even the bound fails Eq. (8) (with slack
+    for rounding), u cannot be marked and its distance is not computed.
+    """
+    if not r > 0.0:  # NaN: δ_min = δ(v,ĉ) = 0, nothing is marked (C++ behaviour)
+        return False, np.nan
+    if prune:
+        bound = (abs(r * d_min - stored) + xi) * r
+        if bound > stored * (1.0 + _PRUNE_SLACK):
+            return False, np.nan
+    d = _l1(x, X[u]) + xi
+    return d * r < stored, d
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True)
+def _mark_l1_serial(X, x, cand, r, stored, d_min, xi, prune, hit, d_out):  # type: ignore[no-untyped-def]  # pragma: no cover
+    for k in range(cand.shape[0]):
+        hit[k], d_out[k] = _mark_one(X, x, cand[k], r[k], stored[k], d_min, xi, prune)
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True)
+def _mark_l1_parallel(X, x, cand, r, stored, d_min, xi, prune, hit, d_out):  # type: ignore[no-untyped-def]  # pragma: no cover
+    for k in numba.prange(cand.shape[0]):
+        hit[k], d_out[k] = _mark_one(X, x, cand[k], r[k], stored[k], d_min, xi, prune)
+
 
 
 class ExemplarClusterer(StreamGraph):
@@ -89,8 +123,8 @@ class ExemplarClusterer(StreamGraph):
     kernel, xi, sigma : similarity kernel (``icb``, ``gaussian``, ``cosine``) and its parameter.
     dtype : storage precision of the vectors (``float32`` or ``float64``).
     capacity : expected number of vectors (only a hint; the store grows without copies).
-    prune : skip distance computations that L1's triangle inequality proves cannot
-        pass Eq. (8) (exact: same results with or without; ICB kernel only).
+    prune : skip the distance computations that L1's triangle inequality proves
+        cannot pass Eq. (8) (exact: the same graph with or without; ICB kernel only).
     backend : ``numba`` (fused, multi-core) or ``numpy`` (plain reference).
     """
 
@@ -140,6 +174,7 @@ class ExemplarClusterer(StreamGraph):
             kernel=kernel, xi=xi, sigma=sigma, dtype=dtype, capacity=capacity, backend=backend
         )
         self._l1_prunable = isinstance(self.kernel, InverseCityBlock)
+        self._ratio = np.zeros(1024)
 
     def _params(self) -> dict[str, Any]:
         return {
@@ -194,12 +229,13 @@ class ExemplarClusterer(StreamGraph):
         centers = self._centers
         attr_flag = omega_t * centers.shape[0] < t  # z̄ = t / C > ω_t  (line 5)
 
+        qf = self.q_t(i)
         dc = self.kernel.dissimilarity(xv, X, centers)
         order = np.argsort(dc, kind="stable")
         d_sorted = dc[order]
         d_min = float(d_sorted[0])
         c_max = int(centers[order[0]])
-        m = self._n_selected(d_sorted, self.q_t(i))
+        m = self._n_selected(d_sorted, qf)
         sel_pos = order[:m]
 
         # Lines 7–11, Eqs. (7)/(8): mark u iff δ(v,u)·δ(v,ĉ)/δ_min < δ(u,ĉ) (stored).
@@ -221,40 +257,59 @@ class ExemplarClusterer(StreamGraph):
         sel_pos: NDArray[np.intp],
         d_min: float,
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], set[int]]:
-        """Marked satellites, their δ to v, and the selected centers that lose some."""
-        groups = [(int(centers[p]), float(dc[p])) for p in sel_pos if self._sats[int(centers[p])]]
-        if not groups:
-            return np.empty(0, np.int64), np.empty(0, np.float64), set()
-        sats = np.fromiter(
-            (u for c, _ in groups for u in self._sats[c]),
-            dtype=np.int64,
-            count=sum(len(self._sats[c]) for c, _ in groups),
-        )
+        """Marked satellites (ascending id), their δ to v, and the centers that lose some.
+
+        The satellites of the selected centers are found with one vectorised pass
+        over the center array instead of a Python walk over per-center sets: early
+        in a stream q_t ≈ 0 selects every center, i.e. every stored vertex.
+        """
+        v = X.shape[0] - 1
+        sel = centers[sel_pos]
         with np.errstate(invalid="ignore", divide="ignore"):
-            # r = δ(v,ĉ)/δ_min ≥ 1 (NaN when δ_min = 0 = δ(v,ĉ): then nothing is marked)
-            r = np.repeat(
-                np.array([d / d_min for _, d in groups]),
-                [len(self._sats[c]) for c, _ in groups],
-            )
-        owner = np.repeat(np.array([c for c, _ in groups], dtype=np.int64),
-                          [len(self._sats[c]) for c, _ in groups])
-        stored = self._stored.a[sats]
-        candidates = np.arange(sats.shape[0])
-        if self.prune and self._l1_prunable:
-            # L1 is a metric: δ(v,u) − ξ ≥ |δ(v,ĉ) − δ(u,ĉ)|. If even that lower bound
-            # fails Eq. (8), u cannot be marked and its distance is not needed.
+            # r = δ(v,ĉ)/δ_min ≥ 1; NaN when δ_min = δ(v,ĉ) = 0 (then nothing is marked)
+            r_sel = dc[sel_pos] / d_min
+        center = self._center.a[:v]
+        sizes = [len(self._sats[c]) for c in sel.tolist()]
+        total = sum(sizes)
+        if total == 0:
+            return np.empty(0, np.int64), np.empty(0, np.float64), set()
+        if 16 * total < v:
+            # few satellites to look at: walk the selected centers' sets
+            cand = np.fromiter(
+                (u for c in sel.tolist() for u in self._sats[c]), dtype=np.int64, count=total)
+            ratio = self._scratch(v)
+            ratio[sel] = r_sel
+            r = ratio[center[cand]]
+            ratio[sel] = 0.0
+        else:
+            ratio = self._scratch(v)
+            ratio[sel] = r_sel
+            r_all = ratio[center]
+            ratio[sel] = 0.0  # leave the scratch clean for the next insertion
+            cand = np.flatnonzero((r_all > 0.0) & (center != all_rows(v)))
+            r = r_all[cand]
+        stored = self._stored.a[cand]
+        if self._l1_prunable:
+            hit = np.empty(cand.shape[0], dtype=np.bool_)
+            d_vu = np.empty(cand.shape[0], dtype=np.float64)
             xi = float(self.kernel.params()["xi"])
-            d_vc = np.repeat(np.array([d for _, d in groups]), [len(self._sats[c]) for c, _ in groups])
+            big = cand.shape[0] * X.shape[1] >= _PARALLEL_MIN_WORK
+            (_mark_l1_parallel if big else _mark_l1_serial)(
+                X, xv, cand, r, stored, d_min, xi, self.prune, hit, d_vu
+            )
+        else:
+            d_vu = self.kernel.dissimilarity(xv, X, cand)
             with np.errstate(invalid="ignore"):
-                bound = (np.abs(d_vc - stored) + xi) * r
-                keep = ~(bound > stored * (1.0 + _PRUNE_SLACK))
-            candidates = np.flatnonzero(keep)
-        d_vu = self.kernel.dissimilarity(xv, X, sats[candidates])
-        with np.errstate(invalid="ignore"):
-            hit = d_vu * r[candidates] < stored[candidates]
-        chosen = candidates[hit]
-        order = np.argsort(sats[chosen], kind="stable")
-        return sats[chosen][order], d_vu[hit][order], {int(c) for c in owner[chosen]}
+                hit = d_vu * r < stored  # Eq. (8) in δ form
+        order = np.argsort(cand[hit], kind="stable")  # ascending ids
+        chosen = cand[hit][order]
+        return chosen.astype(np.int64), d_vu[hit][order], set(center[chosen].tolist())
+
+    def _scratch(self, n: int) -> NDArray[np.float64]:
+        """A zeroed per-vertex float array reused across insertions."""
+        if self._ratio.shape[0] < n:
+            self._ratio = np.zeros(max(n, 2 * self._ratio.shape[0]))
+        return self._ratio
 
     def _new_cluster(
         self,

@@ -1,0 +1,134 @@
+"""Per-insertion cost of the clusterers on a synthetic clustered stream.
+
+    python benchmarks/insertion.py --method exemplar --n 20000 --d 2000 --seed 0
+    python benchmarks/insertion.py --method exemplar --n 5000 --d 2000 --compare-numpy
+
+The stream is generated like the conformance streams (Gaussian classes with a
+rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
+the clusterer's own copy of the vectors is held. Prints per-insertion
+mean / p50 / p99 / max ms, total seconds, peak resident memory and the raw
+feature bytes; ``--json FILE`` writes the same figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from oscl_core.exemplar import ExemplarClusterer  # noqa: E402
+from oscl_core.metrics import timing_summary  # noqa: E402
+from oscl_core.star import OnlineStarClustering  # noqa: E402
+from oscl_core.synthetic import stream_chunks  # noqa: E402
+
+
+def _peak_rss_bytes() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _current_rss_bytes() -> int:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * resource.getpagesize()
+
+
+def build(args: argparse.Namespace, backend: str) -> ExemplarClusterer | OnlineStarClustering:
+    common = {"dtype": args.dtype, "capacity": args.n, "backend": backend, "xi": args.xi}
+    if args.method == "exemplar":
+        return ExemplarClusterer(omega=args.omega, q=args.q, prune=not args.no_prune, **common)
+    return OnlineStarClustering(theta=args.theta, **common)
+
+
+def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
+    # Compile the kernels outside the timed loop.
+    warm = build(args, backend)
+    for X, _ in stream_chunks(64, args.d, seed=args.seed + 1, dtype=args.dtype, chunk=64):
+        for x in X:
+            warm.insert(x)
+    del warm
+    oc = build(args, backend)
+    base_rss = _current_rss_bytes()
+    seconds = np.empty(args.n)
+    i = 0
+    for X, _ in stream_chunks(args.n, args.d, seed=args.seed, dtype=args.dtype,
+                              n_classes=args.classes, chunk=args.chunk):
+        for x in X:
+            t0 = time.perf_counter()
+            oc.insert(x)
+            seconds[i] = time.perf_counter() - t0
+            i += 1
+            if args.limit_s and seconds[:i].sum() > args.limit_s:
+                break
+        if args.limit_s and seconds[:i].sum() > args.limit_s:
+            break
+    seconds = seconds[:i]
+    out = timing_summary(seconds)
+    raw = i * args.d * np.dtype(args.dtype).itemsize
+    out.update(
+        {
+            "n_inserted": float(i),
+            "clusters": float(len(oc.centers())),
+            "queries": float(oc.n_queries),
+            "raw_feature_bytes": float(raw),
+            "rss_growth_bytes": float(_current_rss_bytes() - base_rss),
+            "peak_rss_bytes": float(_peak_rss_bytes()),
+        }
+    )
+    out["rss_growth_over_raw"] = out["rss_growth_bytes"] / raw if raw else float("nan")
+    for n_mark in (5000, 20000):
+        if i >= n_mark:
+            out[f"first_{n_mark}_s"] = float(seconds[:n_mark].sum())
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", choices=("exemplar", "osc"), default="exemplar")
+    p.add_argument("--n", type=int, default=5000)
+    p.add_argument("--d", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--classes", type=int, default=10)
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--omega", type=int, default=25)
+    p.add_argument("--q", type=float, default=0.9)
+    p.add_argument("--theta", type=float, default=0.009)
+    p.add_argument("--xi", type=float, default=1e-6)
+    p.add_argument("--no-prune", action="store_true", help="disable the exact L1 pruning")
+    p.add_argument("--chunk", type=int, default=1024, help="generator chunk (rows)")
+    p.add_argument("--compare-numpy", action="store_true",
+                   help="also run the plain-numpy backend on the same stream")
+    p.add_argument("--limit-s", type=float, default=0.0,
+                   help="stop a run once its insertions took this many seconds")
+    p.add_argument("--json", type=Path, help="write the figures to this file")
+    args = p.parse_args()
+
+    results = {"numba": run(args, "numba")}
+    if args.compare_numpy:
+        results["numpy"] = run(args, "numpy")
+    print(f"{args.method}  n={args.n}  d={args.d}  {args.dtype}  seed={args.seed}")
+    for backend, r in results.items():
+        print(
+            f"  {backend:<6} mean {r['mean_ms']:.3f} ms  p50 {r['p50_ms']:.3f}  p99 {r['p99_ms']:.3f}"
+            f"  max {r['max_ms']:.1f}  total {r['total_s']:.2f} s  clusters {r['clusters']:.0f}"
+            f"  queries {r['queries']:.0f}  RSS growth {r['rss_growth_bytes'] / 2**20:.0f} MiB"
+            f" ({r['rss_growth_over_raw']:.2f}× raw)  peak RSS {r['peak_rss_bytes'] / 2**20:.0f} MiB"
+        )
+        for k in ("first_5000_s", "first_20000_s"):
+            if k in r:
+                print(f"         {k} = {r[k]:.2f} s")
+    if "numpy" in results:
+        a, b = results["numba"], results["numpy"]
+        print(f"  speed-up numba / numpy (mean per insertion): {b['mean_ms'] / a['mean_ms']:.1f}×")
+    if args.json:
+        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)},
+                                         "results": results}, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
