@@ -5,7 +5,8 @@
 
 The stream is generated like the conformance streams (Gaussian classes with a
 rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
-the clusterer's own copy of the vectors is held. Prints per-insertion
+the clusterer's own copy of the vectors is held (streams up to 1 GiB are
+generated before the timed loop, larger ones chunk by chunk with single-threaded BLAS). Prints per-insertion
 mean / p50 / p99 / max ms, total seconds, peak resident memory and the raw
 feature bytes; ``--json FILE`` writes the same figures.
 """
@@ -23,10 +24,28 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from oscl_core import warm_up  # noqa: E402
 from oscl_core.exemplar import ExemplarClusterer  # noqa: E402
 from oscl_core.metrics import timing_summary  # noqa: E402
 from oscl_core.star import OnlineStarClustering  # noqa: E402
 from oscl_core.synthetic import stream_chunks  # noqa: E402
+
+
+PREGENERATE_BYTES = 1 << 30
+
+
+def _single_threaded_blas(chunks):  # type: ignore[no-untyped-def]
+    """Draw each chunk with BLAS limited to one thread (no spin-waiting pool after it)."""
+    from threadpoolctl import threadpool_limits
+
+    it = iter(chunks)
+    while True:
+        with threadpool_limits(1, user_api="blas"):
+            try:
+                item = next(it)
+            except StopIteration:
+                return
+        yield item
 
 
 def _peak_rss_bytes() -> int:
@@ -47,17 +66,23 @@ def build(args: argparse.Namespace, backend: str) -> ExemplarClusterer | OnlineS
 
 def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
     # Compile the kernels outside the timed loop.
+    warm_up()
     warm = build(args, backend)
     for X, _ in stream_chunks(64, args.d, seed=args.seed + 1, dtype=args.dtype, chunk=64):
         for x in X:
             warm.insert(x)
     del warm
+    chunks = stream_chunks(args.n, args.d, seed=args.seed, dtype=args.dtype,
+                           n_classes=args.classes)
+    if args.n * args.d * np.dtype(args.dtype).itemsize <= PREGENERATE_BYTES:
+        # Generate first: the generator's BLAS threads must not compete with the
+        # kernels' threads for the two cores while insertions are timed.
+        chunks = iter(list(chunks))
     oc = build(args, backend)
     base_rss = _current_rss_bytes()
     seconds = np.empty(args.n)
     i = 0
-    for X, _ in stream_chunks(args.n, args.d, seed=args.seed, dtype=args.dtype,
-                              n_classes=args.classes, chunk=args.chunk):
+    for X, _ in _single_threaded_blas(chunks):
         for x in X:
             t0 = time.perf_counter()
             oc.insert(x)
@@ -100,7 +125,6 @@ def main() -> None:
     p.add_argument("--theta", type=float, default=0.009)
     p.add_argument("--xi", type=float, default=1e-6)
     p.add_argument("--no-prune", action="store_true", help="disable the exact L1 pruning")
-    p.add_argument("--chunk", type=int, default=1024, help="generator chunk (rows)")
     p.add_argument("--compare-numpy", action="store_true",
                    help="also run the plain-numpy backend on the same stream")
     p.add_argument("--limit-s", type=float, default=0.0,

@@ -1,0 +1,69 @@
+"""oscl_core — the algorithms of oscl, free of web and database code.
+
+Online exemplar clustering (Tao, Triebel, Cremers, IROS 2015), its Online Star
+Clustering baseline, label propagation, the labelling learner, metrics and the
+experiment runner. Imports numpy, scipy, scikit-learn and numba only (matplotlib
+lazily, for plots).
+"""
+
+from __future__ import annotations
+
+from . import exemplar as _exemplar
+from . import kernels as _kernels
+from .events import Dissolved, InsertEvent, Move, Promoted, Role
+from .exceptions import (
+    ConvergenceWarning,
+    DimensionMismatchError,
+    InvalidInputError,
+    InvalidParameterError,
+    NonFiniteInputError,
+    OsclError,
+    OsclWarning,
+    StateError,
+    UnknownVertexError,
+)
+from .exemplar import ExemplarClusterer
+from .kernels import Cosine, Gaussian, InverseCityBlock, make_kernel
+from .learner import CenterCopy, GraphPropagation, Insertion, Label, LabelChange, Learner
+from .propagation import LabelPropagation, affinity_from_edges
+from .star import OnlineStarClustering
+
+__all__ = [
+    "CenterCopy",
+    "ConvergenceWarning",
+    "Cosine",
+    "DimensionMismatchError",
+    "Dissolved",
+    "ExemplarClusterer",
+    "Gaussian",
+    "GraphPropagation",
+    "InsertEvent",
+    "Insertion",
+    "InvalidInputError",
+    "InvalidParameterError",
+    "InverseCityBlock",
+    "Label",
+    "LabelChange",
+    "LabelPropagation",
+    "Learner",
+    "Move",
+    "NonFiniteInputError",
+    "OnlineStarClustering",
+    "OsclError",
+    "OsclWarning",
+    "Promoted",
+    "Role",
+    "StateError",
+    "UnknownVertexError",
+    "affinity_from_edges",
+    "make_kernel",
+    "warm_up",
+]
+
+__version__ = "0.1.0"
+
+
+def warm_up() -> None:
+    """Compile every numba kernel now (a few seconds the first time, then cached)."""
+    _kernels.warm_up()
+    _exemplar.warm_up()

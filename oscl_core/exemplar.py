@@ -174,6 +174,7 @@ class ExemplarClusterer(StreamGraph):
             kernel=kernel, xi=xi, sigma=sigma, dtype=dtype, capacity=capacity, backend=backend
         )
         self._l1_prunable = isinstance(self.kernel, InverseCityBlock)
+        self._fused = self._l1_prunable and backend == "numba"
         self._ratio = np.zeros(1024)
 
     def _params(self) -> dict[str, Any]:
@@ -289,17 +290,22 @@ class ExemplarClusterer(StreamGraph):
             cand = np.flatnonzero((r_all > 0.0) & (center != all_rows(v)))
             r = r_all[cand]
         stored = self._stored.a[cand]
-        if self._l1_prunable:
+        xi = float(self.kernel.params().get("xi", 0.0))
+        if self._fused:
             hit = np.empty(cand.shape[0], dtype=np.bool_)
             d_vu = np.empty(cand.shape[0], dtype=np.float64)
-            xi = float(self.kernel.params()["xi"])
             big = cand.shape[0] * X.shape[1] >= _PARALLEL_MIN_WORK
             (_mark_l1_parallel if big else _mark_l1_serial)(
                 X, xv, cand, r, stored, d_min, xi, self.prune, hit, d_vu
             )
-        else:
-            d_vu = self.kernel.dissimilarity(xv, X, cand)
+        else:  # the same test, one numpy step at a time (other kernels, numpy backend)
+            d_vu = np.full(cand.shape[0], np.nan)
             with np.errstate(invalid="ignore"):
+                todo = r > 0.0
+                if self.prune and self._l1_prunable:
+                    bound = (np.abs(r * d_min - stored) + xi) * r
+                    todo &= ~(bound > stored * (1.0 + _PRUNE_SLACK))
+                d_vu[todo] = self.kernel.dissimilarity(xv, X, cand[todo])
                 hit = d_vu * r < stored  # Eq. (8) in δ form
         order = np.argsort(cand[hit], kind="stable")  # ascending ids
         chosen = cand[hit][order]
@@ -363,3 +369,15 @@ class ExemplarClusterer(StreamGraph):
                 self._attach(u, target, du)
                 moves.append(Move(u, c, target, to_similarity(du)))
         return Dissolved(c, target, to_similarity(d_ct))
+
+
+def warm_up() -> None:
+    """Compile the marking kernels for float32 and float64 (see :func:`kernels.warm_up`)."""
+    for dt in (np.float32, np.float64):
+        X = np.zeros((2, 4), dtype=dt)
+        cand = np.arange(2, dtype=np.int64)
+        r = np.ones(2)
+        hit = np.empty(2, dtype=np.bool_)
+        d = np.empty(2)
+        for fn in (_mark_l1_serial, _mark_l1_parallel):
+            fn(X, X[0], cand, r, r, 1.0, 0.0, True, hit, d)

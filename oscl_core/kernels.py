@@ -322,3 +322,17 @@ def make_kernel(
     if name == "gaussian":
         return Gaussian(sigma=sigma, backend=backend)
     return Cosine(backend=backend)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel variant for float32 and float64.
+
+    The first call of a numba function compiles it; a service calls this at
+    start-up so that no request pays for it.
+    """
+    for dt in (np.float32, np.float64):
+        X = np.zeros((2, 4), dtype=dt)
+        rows = np.arange(2, dtype=np.int64)
+        out = np.empty(2)
+        for fn in (_l1_serial, _l1_parallel, _sq_serial, _sq_parallel, _cos_serial, _cos_parallel):
+            fn(X, rows, X[0], out)
