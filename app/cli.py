@@ -18,7 +18,9 @@ from oscl_core.exceptions import OsclError
 __all__ = ["main"]
 
 
-def _progress(total: int, enabled: bool, desc: str) -> tuple[AbstractContextManager[Any], Callable[[int], None] | None]:
+def _progress(
+    total: int, enabled: bool, desc: str
+) -> tuple[AbstractContextManager[Any], Callable[[int], None] | None]:
     """A tqdm bar on a terminal (stderr), nothing otherwise."""
     if not enabled or not sys.stderr.isatty():
         return nullcontext(), None
@@ -41,17 +43,29 @@ def _add_method_params(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sigma", type=float, default=1.0, help="Gaussian σ of Eq. 3")
     g.add_argument("--omega", type=int, default=25, help="ω_min, minimal average cluster size")
     g.add_argument("--q", type=float, default=0.9, help="nearest-center ratio q (Eq. 10)")
-    g.add_argument("--tau", type=float, default=None,
-                   help="damping τ for both schedules (sets --tau-omega and --tau-q)")
+    g.add_argument(
+        "--tau",
+        type=float,
+        default=None,
+        help="damping τ for both schedules (sets --tau-omega and --tau-q)",
+    )
     g.add_argument("--tau-omega", type=float, default=2e-4, help="τ of Eq. 9")
     g.add_argument("--tau-q", type=float, default=2e-4, help="τ of Eq. 10")
-    g.add_argument("--selection", choices=("ratio", "fraction"), default="ratio",
-                   help="reading of q: the code's similarity ratio or the paper's fraction")
+    g.add_argument(
+        "--selection",
+        choices=("ratio", "fraction"),
+        default="ratio",
+        help="reading of q: the code's similarity ratio or the paper's fraction",
+    )
     g.add_argument("--theta", type=float, default=0.009, help="OSC similarity threshold ϑ")
     g.add_argument("--alpha", type=float, default=0.001, help="label propagation α")
     g.add_argument("--epsilon", type=float, default=0.7, help="label propagation ε")
-    g.add_argument("--lp-graph", choices=("threshold", "star"), default="threshold",
-                   help="osc-lp affinity: all edges of G_ϑ or only center–satellite edges")
+    g.add_argument(
+        "--lp-graph",
+        choices=("threshold", "star"),
+        default="threshold",
+        help="osc-lp affinity: all edges of G_ϑ or only center–satellite edges",
+    )
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
@@ -62,11 +76,25 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     tau_omega = args.tau if args.tau is not None else args.tau_omega
     tau_q = args.tau if args.tau is not None else args.tau_q
     config = ExperimentConfig(
-        method=args.method, kernel=args.kernel, xi=args.xi, sigma=args.sigma,
-        omega=args.omega, q=args.q, tau_omega=tau_omega, tau_q=tau_q,
-        selection=args.selection, theta=args.theta, alpha=args.alpha, epsilon=args.epsilon,
-        lp_graph=args.lp_graph, dtype=args.dtype, shuffle=args.shuffle, seed=args.seed,
-        every=args.every, answer_delay=args.answer_delay, limit=args.limit,
+        method=args.method,
+        kernel=args.kernel,
+        xi=args.xi,
+        sigma=args.sigma,
+        omega=args.omega,
+        q=args.q,
+        tau_omega=tau_omega,
+        tau_q=tau_q,
+        selection=args.selection,
+        theta=args.theta,
+        alpha=args.alpha,
+        epsilon=args.epsilon,
+        lp_graph=args.lp_graph,
+        dtype=args.dtype,
+        shuffle=args.shuffle,
+        seed=args.seed,
+        every=args.every,
+        answer_delay=args.answer_delay,
+        limit=args.limit,
     )
     data = load_dataset(args.data, dtype=args.dtype)
     total = min(len(data), args.limit) if args.limit else len(data)
@@ -97,8 +125,13 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
         "cosine": Cosine(),
     }
     reports = similarity_analysis(data, kernels, sample=args.sample, seed=args.seed)
-    meta = {"data": str(args.data), "sample": min(args.sample, len(data)), "seed": args.seed,
-            "xi": args.xi, "sigma": args.sigma}
+    meta = {
+        "data": str(args.data),
+        "sample": min(args.sample, len(data)),
+        "seed": args.seed,
+        "xi": args.xi,
+        "sigma": args.sigma,
+    }
     write_similarity(reports, args.out, meta)
     print(f"{'kernel':<10} {'within-class best':>18} {'mean within':>12}")
     for r in reports:
@@ -115,28 +148,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("experiment", help="stream a labelled dataset through a method",
-                       description="Stream a dataset through a method and write summary.json, "
-                       "assignments.csv, curves.csv and the paper's plots into --out.")
+    p = sub.add_parser(
+        "experiment",
+        help="stream a labelled dataset through a method",
+        description="Stream a dataset through a method and write summary.json, "
+        "assignments.csv, curves.csv and the paper's plots into --out.",
+    )
     p.add_argument("--data", required=True, help=".npz with X (n × d) and y (n labels)")
     p.add_argument("--method", choices=("exemplar", "osc", "osc-lp"), default="exemplar")
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=0, help="seed of --shuffle")
     p.add_argument("--shuffle", action="store_true", help="shuffle the stream (seeded)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    p.add_argument("--every", type=int, default=0,
-                   help="checkpoint interval for curves.csv (0: 50 up to 5,000 objects, else 200)")
-    p.add_argument("--answer-delay", type=int, default=0,
-                   help="the scripted supervisor answers a query this many insertions later")
+    p.add_argument(
+        "--every",
+        type=int,
+        default=0,
+        help="checkpoint interval for curves.csv (0: 50 up to 5,000 objects, else 200)",
+    )
+    p.add_argument(
+        "--answer-delay",
+        type=int,
+        default=0,
+        help="the scripted supervisor answers a query this many insertions later",
+    )
     p.add_argument("--limit", type=int, default=0, help="use only the first N objects")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_method_params(p)
     p.set_defaults(func=_cmd_experiment)
 
-    p = sub.add_parser("similarity", help="the paper's kernel analysis (Fig. 4)",
-                       description="Average within- vs between-class similarity per class for "
-                       "the ICB, Gaussian and cosine kernels on a seeded sample.")
+    p = sub.add_parser(
+        "similarity",
+        help="the paper's kernel analysis (Fig. 4)",
+        description="Average within- vs between-class similarity per class for "
+        "the ICB, Gaussian and cosine kernels on a seeded sample.",
+    )
     p.add_argument("--data", required=True, help=".npz with X (n × d) and y (n labels)")
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--sample", type=int, default=2000, help="number of sampled objects")

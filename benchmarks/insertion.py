@@ -6,7 +6,8 @@
 The stream is generated like the conformance streams (Gaussian classes with a
 rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
 the clusterer's own copy of the vectors is held (streams up to 1 GiB are
-generated before the timed loop, larger ones chunk by chunk with single-threaded BLAS). Prints per-insertion
+generated before the timed loop, larger ones chunk by chunk with single-threaded
+BLAS). Prints per-insertion
 mean / p50 / p99 / max ms, total seconds, peak resident memory and the raw
 feature bytes; ``--json FILE`` writes the same figures.
 """
@@ -24,12 +25,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from oscl_core import warm_up  # noqa: E402
-from oscl_core.exemplar import ExemplarClusterer  # noqa: E402
-from oscl_core.metrics import timing_summary  # noqa: E402
-from oscl_core.star import OnlineStarClustering  # noqa: E402
-from oscl_core.synthetic import stream_chunks  # noqa: E402
-
+from oscl_core import warm_up
+from oscl_core.exemplar import ExemplarClusterer
+from oscl_core.metrics import timing_summary
+from oscl_core.star import OnlineStarClustering
+from oscl_core.synthetic import stream_chunks
 
 PREGENERATE_BYTES = 1 << 30
 
@@ -72,8 +72,7 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
         for x in X:
             warm.insert(x)
     del warm
-    chunks = stream_chunks(args.n, args.d, seed=args.seed, dtype=args.dtype,
-                           n_classes=args.classes)
+    chunks = stream_chunks(args.n, args.d, seed=args.seed, dtype=args.dtype, n_classes=args.classes)
     if args.n * args.d * np.dtype(args.dtype).itemsize <= PREGENERATE_BYTES:
         # Generate first: the generator's BLAS threads must not compete with the
         # kernels' threads for the two cores while insertions are timed.
@@ -113,7 +112,9 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--method", choices=("exemplar", "osc"), default="exemplar")
     p.add_argument("--n", type=int, default=5000)
     p.add_argument("--d", type=int, default=2000)
@@ -125,10 +126,17 @@ def main() -> None:
     p.add_argument("--theta", type=float, default=0.009)
     p.add_argument("--xi", type=float, default=1e-6)
     p.add_argument("--no-prune", action="store_true", help="disable the exact L1 pruning")
-    p.add_argument("--compare-numpy", action="store_true",
-                   help="also run the plain-numpy backend on the same stream")
-    p.add_argument("--limit-s", type=float, default=0.0,
-                   help="stop a run once its insertions took this many seconds")
+    p.add_argument(
+        "--compare-numpy",
+        action="store_true",
+        help="also run the plain-numpy backend on the same stream",
+    )
+    p.add_argument(
+        "--limit-s",
+        type=float,
+        default=0.0,
+        help="stop a run once its insertions took this many seconds",
+    )
     p.add_argument("--json", type=Path, help="write the figures to this file")
     args = p.parse_args()
 
@@ -137,11 +145,13 @@ def main() -> None:
         results["numpy"] = run(args, "numpy")
     print(f"{args.method}  n={args.n}  d={args.d}  {args.dtype}  seed={args.seed}")
     for backend, r in results.items():
+        mib = 2**20
         print(
-            f"  {backend:<6} mean {r['mean_ms']:.3f} ms  p50 {r['p50_ms']:.3f}  p99 {r['p99_ms']:.3f}"
-            f"  max {r['max_ms']:.1f}  total {r['total_s']:.2f} s  clusters {r['clusters']:.0f}"
-            f"  queries {r['queries']:.0f}  RSS growth {r['rss_growth_bytes'] / 2**20:.0f} MiB"
-            f" ({r['rss_growth_over_raw']:.2f}× raw)  peak RSS {r['peak_rss_bytes'] / 2**20:.0f} MiB"
+            f"  {backend:<6} mean {r['mean_ms']:.3f} ms  p50 {r['p50_ms']:.3f}"
+            f"  p99 {r['p99_ms']:.3f}  max {r['max_ms']:.1f}  total {r['total_s']:.2f} s"
+            f"  clusters {r['clusters']:.0f}  queries {r['queries']:.0f}"
+            f"  RSS growth {r['rss_growth_bytes'] / mib:.0f} MiB"
+            f" ({r['rss_growth_over_raw']:.2f}× raw)  peak RSS {r['peak_rss_bytes'] / mib:.0f} MiB"
         )
         for k in ("first_5000_s", "first_20000_s"):
             if k in r:
@@ -150,8 +160,13 @@ def main() -> None:
         a, b = results["numba"], results["numpy"]
         print(f"  speed-up numba / numpy (mean per insertion): {b['mean_ms'] / a['mean_ms']:.1f}×")
     if args.json:
-        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)},
-                                         "results": results}, indent=2, default=str))
+        args.json.write_text(
+            json.dumps(
+                {"args": vars(args) | {"json": str(args.json)}, "results": results},
+                indent=2,
+                default=str,
+            )
+        )
 
 
 if __name__ == "__main__":

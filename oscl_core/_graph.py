@@ -191,6 +191,10 @@ class StreamGraph:
             yield c, sorted(self._sats[c])
 
     # --------------------------------------------------------------- mutation
+    def insert(self, x: Any) -> InsertEvent:
+        """Insert one vector and return what changed (implemented by each clusterer)."""
+        raise NotImplementedError
+
     def _accept(self, x: Any) -> NDArray[Any]:
         """Validate ``x`` against the stream; raise before anything is changed."""
         return as_vector(x, self.dim, self._dtype)

@@ -96,7 +96,8 @@ class RowStore:
         return self._buf[: self._n]
 
     def row(self, i: int) -> NDArray[Any]:
-        return self._buf[i]
+        row: NDArray[Any] = self._buf[i]
+        return row
 
     @property
     def nbytes(self) -> int:

@@ -90,7 +90,7 @@ def check_dtype(dtype: Any) -> np.dtype[np.floating[Any]]:
         raise InvalidParameterError(f"dtype must be float32 or float64, got {dtype!r}") from exc
     if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise InvalidParameterError(f"dtype must be float32 or float64, got {dt}")
-    return dt
+    return dt  # type: ignore[no-any-return]  # numpy's dtype() is typed as Any here
 
 
 def as_vector(x: Any, dim: int | None, dtype: np.dtype[Any]) -> NDArray[Any]:
@@ -125,7 +125,9 @@ def as_matrix(X: Any, dtype: np.dtype[Any]) -> NDArray[Any]:
     if arr.dtype.kind not in "biuf":
         raise InvalidInputError(f"feature matrix must be numeric, got dtype {arr.dtype}")
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise DimensionMismatchError(f"feature matrix must be (n, d) with n, d >= 1, got {arr.shape}")
+        raise DimensionMismatchError(
+            f"feature matrix must be (n, d) with n, d >= 1, got {arr.shape}"
+        )
     out = np.ascontiguousarray(arr, dtype=dtype)
     if not np.isfinite(out).all():
         raise NonFiniteInputError("feature matrix holds NaN or infinity")

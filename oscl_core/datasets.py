@@ -48,7 +48,9 @@ def load_dataset(path: str | Path, dtype: Any = np.float32) -> Dataset:
     try:
         with np.load(p, allow_pickle=False) as z:
             if "X" not in z.files or "y" not in z.files:
-                raise InvalidInputError(f"{p}: a stream .npz must hold arrays X and y, has {z.files}")
+                raise InvalidInputError(
+                    f"{p}: a stream .npz must hold arrays X and y, has {z.files}"
+                )
             X = np.asarray(z["X"])
             y = np.asarray(z["y"])
     except (OSError, ValueError) as exc:

@@ -109,7 +109,6 @@ def _mark_l1_parallel(X, x, cand, r, stored, d_min, xi, prune, hit, d_out):  # t
         hit[k], d_out[k] = _mark_one(X, x, cand[k], r[k], stored[k], d_min, xi, prune)
 
 
-
 class ExemplarClusterer(StreamGraph):
     """The paper's online exemplar clustering (Algorithm 1, Variant A of the C++).
 
@@ -204,7 +203,7 @@ class ExemplarClusterer(StreamGraph):
         The one hook where the paper's and the code's reading of q differ.
         """
         if self.selection == "fraction":
-            return max(1, math.floor(qf * d_sorted.shape[0]))
+            return max(1, int(math.floor(qf * d_sorted.shape[0])))
         # s(v,c) > q_t·s(v,c_max)  ⇔  δ(v,c) < δ_min / q_t (strict), c_max always kept.
         threshold = d_sorted[0] / qf
         return max(1, int(np.searchsorted(d_sorted, threshold, side="left")))
@@ -243,8 +242,9 @@ class ExemplarClusterer(StreamGraph):
         marked, d_marked, losers = self._mark(xv, X, centers, dc, sel_pos, d_min)
 
         if attr_flag and marked.shape[0] + 1 > omega_t:  # line 14
-            return self._new_cluster(v, X, marked, d_marked, losers, centers[sel_pos], c_max,
-                                     omega_t, m)
+            return self._new_cluster(
+                v, X, marked, d_marked, losers, centers[sel_pos], c_max, omega_t, m
+            )
         # Lines 20–21: nothing marked is changed; v joins c_max.
         self._attach(v, c_max, d_min)
         return InsertEvent(vertex=v, role=Role.SATELLITE, center=c_max, selected=m)
@@ -277,7 +277,8 @@ class ExemplarClusterer(StreamGraph):
         if 16 * total < v:
             # few satellites to look at: walk the selected centers' sets
             cand = np.fromiter(
-                (u for c in sel.tolist() for u in self._sats[c]), dtype=np.int64, count=total)
+                (u for c in sel.tolist() for u in self._sats[c]), dtype=np.int64, count=total
+            )
             ratio = self._scratch(v)
             ratio[sel] = r_sel
             r = ratio[center[cand]]

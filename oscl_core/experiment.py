@@ -27,7 +27,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,7 +75,7 @@ class ExperimentConfig:
     answer_delay: int = 0
     limit: int = 0  # 0: the whole stream
 
-    _table = {
+    _table: ClassVar[dict[str, Param | Options]] = {
         "method": Options(METHODS),
         "every": Param(int, 0),
         "answer_delay": Param(int, 0),
@@ -108,7 +108,9 @@ class ExperimentConfig:
             clusterer = OnlineStarClustering(self.theta, **common)
         if self.method == "osc-lp":
             propagation = GraphPropagation(
-                self.alpha, self.epsilon, graph=self.lp_graph,
+                self.alpha,
+                self.epsilon,
+                graph=self.lp_graph,
                 refresh_every=self.checkpoint_every(n),
             )
         return Learner(clusterer, propagation)
@@ -176,8 +178,16 @@ def run_experiment(
         if progress is not None:
             progress(step + 1)
         if (step + 1) % every == 0 or step + 1 == n:
-            curves.append(_checkpoint(learner, config.method, truth, step + 1,
-                                      seconds[block_start : step + 1], at_insertion))
+            curves.append(
+                _checkpoint(
+                    learner,
+                    config.method,
+                    truth,
+                    step + 1,
+                    seconds[block_start : step + 1],
+                    at_insertion,
+                )
+            )
             block_start = step + 1
     while waiting:  # the supervisor catches up at the end of the stream
         _, v = waiting.popleft()

@@ -221,10 +221,13 @@ class InverseCityBlock(_KernelBase):
     def params(self) -> dict[str, float | str]:
         return {**super().params(), "xi": self.xi}
 
-    def l1(self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None) -> NDArray[np.float64]:
+    def l1(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
         """Plain L1 distances (without ξ)."""
         if self.backend == "numpy":
-            return np.abs(_numpy_rows(X, rows) - x.astype(np.float64)).sum(axis=1)
+            d: NDArray[np.float64] = np.abs(_numpy_rows(X, rows) - x.astype(np.float64)).sum(1)
+            return d
         x, idx, parallel = _prepare(x, X, rows)
         out = np.empty(idx.shape[0], dtype=np.float64)
         (_l1_parallel if parallel else _l1_serial)(X, idx, x, out)
@@ -268,7 +271,8 @@ class Gaussian(_KernelBase):
     ) -> NDArray[np.float64]:
         if self.backend == "numpy":
             diff = _numpy_rows(X, rows) - x.astype(np.float64)
-            return np.einsum("ij,ij->i", diff, diff)
+            sq: NDArray[np.float64] = np.einsum("ij,ij->i", diff, diff)
+            return sq
         x, idx, parallel = _prepare(x, X, rows)
         out = np.empty(idx.shape[0], dtype=np.float64)
         (_sq_parallel if parallel else _sq_serial)(X, idx, x, out)
@@ -305,7 +309,8 @@ class Cosine(_KernelBase):
             sub = _numpy_rows(X, rows)
             den = xnorm * np.sqrt(np.einsum("ij,ij->i", sub, sub))
             dot = sub @ xf
-            return np.divide(dot, den, out=np.zeros_like(dot), where=den > 0)
+            cos: NDArray[np.float64] = np.divide(dot, den, out=np.zeros_like(dot), where=den > 0)
+            return cos
         x, idx, parallel = _prepare(x, X, rows)
         out = np.empty(idx.shape[0], dtype=np.float64)
         (_cos_parallel if parallel else _cos_serial)(X, idx, x, out)

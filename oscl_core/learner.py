@@ -237,7 +237,9 @@ class GraphPropagation:
             return self._pick(self._scores[vertex])
         # Not in the last run: one Eq. (6) step from the neighbours' scores.
         if isinstance(clusterer, OnlineStarClustering) and self.graph == "threshold":
-            nb = {u: w for u, w in clusterer.neighbours(vertex).items() if u < self._scores.shape[0]}
+            nb = {
+                u: w for u, w in clusterer.neighbours(vertex).items() if u < self._scores.shape[0]
+            }
         else:
             c = clusterer.center_of(vertex)
             nb = {c: 1.0} if c != vertex and c < self._scores.shape[0] else {}
@@ -412,7 +414,9 @@ class Learner:
             raise StateError(f"learner state lacks {exc}") from exc
         clusterer = kind.from_state(sub)
         name = prop.pop("propagation")
-        propagation: Propagation = CenterCopy() if name == CenterCopy.name else GraphPropagation(**prop)
+        propagation: Propagation = (
+            CenterCopy() if name == CenterCopy.name else GraphPropagation(**prop)
+        )
         learner = cls(clusterer, propagation)
         if verts.shape != labs.shape:
             raise StateError("human label arrays differ in length")

@@ -137,7 +137,9 @@ class LabelPropagation:
         W, denom, Y0, B = self._system(W, labelled, classes)
         Y = Y0.copy()
         self.converged_ = False
-        for it in range(1, self.max_iter + 1):
+        it = 0
+        while it < self.max_iter:
+            it += 1
             Y_next = (W @ Y + B) / denom[:, None]
             step = float(np.linalg.norm(Y_next - Y))
             Y = Y_next
@@ -159,7 +161,7 @@ class LabelPropagation:
     ) -> NDArray[np.int64]:
         """Class index per vertex (first maximum wins); −1 where no label reached it."""
         Y = self.fit(W, labelled, classes)
-        pred = np.argmax(Y, axis=1).astype(np.int64)
+        pred: NDArray[np.int64] = np.argmax(Y, axis=1).astype(np.int64)
         reached = np.abs(Y).max(axis=1) > 0.0
         pred[~reached] = -1
         return pred

@@ -40,19 +40,31 @@ def write_experiment(result: ExperimentResult, out: str | Path, plots: bool = Tr
     written[0].write_text(json.dumps(_jsonable(result.summary), indent=2, sort_keys=True) + "\n")
     with written[1].open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["index", "role", "center", "label", "queried", "truth", "source_row",
-                    "label_at_insertion"])
+        w.writerow(
+            [
+                "index",
+                "role",
+                "center",
+                "label",
+                "queried",
+                "truth",
+                "source_row",
+                "label_at_insertion",
+            ]
+        )
         for i in range(len(result.predicted)):
-            w.writerow([
-                i,
-                "center" if result.roles[i] else "satellite",
-                int(result.centers[i]),
-                result.predicted[i] if result.predicted[i] is not None else "",
-                int(result.queried[i]),
-                result.truth[i],
-                int(result.order[i]),
-                result.at_insertion[i] if result.at_insertion[i] is not None else "",
-            ])
+            w.writerow(
+                [
+                    i,
+                    "center" if result.roles[i] else "satellite",
+                    int(result.centers[i]),
+                    result.predicted[i] if result.predicted[i] is not None else "",
+                    int(result.queried[i]),
+                    result.truth[i],
+                    int(result.order[i]),
+                    result.at_insertion[i] if result.at_insertion[i] is not None else "",
+                ]
+            )
     with written[2].open("w", newline="") as fh:
         fields = list(result.curves[0]) if result.curves else ["n"]
         w2 = csv.DictWriter(fh, fieldnames=fields)
@@ -77,8 +89,12 @@ def _plots(result: ExperimentResult, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ax.plot(n, [c["v_measure"] for c in result.curves], color="#7b3fa0", label="V-measure")
     ax.plot(n, [c["accuracy"] for c in result.curves], color="#1f5fbf", label="accuracy")
-    ax.plot(n, [c["clusters_per_vertex"] for c in result.curves], color="#2e9e44",
-            label="clusters per vertex")
+    ax.plot(
+        n,
+        [c["clusters_per_vertex"] for c in result.curves],
+        color="#2e9e44",
+        label="clusters per vertex",
+    )
     ax.set(xlabel="inserted objects", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
@@ -99,8 +115,7 @@ def _plots(result: ExperimentResult, out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ms = result.insert_seconds * 1e3
     ax.plot(np.arange(1, ms.size + 1), ms, ",", color="#999999", label="each insertion")
-    ax.plot(n, [c["block_mean_ms"] for c in result.curves], color="#d35400",
-            label="mean per block")
+    ax.plot(n, [c["block_mean_ms"] for c in result.curves], color="#d35400", label="mean per block")
     ax.set(xlabel="inserted objects", ylabel="insertion time (ms)", title=title)
     ax.set_yscale("log")
     ax.grid(alpha=0.3)

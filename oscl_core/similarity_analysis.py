@@ -41,7 +41,8 @@ class KernelReport:
         """True for a class whose within-class average beats every other class in its row."""
         off = self.matrix.copy()
         np.fill_diagonal(off, -np.inf)
-        return self.within > off.max(axis=1)
+        best: NDArray[np.bool_] = self.within > off.max(axis=1)
+        return best
 
     @property
     def fraction_self_best(self) -> float:
@@ -88,8 +89,10 @@ def similarity_analysis(
     return reports
 
 
-def write_similarity(reports: list[KernelReport], out: str | Path, meta: dict[str, Any]) -> list[Path]:
-    """``similarity_<kernel>.csv`` matrices, ``similarity_table.csv``, ``summary.json``, ``fig4.png``."""
+def write_similarity(
+    reports: list[KernelReport], out: str | Path, meta: dict[str, Any]
+) -> list[Path]:
+    """Write the per-kernel matrices, the table, ``summary.json`` and ``fig4.png``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
@@ -111,13 +114,28 @@ def write_similarity(reports: list[KernelReport], out: str | Path, meta: dict[st
             for j, c in enumerate(r.classes):
                 row = off[j]
                 finite = row[np.isfinite(row)]
-                w.writerow([r.kernel, c, int(r.counts[j]), f"{r.within[j]:.6g}",
-                            f"{finite.mean():.6g}" if finite.size else "",
-                            f"{finite.max():.6g}" if finite.size else "", int(r.self_best[j])])
+                w.writerow(
+                    [
+                        r.kernel,
+                        c,
+                        int(r.counts[j]),
+                        f"{r.within[j]:.6g}",
+                        f"{finite.mean():.6g}" if finite.size else "",
+                        f"{finite.max():.6g}" if finite.size else "",
+                        int(r.self_best[j]),
+                    ]
+                )
     paths.append(p)
-    summary = {**meta, "kernels": {r.kernel: {"fraction_self_best": r.fraction_self_best,
-                                              "within_mean": float(np.nanmean(r.within))}
-                                   for r in reports}}
+    summary = {
+        **meta,
+        "kernels": {
+            r.kernel: {
+                "fraction_self_best": r.fraction_self_best,
+                "within_mean": float(np.nanmean(r.within)),
+            }
+            for r in reports
+        },
+    }
     p = out / "summary.json"
     p.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
     paths.append(p)
@@ -137,13 +155,17 @@ def _plot(reports: list[KernelReport], path: Path) -> Path:
         xs = np.arange(k)
         for j in range(k):
             others = np.delete(r.matrix[j], j)
-            ax.scatter(np.full(others.shape, j), others, s=9, c=np.delete(xs, j), cmap="viridis",
-                       alpha=0.6)
+            ax.scatter(
+                np.full(others.shape, j), others, s=9, c=np.delete(xs, j), cmap="viridis", alpha=0.6
+            )
         ax.plot(xs, r.within, "-", color="#c0392b", lw=1)
-        ax.scatter(xs, r.within, s=22, facecolors="none", edgecolors="#1f5fbf",
-                   label="within class")
-        ax.set(title=f"{r.kernel}: within-class best for {r.fraction_self_best:.0%} of classes",
-               ylabel="average similarity")
+        ax.scatter(
+            xs, r.within, s=22, facecolors="none", edgecolors="#1f5fbf", label="within class"
+        )
+        ax.set(
+            title=f"{r.kernel}: within-class best for {r.fraction_self_best:.0%} of classes",
+            ylabel="average similarity",
+        )
         ax.set_xticks(xs, r.classes, rotation=90 if k > 12 else 0, fontsize=7 if k > 12 else 9)
         ax.legend(loc="best", fontsize=8)
     fig.tight_layout()

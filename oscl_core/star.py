@@ -211,8 +211,9 @@ class OnlineStarClustering(StreamGraph):
             X = self._store.view()
             alive = np.flatnonzero(~self._deleted[:a])
             s = self.kernel.similarity(xv, X, alive)
-            for b, sb in zip(alive[s > self.theta].tolist(), s[s > self.theta].tolist(),
-                             strict=True):
+            for b, sb in zip(
+                alive[s > self.theta].tolist(), s[s > self.theta].tolist(), strict=True
+            ):
                 self._adj[a][b] = sb
                 self._adj[b][a] = sb
                 if self._center.a[b] == b:
@@ -229,7 +230,7 @@ class OnlineStarClustering(StreamGraph):
             if len(self._adj[a]) > len(self._adj[lam]):
                 self._push(a)
         dissolved = self._update()
-        return self._event(a, queried_before, dissolved)
+        return self._event(a, np.append(queried_before, False), dissolved)
 
     def _update(self) -> list[int]:
         """fastUpdate: settle queued vertices in order of (stale) degree."""
@@ -276,12 +277,12 @@ class OnlineStarClustering(StreamGraph):
             for d in sorted(set(broken))
             if center[d] != d
         )
-        queried_before = np.append(queried_before, False)
         queries = tuple(int(v) for v in np.flatnonzero(self._queried.a & ~queried_before))
         self._before = {}
         role = Role.CENTER if center[a] == a else Role.SATELLITE
-        return InsertEvent(a, role, int(center[a]), tuple(moved), dissolved, tuple(promoted),
-                           queries, selected=0)
+        return InsertEvent(
+            a, role, int(center[a]), tuple(moved), dissolved, tuple(promoted), queries, selected=0
+        )
 
     def delete(self, vertex: int) -> InsertEvent:
         """Remove a vertex (Aslam's fast delete) and restore the star cover.
@@ -317,9 +318,10 @@ class OnlineStarClustering(StreamGraph):
             elif self._center.a[b] < 0:
                 self._push(b)
         broken = self._update()
-        event = self._event(a, queried_before[: len(self)], broken)
-        return InsertEvent(a, Role.SATELLITE, -1, event.moved, event.dissolved, event.promoted,
-                           event.queries)
+        event = self._event(a, queried_before, broken)
+        return InsertEvent(
+            a, Role.SATELLITE, -1, event.moved, event.dissolved, event.promoted, event.queries
+        )
 
     # ------------------------------------------------------------------ state
     def _extra_state(self) -> dict[str, NDArray[Any]]:

@@ -26,8 +26,9 @@ PRINTED = {
 
 @pytest.mark.parametrize(("name", "checkpoints", "theta"), CASES)
 @pytest.mark.parametrize("prune", [True, False])
-def test_exemplar_reproduces_every_cpp_partition(name: str, checkpoints: list[int], theta: float,
-                                                 prune: bool) -> None:
+def test_exemplar_reproduces_every_cpp_partition(
+    name: str, checkpoints: list[int], theta: float, prune: bool
+) -> None:
     z = conformance_stream(name)
     oc = ExemplarClusterer(dtype="float64", xi=0.0, prune=prune)
     for i, x in enumerate(z["X"]):
@@ -35,15 +36,17 @@ def test_exemplar_reproduces_every_cpp_partition(name: str, checkpoints: list[in
         if i + 1 in checkpoints:
             np.testing.assert_array_equal(oc.partition(), z[f"nn_center_{i + 1}"])
             clusters, queries, acc, v = PRINTED[(name, "nn", i + 1)]
-            assert len(oc.centers()) == clusters and oc.n_queries == queries
+            assert len(oc.centers()) == clusters
+            assert oc.n_queries == queries
             y = z["y"][: i + 1]
             assert transductive_accuracy(oc.partition(), y) == pytest.approx(acc, abs=5.01e-4)
             assert cluster_quality(oc.partition(), y)["v_measure"] == pytest.approx(v, abs=5.01e-4)
 
 
 @pytest.mark.parametrize(("name", "checkpoints", "theta"), CASES)
-def test_online_star_clustering_matches_the_cpp(name: str, checkpoints: list[int],
-                                                theta: float) -> None:
+def test_online_star_clustering_matches_the_cpp(
+    name: str, checkpoints: list[int], theta: float
+) -> None:
     # The heap reproduces libstdc++'s order of equal degrees, so the match is exact
     # (the README only asks for agreement; we report ARI = 1 and assert it).
     z = conformance_stream(name)
@@ -55,7 +58,8 @@ def test_online_star_clustering_matches_the_cpp(name: str, checkpoints: list[int
             assert adjusted_rand_score(ref, osc.partition()) == 1.0
             np.testing.assert_array_equal(osc.partition(), ref)
             clusters, queries, acc, v = PRINTED[(name, "osc", i + 1)]
-            assert len(osc.centers()) == clusters and osc.n_queries == queries
+            assert len(osc.centers()) == clusters
+            assert osc.n_queries == queries
             y = z["y"][: i + 1]
             assert transductive_accuracy(osc.partition(), y) == pytest.approx(acc, abs=5.01e-4)
             # Same partition, yet at N = 5000 scikit-learn gives V = 0.49245 where the C++

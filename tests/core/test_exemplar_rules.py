@@ -15,8 +15,9 @@ FIXED_OMEGA = 50.0
 
 
 def make(omega: int, q: float = 0.9, tau_q: float = 1e-6, **kw: object) -> ExemplarClusterer:
-    return ExemplarClusterer(omega=omega, q=q, tau_omega=FIXED_OMEGA, tau_q=tau_q,
-                             dtype="float64", xi=0.0, **kw)
+    return ExemplarClusterer(
+        omega=omega, q=q, tau_omega=FIXED_OMEGA, tau_q=tau_q, dtype="float64", xi=0.0, **kw
+    )
 
 
 def from_graph(oc: ExemplarClusterer, X: list[float], center: list[int]) -> ExemplarClusterer:
@@ -98,7 +99,11 @@ def test_recluster_cascade_in_id_order() -> None:
     # taking A along).
     assert [(d.center, d.target) for d in e.dissolved] == [(1, 2), (2, 9)]
     assert [(m.vertex, m.source, m.target) for m in e.moved] == [
-        (4, 1, 9), (5, 1, 9), (6, 2, 9), (1, 2, 9)]
+        (4, 1, 9),
+        (5, 1, 9),
+        (6, 2, 9),
+        (1, 2, 9),
+    ]
     assert g.partition().tolist() == [0, 9, 9, 0, 9, 9, 9, 0, 0, 9]
     assert g.stored_similarity(1) == pytest.approx(1 / 4.0)  # re-measured to its new center
     assert g.stored_similarity(2) == pytest.approx(1 / 1.5)
@@ -132,5 +137,7 @@ def test_params_survive_the_state_round_trip() -> None:
     oc = make(4, q=0.7, selection="fraction", prune=False)
     state = oc.get_state()
     params = json.loads(str(state["params"]))
-    assert params["omega"] == 4 and params["selection"] == "fraction" and params["prune"] is False
+    assert params["omega"] == 4
+    assert params["selection"] == "fraction"
+    assert params["prune"] is False
     assert type(oc).from_state(state).get_params() == oc.get_params()

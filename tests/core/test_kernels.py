@@ -34,7 +34,9 @@ def test_kernels_are_symmetric_bit_for_bit(name: str, rng: np.random.Generator) 
     X = rng.random((50, 1000), dtype=np.float32)
     k = make_kernel(name)
     for a, b in [(0, 1), (3, 40), (17, 2)]:
-        assert k.dissimilarity(X[a], X, np.array([b]))[0] == k.dissimilarity(X[b], X, np.array([a]))[0]
+        assert (
+            k.dissimilarity(X[a], X, np.array([b]))[0] == k.dissimilarity(X[b], X, np.array([a]))[0]
+        )
 
 
 def test_inverse_city_block_hand_values() -> None:
@@ -48,8 +50,9 @@ def test_inverse_city_block_hand_values() -> None:
 def test_gaussian_and_cosine_hand_values() -> None:
     X = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, 0.0]])
     x = np.array([1.0, 0.0])
-    np.testing.assert_allclose(Gaussian(sigma=1.0).similarity(x, X),
-                               np.exp(-np.array([0.0, 2.0, 4.0, 1.0]) / 2.0))
+    np.testing.assert_allclose(
+        Gaussian(sigma=1.0).similarity(x, X), np.exp(-np.array([0.0, 2.0, 4.0, 1.0]) / 2.0)
+    )
     np.testing.assert_allclose(Cosine().similarity(x, X), [1.0, 0.0, -1.0, 0.0])
     # δ = 1/s, and +inf where s ≤ 0
     np.testing.assert_array_equal(Cosine().dissimilarity(x, X), [1.0, np.inf, np.inf, np.inf])
