@@ -210,8 +210,8 @@ def test_bad_data_gives_a_clear_error_and_exit_code_2(
 
 
 def test_the_console_script_is_installed() -> None:
-    done = subprocess.run(
-        [sys.executable, "-m", "app.cli", "--help"], capture_output=True, text=True, check=True
-    )
+    script = Path(sys.executable).with_name("oscl")
+    cmd = [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+    done = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True)
     assert "experiment" in done.stdout
     assert "similarity" in done.stdout
