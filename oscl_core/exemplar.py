@@ -203,7 +203,7 @@ class ExemplarClusterer(StreamGraph):
         The one hook where the paper's and the code's reading of q differ.
         """
         if self.selection == "fraction":
-            return max(1, int(math.floor(qf * d_sorted.shape[0])))
+            return max(1, math.floor(qf * int(d_sorted.shape[0])))
         # s(v,c) > q_t·s(v,c_max)  ⇔  δ(v,c) < δ_min / q_t (strict), c_max always kept.
         threshold = d_sorted[0] / qf
         return max(1, int(np.searchsorted(d_sorted, threshold, side="left")))
