@@ -123,11 +123,11 @@ class StreamGraph:
         """Dimension of the stream, fixed by the first insertion (None before)."""
         return None if self._store is None else self._store.dim
 
-    def _check_vertex(self, vertex: int) -> int:
-        try:
-            v = int(vertex)
-        except (TypeError, ValueError) as exc:
-            raise UnknownVertexError(f"vertex id must be an integer, got {vertex!r}") from exc
+    def check_vertex(self, vertex: int) -> int:
+        """Return ``vertex`` as an int, or raise :class:`UnknownVertexError`."""
+        if isinstance(vertex, bool) or not isinstance(vertex, (int, np.integer)):
+            raise UnknownVertexError(f"vertex id must be an integer, got {vertex!r}")
+        v = int(vertex)
         if not 0 <= v < len(self):
             raise UnknownVertexError(f"unknown vertex {vertex!r} (the graph has {len(self)})")
         if self._is_deleted(v):
@@ -138,20 +138,20 @@ class StreamGraph:
         return False
 
     def role(self, vertex: int) -> Role:
-        v = self._check_vertex(vertex)
+        v = self.check_vertex(vertex)
         return Role.CENTER if self._center.a[v] == v else Role.SATELLITE
 
     def center_of(self, vertex: int) -> int:
         """The center of ``vertex`` (itself for a center)."""
-        return int(self._center.a[self._check_vertex(vertex)])
+        return int(self._center.a[self.check_vertex(vertex)])
 
     def satellites(self, center: int) -> list[int]:
         """The satellites of ``center`` in increasing id order (empty for a satellite)."""
-        return sorted(self._sats.get(self._check_vertex(center), ()))
+        return sorted(self._sats.get(self.check_vertex(center), ()))
 
     def cluster_size(self, center: int) -> int:
         """Center plus satellites (the C++ ``degree + 1``)."""
-        return len(self._sats[self._check_vertex(center)]) + 1
+        return len(self._sats[self.check_vertex(center)]) + 1
 
     def centers(self) -> NDArray[np.int64]:
         """Current center ids, ascending."""
@@ -163,7 +163,7 @@ class StreamGraph:
 
     def stored_similarity(self, vertex: int) -> float:
         """The similarity of a satellite to its center as the clusterer stored it."""
-        v = self._check_vertex(vertex)
+        v = self.check_vertex(vertex)
         if self._center.a[v] == v:
             raise InvalidInputError(f"vertex {v} is a center; it has no stored similarity")
         return to_similarity(float(self._stored.a[v]))

@@ -281,7 +281,7 @@ class Learner:
     # ------------------------------------------------------------------ read
     def label(self, vertex: int) -> Label:
         """The current label of ``vertex`` and where it comes from."""
-        v = self.clusterer._check_vertex(vertex)
+        v = self.clusterer.check_vertex(vertex)
         if v in self._human:
             return Label(self._human[v], "human")
         value = self.propagation.derived(self.clusterer, self._human, v)
@@ -334,13 +334,13 @@ class Learner:
 
     def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
         """Record a human label for ``vertex`` (a center, or a correction of any vertex)."""
-        v = self.clusterer._check_vertex(vertex)
+        v = self.clusterer.check_vertex(vertex)
         value = _check_label(label)
         return self._set_human(v, value)
 
     def forget(self, vertex: int) -> tuple[LabelChange, ...]:
         """Withdraw the human label of ``vertex`` (undo); derived labels follow."""
-        v = self.clusterer._check_vertex(vertex)
+        v = self.clusterer.check_vertex(vertex)
         if v not in self._human:
             return ()
         return self._set_human(v, None)

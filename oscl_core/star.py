@@ -142,11 +142,11 @@ class OnlineStarClustering(StreamGraph):
 
     # ---------------------------------------------------------------- reading
     def degree(self, vertex: int) -> int:
-        return len(self._adj[self._check_vertex(vertex)])
+        return len(self._adj[self.check_vertex(vertex)])
 
     def neighbours(self, vertex: int) -> dict[int, float]:
         """Neighbours of ``vertex`` in G_ϑ with their similarities."""
-        return dict(sorted(self._adj[self._check_vertex(vertex)].items()))
+        return dict(sorted(self._adj[self.check_vertex(vertex)].items()))
 
     def edges(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
         """Every edge of G_ϑ once (u < v) as arrays ``(u, v, similarity)``."""
@@ -290,7 +290,7 @@ class OnlineStarClustering(StreamGraph):
         The vertex keeps its id (ids are stream indices) but leaves the graph:
         it has no role, no edges, and later insertions ignore it.
         """
-        a = self._check_vertex(vertex)
+        a = self.check_vertex(vertex)
         queried_before = self._queried.a.copy()
         self._before = {}
         was_center = self._center.a[a] == a

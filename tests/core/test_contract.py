@@ -99,6 +99,8 @@ def test_bad_answers_and_unknown_ids_raise_and_change_nothing(learner_factory, s
         (30, "x", UnknownVertexError),
         (-1, "x", UnknownVertexError),
         ("seven", "x", UnknownVertexError),
+        (2.5, "x", UnknownVertexError),
+        (True, "x", UnknownVertexError),
         (0, "", InvalidInputError),
         (0, "   ", InvalidInputError),
         (0, 42, InvalidInputError),
