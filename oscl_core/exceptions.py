@@ -8,7 +8,8 @@ the whole family::
     ├── InvalidParameterError   (also a ValueError)  a hyper-parameter out of range
     ├── InvalidInputError       (also a ValueError)  a vector or label the library refuses
     │   ├── DimensionMismatchError                    wrong length or shape
-    │   └── NonFiniteInputError                       NaN or infinity in the input
+    │   ├── NonFiniteInputError                       NaN or infinity in the input
+    │   └── MalformedFileError                        a data file that cannot be read
     ├── UnknownVertexError      (also a KeyError)     a vertex id that does not exist
     └── StateError                                    saved state that cannot be loaded
 
@@ -25,6 +26,7 @@ __all__ = [
     "DimensionMismatchError",
     "InvalidInputError",
     "InvalidParameterError",
+    "MalformedFileError",
     "NonFiniteInputError",
     "OsclError",
     "OsclWarning",
@@ -51,6 +53,13 @@ class DimensionMismatchError(InvalidInputError):
 
 class NonFiniteInputError(InvalidInputError):
     """An input holds NaN or an infinity."""
+
+
+class MalformedFileError(InvalidInputError):
+    """A data file (scan, label, image, dictionary) is missing, truncated or malformed.
+
+    The message names the file and the problem.
+    """
 
 
 class UnknownVertexError(OsclError, KeyError):
