@@ -795,11 +795,11 @@ class RgbdCrop:
         bool array of shape (H, W) (the object's pixels), or None without a mask.
     loc
         ``(row_offset, col_offset)`` of the crop's top-left pixel in the 640 × 480
-        frame, or None. ``*_loc.txt`` holds "a,b" with **a the column (x) and b
-        the row (y)** offset: the dataset's own point clouds (``imX``, ``imY``
-        columns) place the apple_1_1_1 crop exactly there, and the other reading
-        puts none of its points inside the crop. The authors' C++ read it the
-        other way round (REFERENCE.md §5.4), which shifts its 3-D points.
+        frame (0-based), or None. ``*_loc.txt`` holds "a,b" with **a the column (x)
+        and b the row (y)**, 1-based (MATLAB): the dataset's own point cloud of
+        apple_1_1_1 (``imX``, ``imY`` columns) back-projects exactly with offsets
+        (b − 1, a − 1), and the other reading puts none of its points inside the
+        crop. The authors' C++ read it the other way round (REFERENCE.md §5.4).
     label
         Class name (the category folder), or "".
     source
@@ -971,9 +971,9 @@ def _read_loc(path: Path) -> tuple[int, int]:
         a, b = (int(s) for s in parts)
     except ValueError as exc:
         raise MalformedFileError(f"{path}: expected two integers 'a,b', got {text!r}") from exc
-    if a < 0 or b < 0:
-        raise MalformedFileError(f"{path}: negative crop offset {text!r}")
-    return b, a  # "a,b" = column, row (see RgbdCrop.loc)
+    if a < 1 or b < 1:
+        raise MalformedFileError(f"{path}: crop offsets are 1-based, got {text!r}")
+    return b - 1, a - 1  # "a,b" = 1-based column, row (see RgbdCrop.loc)
 
 
 def read_rgbd_crop(

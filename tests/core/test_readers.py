@@ -423,7 +423,7 @@ def test_apple_crop_reads_with_its_dtypes_shapes_and_loc() -> None:
     assert crop.mask.dtype == np.dtype(np.bool_)
     assert crop.depth.max() == 1134  # millimetres: the apple is about 0.7 m away
     assert crop.mask.sum() == 3327
-    assert crop.loc == (212, 276)  # (row_offset, col_offset): "276,212" is column, row
+    assert crop.loc == (211, 275)  # 0-based (row, col): "276,212" is 1-based column, row
     assert (crop.label, crop.source) == ("apple", str(APPLE))
 
 
@@ -443,14 +443,16 @@ def test_in_memory_decoding_equals_file_decoding() -> None:
 def test_dataset_point_cloud_places_the_crop_with_the_first_loc_number_as_column() -> None:
     # Why loc.txt "a,b" is read as (column, row), against the authors' C++ (REFERENCE.md
     # §5.4, §9 item 19): the dataset's own point cloud of apple_1_1_1 has image columns
-    # imX in [a, a + W) and rows imY in [b, b + H), every point on the object's mask.
+    # imX in [a, a + W) and rows imY in [b, b + H), every point on the object's mask;
+    # imX, imY and a, b are all 1-based (MATLAB), so the 0-based offset is (b − 1, a − 1).
     table = read_xyz_table(need(WRGBD / "ceteke_pointnet" / "apple_1_1_1.pcd"), columns=6)
     crop = read_rgbd_crop(need(APPLE))
     assert table.shape == (3161, 6)
     assert crop.loc is not None
     row_off, col_off = crop.loc
     height, width = crop.depth.shape
-    cols, rows = table[:, 4].astype(int) - col_off, table[:, 5].astype(int) - row_off
+    cols = table[:, 4].astype(int) - 1 - col_off
+    rows = table[:, 5].astype(int) - 1 - row_off
     assert cols.min() >= 0
     assert rows.min() >= 0
     assert cols.max() < width
@@ -458,7 +460,8 @@ def test_dataset_point_cloud_places_the_crop_with_the_first_loc_number_as_column
     assert crop.mask is not None
     assert crop.mask[rows, cols].all()
     # Read the authors' way (row = imY − a, column = imX − b), no point lands in the crop.
-    alt_rows, alt_cols = table[:, 5].astype(int) - col_off, table[:, 4].astype(int) - row_off
+    alt_rows = table[:, 5].astype(int) - 1 - col_off
+    alt_cols = table[:, 4].astype(int) - 1 - row_off
     inside = (alt_rows >= 0) & (alt_rows < height) & (alt_cols >= 0) & (alt_cols < width)
     assert not inside.any()
 
@@ -536,7 +539,7 @@ def test_iter_rgbd_dataset_walks_classes_in_sorted_order(tmp_path: Path) -> None
     assert (first.label, Path(first.source).name, first.loc) == (
         "apple",
         "apple_1_1_1_crop.png",
-        (7, 5),
+        (6, 4),
     )
     rest = list(stream)
     assert [Path(c.source).name for c in rest] == [
