@@ -1,16 +1,18 @@
 """The ``oscl`` command line.
 
-Subcommands available in this version: ``experiment`` and ``similarity``.
-The service (``serve``, ``push``, ``users``, ``keys``) and the feature pipeline
-(``features``, ``learn-dictionaries``) are not built yet (see the README).
+Subcommands available in this version: ``experiment``, ``similarity``,
+``features`` and ``learn-dictionaries``. The service (``serve``, ``push``,
+``users``, ``keys``) is not built yet (see the README).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
 from typing import Any
 
 from oscl_core.exceptions import OsclError
@@ -140,6 +142,84 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
     return 0
 
 
+def default_dictionaries_path() -> Path:
+    """Where the generic default dictionaries are cached (``$XDG_CACHE_HOME/oscl``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "oscl" / "hmp-default-v1.npz"
+
+
+def load_dictionaries(path: str | None, quiet: bool = False) -> Any:
+    """The dictionaries at ``path``, or the default set (learned once, then cached)."""
+    from oscl_core.dictionaries import default_dictionaries
+    from oscl_core.hmp import HMPDictionaries
+
+    if path:
+        return HMPDictionaries.load(path)
+    cached = default_dictionaries_path()
+    if cached.exists():
+        return HMPDictionaries.load(cached)
+    if not quiet:
+        print(f"learning the default HMP dictionaries once (cached in {cached}) …", file=sys.stderr)
+    d = default_dictionaries(progress=None if quiet else lambda m: print(f"  {m}", file=sys.stderr))
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cached.with_suffix(".tmp.npz")
+    d.save(tmp)
+    tmp.replace(cached)
+    return d
+
+
+def _cmd_features(args: argparse.Namespace) -> int:
+    from oscl_core.extraction import compute_features, open_folder
+
+    folder = open_folder(args.data)
+    dictionaries = load_dictionaries(args.dictionaries, args.quiet)
+    bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
+    with bar:
+        compute_features(folder, dictionaries, args.out, workers=args.workers, progress=update)
+    print(f"{len(folder)} {folder.kind} objects → {args.out}")
+    return 0
+
+
+def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
+    from oscl_core.dictionaries import DEFAULT_SIZES, learn_hmp_dictionaries
+    from oscl_core.extraction import open_folder
+    from oscl_core.features import prepare_lidar, prepare_rgbd
+
+    folder = open_folder(args.data)
+    limit = args.max_objects or len(folder)
+
+    def passes() -> Any:
+        for k, obj in enumerate(folder.images()):
+            if k >= limit:
+                return
+            if folder.kind == "rgbd":
+                yield prepare_rgbd(obj.rgb, obj.depth, obj.loc)
+            else:
+                yield prepare_lidar(obj.points)
+
+    channels = ("gray", "rgb", "depth", "normal") if folder.kind == "rgbd" else ("depth", "normal")
+    sizes = dict(DEFAULT_SIZES)
+    if args.atoms:  # the 3-channel dictionaries get twice the atoms, as in the paper
+        k1, k2 = args.atoms
+        sizes = {c: (k1, k2) if c in ("gray", "depth") else (2 * k1, 2 * k2) for c in sizes}
+    sizes = {c: sizes[c] for c in channels}
+    d = learn_hmp_dictionaries(
+        passes,
+        sizes,
+        patches_per_image=args.patches_per_image,
+        layer2_per_image=args.layer2_per_image,
+        n_iter=args.iterations,
+        seed=args.seed,
+        progress=None if args.quiet else lambda m: print(m, file=sys.stderr),
+    )
+    d.save(args.out)
+    print(
+        f"dictionaries for {', '.join(d.channels)} from {min(limit, len(folder))} "
+        f"{folder.kind} objects → {args.out}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="oscl",
@@ -191,6 +271,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--xi", type=float, default=1e-6)
     p.add_argument("--sigma", type=float, default=1.0)
     p.set_defaults(func=_cmd_similarity)
+
+    p = sub.add_parser(
+        "features",
+        help="HMP features of a dataset folder",
+        description="Compute HMP features for a Washington RGB-D Object tree "
+        "or a KITTI crop folder (index.csv) and write X, y, source to an .npz.",
+    )
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument(
+        "--dictionaries",
+        help="HMP dictionaries (.npz from learn-dictionaries); "
+        "default: the generic set, learned once and cached",
+    )
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_features)
+
+    p = sub.add_parser(
+        "learn-dictionaries",
+        help="learn HMP dictionaries (K-SVD)",
+        description="Learn layer-1 and layer-2 HMP dictionaries with K-SVD from "
+        "a dataset folder (RGB-D: gray, RGB, depth, normals; KITTI: depth, normals).",
+    )
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--iterations", type=int, default=10, help="K-SVD iterations per layer")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--patches-per-image", type=int, default=200, help="layer-1 patches sampled per object"
+    )
+    p.add_argument(
+        "--layer2-per-image", type=int, default=50, help="layer-2 patches sampled per object"
+    )
+    p.add_argument("--max-objects", type=int, default=0, help="use at most N objects (0: all)")
+    p.add_argument(
+        "--atoms",
+        type=int,
+        nargs=2,
+        metavar=("K1", "K2"),
+        help="layer-1 and layer-2 atoms of the 1-channel dictionaries (the 3-channel "
+        "ones get twice as many); default 75 500 (the paper's)",
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_learn_dictionaries)
     return parser
 
 

@@ -1,9 +1,9 @@
 """Reading a labelled stream of feature vectors for experiments.
 
 ``--data`` accepts a ``.npz`` with ``X`` (n × d floats) and ``y`` (n labels,
-numbers or strings), as ``oscl features`` will write it. Dataset *folders*
-(Washington RGB-D crops, KITTI object crops) need the HMP feature pipeline,
-which is not part of this package yet; they are refused with a message saying so.
+numbers or strings), as ``oscl features`` writes it. A dataset *folder*
+(Washington RGB-D crops, KITTI object crops) is refused with the command that
+turns it into such a file.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ def load_dataset(path: str | Path, dtype: Any = np.float32) -> Dataset:
     p = Path(path)
     if p.is_dir():
         raise InvalidInputError(
-            f"{p}: dataset folders (RGB-D crops, KITTI crops) need HMP features, which this "
-            "version cannot compute yet; pass a .npz with arrays X and y"
+            f"{p}: a dataset folder needs HMP features first: run "
+            f"`oscl features --data {p} --out FEATURES.npz` and pass the .npz"
         )
     if not p.exists():
         raise InvalidInputError(f"{p}: no such file")

@@ -1,0 +1,306 @@
+"""Hierarchical Matching Pursuit features (Bo, Ren, Fox), as the paper computes them.
+
+Two layers of sparse coding per image channel (REFERENCE.md §5.3):
+
+1. all 5 × 5 patches (stride 1), each with its mean removed (DC), coded by OMP
+   with 5 atoms against the layer-1 dictionary; absolute values;
+2. 4 × 4 max pooling (non-overlapping, remainders dropped);
+3. all 4 × 4 neighbourhoods of the pooled map (stride 1), contrast-normalised by
+   max(‖x‖, 0.1), coded by OMP with 10 atoms against the layer-2 dictionary;
+   absolute values;
+4. spatial-pyramid max pooling over 3 × 3, 2 × 2 and 1 × 1 cells (14 cells), then
+   L2 normalisation: a vector of 14 × (layer-2 atoms).
+
+The channels are gray (1), RGB (3), depth (1) and surface normals (3). The
+paper's 42,000-dim RGB-D vector is [depth | normals | gray | RGB] with layer-2
+dictionaries of 500/1000/500/1000 atoms, each block normalised and the whole
+scaled so that every block has norm 1/2 (REFERENCE.md §5.6). LiDAR objects have
+no colour: their vector is [depth | normals] (21,000 dims, blocks of norm 1/√2).
+
+Orders (the "contract" the dictionaries are learned with): patch positions and
+the pixels inside a patch are column-major, a multi-channel patch is
+channel-major ([R(25) | G(25) | B(25)]), a layer-2 vector is atom-major with the
+16 positions column-major inside each atom, pyramid cells are level by level
+(3 × 3, 2 × 2, 1 × 1) and row-major inside a level.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from .exceptions import DimensionMismatchError, InvalidInputError, MalformedFileError
+from .omp import batch_omp
+
+__all__ = [
+    "CHANNELS",
+    "ChannelDictionary",
+    "HMPConfig",
+    "HMPDictionaries",
+    "channel_feature",
+    "layer1_patches",
+    "layer2_patches",
+    "max_pool",
+    "pyramid_pool",
+]
+
+CHANNELS = ("gray", "rgb", "depth", "normal")
+_DEPTH_OF = {"gray": 1, "rgb": 3, "depth": 1, "normal": 3}
+_EPS = 2.0**-52  # the C++'s guard in the L2 normalisations
+
+
+@dataclass(frozen=True)
+class HMPConfig:
+    """The constants of the pipeline (defaults: the authors' ``hmp.config``/``hmp.h``)."""
+
+    patch: int = 5
+    pool: int = 4
+    patch2: int = 4
+    pyramid: tuple[int, ...] = (3, 2, 1)
+    sparsity1: int = 5
+    sparsity2: int = 10
+    contrast_floor: float = 0.1
+    max_side: int = 250
+    min_side: int = 50
+
+    @property
+    def n_cells(self) -> int:
+        return sum(p * p for p in self.pyramid)
+
+
+@dataclass(frozen=True)
+class ChannelDictionary:
+    """Layer-1 ``first`` (patch² · c, K1) and layer-2 ``second`` (patch2² · K1, K2) atoms."""
+
+    first: NDArray[np.float64]
+    second: NDArray[np.float64]
+    gram1: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    gram2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in ("first", "second"):
+            D = getattr(self, name)
+            if D.ndim != 2 or not np.isfinite(D).all():
+                raise InvalidInputError(f"{name} dictionary must be a finite 2-D array")
+        if self.second.shape[0] % self.first.shape[1]:
+            raise DimensionMismatchError(
+                f"layer-2 atoms have {self.second.shape[0]} rows, not a multiple of the "
+                f"{self.first.shape[1]} layer-1 atoms"
+            )
+        # OMP works on the Gram matrices; computed once per dictionary (frozen: setattr)
+        object.__setattr__(self, "gram1", self.first.T @ self.first)
+        object.__setattr__(self, "gram2", self.second.T @ self.second)
+
+    @property
+    def n_first(self) -> int:
+        return int(self.first.shape[1])
+
+    @property
+    def n_second(self) -> int:
+        return int(self.second.shape[1])
+
+
+@dataclass(frozen=True)
+class HMPDictionaries:
+    """The four channels' dictionaries; ``lidar_only`` sets hold depth and normal only."""
+
+    channels: Mapping[str, ChannelDictionary]
+    meta: Mapping[str, str] = field(default_factory=dict)
+
+    def __getitem__(self, channel: str) -> ChannelDictionary:
+        try:
+            return self.channels[channel]
+        except KeyError:
+            raise InvalidInputError(
+                f"no dictionary for channel {channel!r} (have {sorted(self.channels)})"
+            ) from None
+
+    @property
+    def lidar_only(self) -> bool:
+        return not {"gray", "rgb"} <= set(self.channels)
+
+    def save(self, path: str | Path) -> None:
+        """Plain ``.npz`` (no pickle): ``<channel>_first``, ``<channel>_second``, ``meta_*``."""
+        arrays: dict[str, NDArray[Any]] = {}
+        for name, d in self.channels.items():
+            arrays[f"{name}_first"] = d.first.astype(np.float32)
+            arrays[f"{name}_second"] = d.second.astype(np.float32)
+        for k, v in self.meta.items():
+            arrays[f"meta_{k}"] = np.array(str(v))
+        np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # numpy's stub
+
+    @classmethod
+    def load(cls, path: str | Path, config: HMPConfig | None = None) -> HMPDictionaries:
+        """Load and validate a dictionary file written by :meth:`save`."""
+        cfg = config or HMPConfig()
+        p = Path(path)
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as exc:
+            raise MalformedFileError(f"{p}: not a readable dictionary file ({exc})") from exc
+        channels = {}
+        for name in CHANNELS:
+            if f"{name}_first" not in arrays:
+                continue
+            if f"{name}_second" not in arrays:
+                raise MalformedFileError(f"{p}: has {name}_first but no {name}_second")
+            first = arrays[f"{name}_first"].astype(np.float64)
+            second = arrays[f"{name}_second"].astype(np.float64)
+            rows = cfg.patch**2 * _DEPTH_OF[name]
+            if first.ndim != 2 or first.shape[0] != rows:
+                raise MalformedFileError(
+                    f"{p}: {name}_first must have {rows} rows ({cfg.patch}×{cfg.patch}×"
+                    f"{_DEPTH_OF[name]}), has shape {first.shape}"
+                )
+            if second.ndim != 2 or second.shape[0] != cfg.patch2**2 * first.shape[1]:
+                raise MalformedFileError(
+                    f"{p}: {name}_second must have {cfg.patch2**2 * first.shape[1]} rows, "
+                    f"has shape {second.shape}"
+                )
+            try:
+                channels[name] = ChannelDictionary(first, second)
+            except InvalidInputError as exc:
+                raise MalformedFileError(f"{p}: {exc}") from exc
+        if not {"depth", "normal"} <= set(channels):
+            raise MalformedFileError(f"{p}: needs at least the depth and normal dictionaries")
+        meta = {k[5:]: str(v) for k, v in arrays.items() if k.startswith("meta_")}
+        return cls(channels, meta)
+
+
+# ---------------------------------------------------------------------- stages
+def layer1_patches(image: NDArray[Any], size: int = 5) -> tuple[NDArray[np.float64], int, int]:
+    """All ``size × size`` patches (stride 1) with their mean removed.
+
+    Returns ``(P, rows, cols)``: P is ``(rows · cols, size² · C)``, positions in
+    column-major order (position index = col · rows + row), each patch column-major
+    per channel and channel-major across channels.
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    H, W, C = img.shape
+    if size > H or size > W:
+        raise DimensionMismatchError(f"image {H}×{W} is smaller than a {size}×{size} patch")
+    win = sliding_window_view(img, (size, size), axis=(0, 1))  # (H', W', C, size, size)
+    rows, cols = win.shape[0], win.shape[1]
+    # (col, row, channel, patch-col, patch-row): column-major positions and pixels
+    P = win.transpose(1, 0, 2, 4, 3).reshape(rows * cols, C * size * size)
+    P = P - P.mean(axis=1, keepdims=True)  # DC removal over all channels of the patch
+    return P, rows, cols
+
+
+def max_pool(codes: NDArray[Any], block: int = 4) -> NDArray[Any]:
+    """Non-overlapping ``block × block`` max pooling of an (R, C, K) map; remainders dropped."""
+    R, C, K = codes.shape
+    r, c = R // block, C // block
+    if r == 0 or c == 0:
+        raise DimensionMismatchError(f"a {R}×{C} code map is smaller than one {block}×{block} cell")
+    trimmed = codes[: r * block, : c * block]
+    out: NDArray[Any] = trimmed.reshape(r, block, c, block, K).max(axis=(1, 3))
+    return out
+
+
+def layer2_patches(
+    pooled: NDArray[Any], size: int = 4, floor: float = 0.1
+) -> tuple[NDArray[np.float64], int, int]:
+    """All ``size × size`` neighbourhoods of a pooled (R, C, K) map, contrast-normalised.
+
+    Returns ``(P, rows, cols)`` with P ``(rows · cols, size² · K)`` in column-major
+    position order; each vector is atom-major with its 16 positions column-major,
+    divided by max(‖x‖, floor).
+    """
+    R, C, K = pooled.shape
+    if size > R or size > C:
+        raise DimensionMismatchError(f"pooled map {R}×{C} is smaller than {size}×{size}")
+    win = sliding_window_view(pooled, (size, size), axis=(0, 1))  # (R', C', K, size, size)
+    rows, cols = win.shape[0], win.shape[1]
+    P = win.transpose(1, 0, 2, 4, 3).reshape(rows * cols, K * size * size).astype(np.float64)
+    norms = np.linalg.norm(P, axis=1, keepdims=True)
+    P /= np.maximum(norms, floor)
+    return P, rows, cols
+
+
+def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> NDArray[Any]:
+    """Spatial-pyramid max pooling of an (R, C, K) map into ``Σ p²`` cells × K.
+
+    Position (r, c) belongs, at level p, to cell (⌈(r+1)/(R/p)⌉ − 1, ⌈(c+1)/(C/p)⌉ − 1)
+    (the C++'s mapping); a cell no position maps to stays 0.
+    """
+    R, C, K = codes.shape
+    cells = []
+    for p in levels:
+        row_cell = np.minimum(np.ceil((np.arange(R) + 1) / (R / p)).astype(int) - 1, p - 1)
+        col_cell = np.minimum(np.ceil((np.arange(C) + 1) / (C / p)).astype(int) - 1, p - 1)
+        level = np.zeros((p, p, K), dtype=codes.dtype)
+        for i in range(p):
+            rs = codes[row_cell == i]
+            if rs.shape[0] == 0:
+                continue
+            for j in range(p):
+                block = rs[:, col_cell == j]
+                if block.size:
+                    level[i, j] = block.max(axis=(0, 1))
+        cells.append(level.reshape(p * p, K))
+    return np.concatenate(cells, axis=0)
+
+
+def _normalise(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    out: NDArray[np.float64] = v / np.sqrt(float(v @ v) + _EPS)
+    return out
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage (for the features benchmark)."""
+
+    patches1: float = 0.0
+    omp1: float = 0.0
+    pool1: float = 0.0
+    patches2: float = 0.0
+    omp2: float = 0.0
+    pyramid: float = 0.0
+
+    def add(self, other: StageTimes) -> None:
+        for k in vars(self):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+
+def channel_feature(
+    image: NDArray[Any],
+    dictionary: ChannelDictionary,
+    config: HMPConfig | None = None,
+    times: StageTimes | None = None,
+) -> NDArray[np.float64]:
+    """The two-layer HMP feature of one channel image (H, W) or (H, W, C): 14 · K2, unit norm."""
+    cfg = config or HMPConfig()
+    t = time.perf_counter()
+    P, rows, cols = layer1_patches(image, cfg.patch)
+    if P.shape[1] != dictionary.first.shape[0]:
+        raise DimensionMismatchError(
+            f"patches have {P.shape[1]} values, the layer-1 dictionary "
+            f"{dictionary.first.shape[0]} rows"
+        )
+    t1 = time.perf_counter()
+    codes = np.abs(batch_omp(dictionary.first, P, cfg.sparsity1, gram=dictionary.gram1))
+    t2 = time.perf_counter()
+    # back from column-major positions to a (rows, cols, K1) map
+    cmap = codes.reshape(cols, rows, -1).transpose(1, 0, 2)
+    pooled = max_pool(cmap, cfg.pool)
+    t3 = time.perf_counter()
+    P2, rows2, cols2 = layer2_patches(pooled, cfg.patch2, cfg.contrast_floor)
+    t4 = time.perf_counter()
+    codes2 = np.abs(batch_omp(dictionary.second, P2, cfg.sparsity2, gram=dictionary.gram2))
+    t5 = time.perf_counter()
+    cmap2 = codes2.reshape(cols2, rows2, -1).transpose(1, 0, 2)
+    feature = _normalise(pyramid_pool(cmap2, cfg.pyramid).ravel().astype(np.float64))
+    if times is not None:
+        times.add(StageTimes(t1 - t, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5))
+    return feature

@@ -1,0 +1,202 @@
+"""``oscl learn-dictionaries`` and ``oscl features`` on small folders, as a user runs them."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.cli import main
+from oscl_core.dictionaries import synthetic_scenes
+from oscl_core.hmp import HMPDictionaries
+
+KITTI = (
+    Path(__file__).resolve().parents[2].parent
+    / "shared"
+    / "data"
+    / "kitti_raw_2011_09_26_drive_0001"
+)
+
+
+@pytest.fixture
+def kitti_folder(tmp_path: Path) -> Path:
+    """The first 10 crops of drive 0001 with ≥ 50 points, in a folder of the same layout."""
+    if not (KITTI / "derived_object_crops" / "index.csv").exists():
+        pytest.skip(f"{KITTI} is not present (shared/data is not beside the repo)")
+    rows = list(
+        csv.DictReader((KITTI / "derived_object_crops" / "index.csv").read_text().splitlines())
+    )
+    keep = [r for r in rows if int(r["n_points"]) >= 50][:10]
+    out = tmp_path / "drive"
+    (out / "derived_object_crops").mkdir(parents=True)
+    for r in keep:
+        shutil.copy(KITTI / r["file"], out / r["file"])
+    with (out / "derived_object_crops" / "index.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+    return out
+
+
+@pytest.fixture
+def rgbd_folder(tmp_path: Path) -> Path:
+    """A Washington-style tree of synthetic crops: 2 classes × 2 instances × 2 views."""
+    root = tmp_path / "rgbd"
+    scenes = iter(synthetic_scenes(8, size=56, seed=5))
+    for cls in ("mug", "bowl"):
+        for inst in (1, 2):
+            folder = root / cls / f"{cls}_{inst}"
+            folder.mkdir(parents=True)
+            for view in (1, 2):
+                rgb, depth = next(scenes)
+                base = folder / f"{cls}_{inst}_1_{view}"
+                Image.fromarray(rgb).save(f"{base}_crop.png")
+                Image.fromarray(depth.astype(np.uint16)).save(f"{base}_depthcrop.png")
+                (Path(f"{base}_loc.txt")).write_text("300,200\n")
+    return root
+
+
+def test_lidar_dictionaries_features_and_experiment(tmp_path: Path, kitti_folder: Path) -> None:
+    dicts = tmp_path / "lidar_dict.npz"
+    assert (
+        main(
+            [
+                "learn-dictionaries",
+                "--data",
+                str(kitti_folder),
+                "--out",
+                str(dicts),
+                "--atoms",
+                "6",
+                "12",
+                "--iterations",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    d = HMPDictionaries.load(dicts)
+    assert set(d.channels) == {"depth", "normal"}
+    assert d["normal"].second.shape == (16 * 12, 24)
+    one, two = tmp_path / "f1.npz", tmp_path / "f2.npz"
+    for out, workers in ((one, "1"), (two, "2")):
+        assert (
+            main(
+                [
+                    "features",
+                    "--data",
+                    str(kitti_folder),
+                    "--out",
+                    str(out),
+                    "--dictionaries",
+                    str(dicts),
+                    "--workers",
+                    workers,
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
+    with np.load(one) as a, np.load(two) as b:
+        assert a["X"].shape == (10, 14 * (12 + 24))
+        np.testing.assert_array_equal(a["X"], b["X"])  # processes change nothing
+        np.testing.assert_allclose(np.linalg.norm(a["X"], axis=1), 1.0, atol=1e-5)
+        assert a["y"].tolist()[:1] == ["Car"] and str(a["kind"]) == "lidar"  # noqa: PT018
+    assert (
+        main(
+            [
+                "experiment",
+                "--data",
+                str(one),
+                "--out",
+                str(tmp_path / "run"),
+                "--omega",
+                "2",
+                "--no-plots",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["n"] == 10
+
+
+def test_rgbd_tree_features(tmp_path: Path, rgbd_folder: Path) -> None:
+    dicts = tmp_path / "rgbd_dict.npz"
+    assert (
+        main(
+            [
+                "learn-dictionaries",
+                "--data",
+                str(rgbd_folder),
+                "--out",
+                str(dicts),
+                "--atoms",
+                "6",
+                "10",
+                "--iterations",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "rgbd.npz"
+    assert (
+        main(
+            [
+                "features",
+                "--data",
+                str(rgbd_folder),
+                "--out",
+                str(out),
+                "--dictionaries",
+                str(dicts),
+                "--workers",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    with np.load(out) as z:
+        assert z["X"].shape == (8, 14 * (10 + 20 + 10 + 20))
+        assert sorted(set(z["y"].tolist())) == ["bowl", "mug"]
+
+
+def test_default_dictionaries_are_learned_once_and_cached(
+    tmp_path: Path, kitti_folder: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    out = tmp_path / "f.npz"
+    assert (
+        main(
+            [
+                "features",
+                "--data",
+                str(kitti_folder),
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    cached = tmp_path / "cache" / "oscl" / "hmp-default-v1.npz"
+    assert cached.exists()
+    assert HMPDictionaries.load(cached)["rgb"].second.shape == (2400, 1000)
+    with np.load(out) as z:
+        assert z["X"].shape == (10, 21_000)
+
+
+def test_unknown_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["features", "--data", str(tmp_path), "--out", str(tmp_path / "x.npz")]) == 2
+    assert "neither a KITTI crop folder" in capsys.readouterr().err
