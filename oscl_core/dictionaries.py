@@ -115,7 +115,7 @@ def learn_hmp_dictionaries(
             if channel not in first:
                 continue
             P, rows, cols = layer1_patches(img, cfg.patch)
-            codes = np.abs(batch_omp(first[channel], P, cfg.sparsity1))
+            codes = np.abs(batch_omp(first[channel], P, cfg.sparsity1)).astype(np.float32)
             pooled = max_pool(codes.reshape(cols, rows, -1).transpose(1, 0, 2), cfg.pool)
             if min(pooled.shape[:2]) < cfg.patch2:
                 continue

@@ -37,7 +37,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from .exceptions import DimensionMismatchError, InvalidInputError, MalformedFileError
-from .omp import batch_omp
+from .omp import omp_gram
 
 __all__ = [
     "CHANNELS",
@@ -83,6 +83,8 @@ class ChannelDictionary:
     second: NDArray[np.float64]
     gram1: NDArray[np.float64] = field(init=False, repr=False, compare=False)
     gram2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    first32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
+    second32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("first", "second"):
@@ -94,9 +96,13 @@ class ChannelDictionary:
                 f"layer-2 atoms have {self.second.shape[0]} rows, not a multiple of the "
                 f"{self.first.shape[1]} layer-1 atoms"
             )
-        # OMP works on the Gram matrices; computed once per dictionary (frozen: setattr)
+        # OMP works on the Gram matrices and on Dᵀx, computed once per dictionary
+        # (frozen dataclass: setattr). Dᵀx is a float32 GEMM — the largest single cost
+        # of a crop — and OMP then runs in float64 on those correlations.
         object.__setattr__(self, "gram1", self.first.T @ self.first)
         object.__setattr__(self, "gram2", self.second.T @ self.second)
+        object.__setattr__(self, "first32", np.ascontiguousarray(self.first, dtype=np.float32))
+        object.__setattr__(self, "second32", np.ascontiguousarray(self.second, dtype=np.float32))
 
     @property
     def n_first(self) -> int:
@@ -210,22 +216,21 @@ def max_pool(codes: NDArray[Any], block: int = 4) -> NDArray[Any]:
 
 def layer2_patches(
     pooled: NDArray[Any], size: int = 4, floor: float = 0.1
-) -> tuple[NDArray[np.float64], int, int]:
+) -> tuple[NDArray[Any], int, int]:
     """All ``size × size`` neighbourhoods of a pooled (R, C, K) map, contrast-normalised.
 
-    Returns ``(P, rows, cols)`` with P ``(rows · cols, size² · K)`` in column-major
-    position order; each vector is atom-major with its 16 positions column-major,
-    divided by max(‖x‖, floor).
+    Returns ``(P, rows, cols)`` with P ``(rows · cols, size² · K)`` (the map's dtype)
+    in column-major position order; each vector is atom-major with its 16 positions
+    column-major, divided by max(‖x‖, floor).
     """
     R, C, K = pooled.shape
     if size > R or size > C:
         raise DimensionMismatchError(f"pooled map {R}×{C} is smaller than {size}×{size}")
     win = sliding_window_view(pooled, (size, size), axis=(0, 1))  # (R', C', K, size, size)
     rows, cols = win.shape[0], win.shape[1]
-    P = win.transpose(1, 0, 2, 4, 3).reshape(rows * cols, K * size * size).astype(np.float64)
-    norms = np.linalg.norm(P, axis=1, keepdims=True)
-    P /= np.maximum(norms, floor)
-    return P, rows, cols
+    P = win.transpose(1, 0, 2, 4, 3).reshape(rows * cols, K * size * size)
+    norms = np.sqrt(np.einsum("ij,ij->i", P, P, dtype=np.float64))[:, None]
+    return (P / np.maximum(norms, floor)).astype(pooled.dtype, copy=False), rows, cols
 
 
 def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> NDArray[Any]:
@@ -240,16 +245,31 @@ def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> ND
         row_cell = np.minimum(np.ceil((np.arange(R) + 1) / (R / p)).astype(int) - 1, p - 1)
         col_cell = np.minimum(np.ceil((np.arange(C) + 1) / (C / p)).astype(int) - 1, p - 1)
         level = np.zeros((p, p, K), dtype=codes.dtype)
+        # The mapping is monotone: each cell is a block of contiguous rows and columns,
+        # so a slice and one max per cell (reduceat along rows is 20× slower).
+        r_bounds = np.searchsorted(row_cell, np.arange(p + 1))
+        c_bounds = np.searchsorted(col_cell, np.arange(p + 1))
         for i in range(p):
-            rs = codes[row_cell == i]
-            if rs.shape[0] == 0:
-                continue
             for j in range(p):
-                block = rs[:, col_cell == j]
-                if block.size:
+                block = codes[r_bounds[i] : r_bounds[i + 1], c_bounds[j] : c_bounds[j + 1]]
+                if block.shape[0] and block.shape[1]:
                     level[i, j] = block.max(axis=(0, 1))
         cells.append(level.reshape(p * p, K))
     return np.concatenate(cells, axis=0)
+
+
+def encode(
+    P: NDArray[Any], D32: NDArray[np.float32], gram: NDArray[np.float64], n_nonzero: int
+) -> NDArray[np.float32]:
+    """|OMP codes| of the rows of P, dense (N, K) float32 (the dictionary is trusted)."""
+    dtx = np.asarray(P, dtype=np.float32) @ D32
+    codes = omp_gram(gram, dtx.astype(np.float64), n_nonzero)
+    out = np.zeros((P.shape[0], D32.shape[1]), dtype=np.float32)
+    rows = np.repeat(np.arange(P.shape[0]), codes.support.shape[1])
+    cols = codes.support.ravel()
+    used = cols >= 0
+    out[rows[used], cols[used]] = np.abs(codes.coef.ravel()[used])
+    return out
 
 
 def _normalise(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -289,7 +309,7 @@ def channel_feature(
             f"{dictionary.first.shape[0]} rows"
         )
     t1 = time.perf_counter()
-    codes = np.abs(batch_omp(dictionary.first, P, cfg.sparsity1, gram=dictionary.gram1))
+    codes = encode(P, dictionary.first32, dictionary.gram1, cfg.sparsity1)
     t2 = time.perf_counter()
     # back from column-major positions to a (rows, cols, K1) map
     cmap = codes.reshape(cols, rows, -1).transpose(1, 0, 2)
@@ -297,7 +317,7 @@ def channel_feature(
     t3 = time.perf_counter()
     P2, rows2, cols2 = layer2_patches(pooled, cfg.patch2, cfg.contrast_floor)
     t4 = time.perf_counter()
-    codes2 = np.abs(batch_omp(dictionary.second, P2, cfg.sparsity2, gram=dictionary.gram2))
+    codes2 = encode(P2, dictionary.second32, dictionary.gram2, cfg.sparsity2)
     t5 = time.perf_counter()
     cmap2 = codes2.reshape(cols2, rows2, -1).transpose(1, 0, 2)
     feature = _normalise(pyramid_pool(cmap2, cfg.pyramid).ravel().astype(np.float64))
