@@ -175,7 +175,14 @@ def _cmd_features(args: argparse.Namespace) -> int:
     dictionaries = load_dictionaries(args.dictionaries, args.quiet)
     bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
-        compute_features(folder, dictionaries, args.out, workers=args.workers, progress=update)
+        compute_features(
+            folder,
+            dictionaries,
+            args.out,
+            workers=args.workers,
+            resolution_deg=args.resolution,
+            progress=update,
+        )
     print(f"{len(folder)} {folder.kind} objects → {args.out}")
     return 0
 
@@ -195,7 +202,7 @@ def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
             if folder.kind == "rgbd":
                 yield prepare_rgbd(obj.rgb, obj.depth, obj.loc)
             else:
-                yield prepare_lidar(obj.points)
+                yield prepare_lidar(obj.points, resolution_deg=args.resolution)
 
     channels = ("gray", "rgb", "depth", "normal") if folder.kind == "rgbd" else ("depth", "normal")
     sizes = dict(DEFAULT_SIZES)
@@ -286,6 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
         "default: the generic set, learned once and cached",
     )
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=0.2,
+        help="LiDAR range-image resolution in degrees (default: the paper's 0.2)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_features)
 
@@ -306,6 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--layer2-per-image", type=int, default=50, help="layer-2 patches sampled per object"
     )
     p.add_argument("--max-objects", type=int, default=0, help="use at most N objects (0: all)")
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=0.2,
+        help="LiDAR range-image resolution in degrees (default: the paper's 0.2)",
+    )
     p.add_argument(
         "--atoms",
         type=int,

@@ -75,14 +75,16 @@ def open_folder(path: str | Path) -> DatasetFolder:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(dictionaries_path: str) -> None:
+def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
     # One thread per process: the parallelism is the processes themselves.
     import numba
     from threadpoolctl import threadpool_limits
 
     numba.set_num_threads(1)
     _WORKER["limits"] = threadpool_limits(1)
-    _WORKER["extractor"] = FeatureExtractor(HMPDictionaries.load(dictionaries_path))
+    _WORKER["extractor"] = FeatureExtractor(
+        HMPDictionaries.load(dictionaries_path), resolution_deg=resolution_deg
+    )
 
 
 def _feature(kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
@@ -108,6 +110,7 @@ def compute_features(
     out: str | Path,
     *,
     workers: int = 2,
+    resolution_deg: float = 0.2,
     progress: Callable[[int], None] | None = None,
 ) -> Path:
     """Write ``out`` (.npz): ``X`` (n × d float32), ``y`` (labels), ``source`` (files)."""
@@ -125,7 +128,7 @@ def compute_features(
             Path(tmp) / "X.npy", mode="w+", dtype=np.float32, shape=(n, dim)
         )
         if workers <= 1:
-            _init_worker(dict_path)
+            _init_worker(dict_path, resolution_deg)
             rows = map(fn, folder.items)
             for i, row in enumerate(rows):
                 X[i] = row
@@ -134,7 +137,10 @@ def compute_features(
         else:
             ctx = get_context("spawn")
             with ProcessPoolExecutor(
-                workers, mp_context=ctx, initializer=_init_worker, initargs=(dict_path,)
+                workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(dict_path, resolution_deg),
             ) as pool:
                 for i, row in enumerate(pool.map(fn, folder.items, chunksize=4)):
                     X[i] = row

@@ -129,7 +129,10 @@ class FeatureExtractor:
     ----------
     dictionaries : the layer-1/layer-2 dictionaries per channel.
     config : pipeline constants (patch sizes, sparsities, resize limits).
-    resolution_deg : angular resolution of the LiDAR range image (paper: 0.2°).
+    resolution_deg : angular resolution of the LiDAR range image (paper: 0.2°). On
+        KITTI drive 0001, 0.1° (closer to the HDL-64E's ~0.09° horizontal spacing)
+        raised the online nearest-neighbour accuracy from 0.91 to 0.96 with the same
+        dictionaries, but dictionaries learned at 0.1° gave only 0.80: not settled.
     lidar_depth_span : metres of depth behind the nearest point mapped to [0, 1].
     """
 
