@@ -119,16 +119,14 @@ def as_vector(x: Any, dim: int | None, dtype: np.dtype[Any]) -> NDArray[Any]:
     return out
 
 
-def as_matrix(X: Any, dtype: np.dtype[Any]) -> NDArray[Any]:
-    """Validate an ``(n, d)`` matrix of feature vectors (n >= 1, d >= 1, finite)."""
+def as_matrix(X: Any, dtype: Any, what: str = "feature matrix") -> NDArray[Any]:
+    """Validate an ``(n, d)`` matrix (n >= 1, d >= 1, finite); ``what`` names it in errors."""
     arr = np.asarray(X)
     if arr.dtype.kind not in "biuf":
-        raise InvalidInputError(f"feature matrix must be numeric, got dtype {arr.dtype}")
+        raise InvalidInputError(f"{what} must be numeric, got dtype {arr.dtype}")
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise DimensionMismatchError(
-            f"feature matrix must be (n, d) with n, d >= 1, got {arr.shape}"
-        )
+        raise DimensionMismatchError(f"{what} must be (n, d) with n, d >= 1, got {arr.shape}")
     out = np.ascontiguousarray(arr, dtype=dtype)
     if not np.isfinite(out).all():
-        raise NonFiniteInputError("feature matrix holds NaN or infinity")
+        raise NonFiniteInputError(f"{what} holds NaN or infinity")
     return out

@@ -56,7 +56,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import Flag, Options, Param, validate_params
+from ._validation import Flag, Options, Param, as_matrix, validate_params
 from .exceptions import DimensionMismatchError, InvalidInputError, NonFiniteInputError
 from .omp import SparseCodes, sparse_code
 
@@ -350,18 +350,8 @@ class _KSVD:
 
 
 def _training_signals(X: ArrayLike) -> FloatArray:
-    arr = np.asarray(X)
-    if arr.dtype.kind not in "biuf":
-        raise InvalidInputError(f"training signals must be numeric, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise DimensionMismatchError(
-            f"training signals must be (N, m) with N, m >= 1, got {arr.shape}"
-        )
-    out: FloatArray = np.ascontiguousarray(
-        arr, dtype=np.float32 if arr.dtype == np.float32 else np.float64
-    )
-    if not np.isfinite(out).all():
-        raise NonFiniteInputError("training signals hold NaN or infinity")
+    dtype = np.float32 if np.asarray(X).dtype == np.float32 else np.float64
+    out: FloatArray = as_matrix(X, dtype, "training signals")
     return out
 
 
