@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
@@ -83,7 +84,6 @@ class ChannelDictionary:
     second: NDArray[np.float64]
     gram1: NDArray[np.float64] = field(init=False, repr=False, compare=False)
     gram2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
-    first32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
     second32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -97,11 +97,10 @@ class ChannelDictionary:
                 f"{self.first.shape[1]} layer-1 atoms"
             )
         # OMP works on the Gram matrices and on Dᵀx, computed once per dictionary
-        # (frozen dataclass: setattr). Dᵀx is a float32 GEMM — the largest single cost
-        # of a crop — and OMP then runs in float64 on those correlations.
+        # (frozen dataclass: setattr). For layer 2, Dᵀx is a float32 GEMM — the largest
+        # single cost of a crop — and OMP then runs in float64 on those correlations.
         object.__setattr__(self, "gram1", self.first.T @ self.first)
         object.__setattr__(self, "gram2", self.second.T @ self.second)
-        object.__setattr__(self, "first32", np.ascontiguousarray(self.first, dtype=np.float32))
         object.__setattr__(self, "second32", np.ascontiguousarray(self.second, dtype=np.float32))
 
     @property
@@ -258,17 +257,27 @@ def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> ND
     return np.concatenate(cells, axis=0)
 
 
+@numba.njit(cache=True)
+def _scatter_abs(support: Any, coef: Any, out: Any) -> None:  # pragma: no cover - compiled
+    for i in range(support.shape[0]):
+        for t in range(support.shape[1]):
+            k = support[i, t]
+            if k >= 0:
+                out[i, k] = abs(coef[i, t])
+
+
 def encode(
-    P: NDArray[Any], D32: NDArray[np.float32], gram: NDArray[np.float64], n_nonzero: int
+    P: NDArray[Any], D: NDArray[Any], gram: NDArray[np.float64], n_nonzero: int
 ) -> NDArray[np.float32]:
-    """|OMP codes| of the rows of P, dense (N, K) float32 (the dictionary is trusted)."""
-    dtx = np.asarray(P, dtype=np.float32) @ D32
-    codes = omp_gram(gram, dtx.astype(np.float64), n_nonzero)
-    out = np.zeros((P.shape[0], D32.shape[1]), dtype=np.float32)
-    rows = np.repeat(np.arange(P.shape[0]), codes.support.shape[1])
-    cols = codes.support.ravel()
-    used = cols >= 0
-    out[rows[used], cols[used]] = np.abs(codes.coef.ravel()[used])
+    """|OMP codes| of the rows of P, dense (N, K) float32 (the dictionary is trusted).
+
+    ``Dᵀx`` is computed in the dtype of ``D`` (float32 for the large layer-2
+    dictionaries, where the GEMM is the cost; float64 for layer 1).
+    """
+    dtx = np.asarray(P, dtype=D.dtype) @ D
+    codes = omp_gram(gram, dtx.astype(np.float64, copy=False), n_nonzero)
+    out = np.zeros((P.shape[0], D.shape[1]), dtype=np.float32)
+    _scatter_abs(codes.support, codes.coef, out)
     return out
 
 
@@ -309,7 +318,7 @@ def channel_feature(
             f"{dictionary.first.shape[0]} rows"
         )
     t1 = time.perf_counter()
-    codes = encode(P, dictionary.first32, dictionary.gram1, cfg.sparsity1)
+    codes = encode(P, dictionary.first, dictionary.gram1, cfg.sparsity1)
     t2 = time.perf_counter()
     # back from column-major positions to a (rows, cols, K1) map
     cmap = codes.reshape(cols, rows, -1).transpose(1, 0, 2)
