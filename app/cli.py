@@ -70,6 +70,22 @@ def _add_method_params(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _features_path(args: argparse.Namespace, out: Path) -> str:
+    """``--data`` itself, or, for a dataset folder, its features computed into ``out``."""
+    if not Path(args.data).is_dir():
+        return str(args.data)
+    from oscl_core.extraction import compute_features, open_folder
+
+    folder = open_folder(args.data)
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / "features.npz"
+    dictionaries = load_dictionaries(args.dictionaries, args.quiet)
+    bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
+    with bar:
+        compute_features(folder, dictionaries, target, progress=update)
+    return str(target)
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from oscl_core.datasets import load_dataset
     from oscl_core.experiment import ExperimentConfig, run_experiment
@@ -98,7 +114,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         answer_delay=args.answer_delay,
         limit=args.limit,
     )
-    data = load_dataset(args.data, dtype=args.dtype)
+    data = load_dataset(_features_path(args, Path(args.out)), dtype=args.dtype)
     total = min(len(data), args.limit) if args.limit else len(data)
     bar, update = _progress(total, not args.quiet, args.method)
     with bar:
@@ -120,7 +136,7 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
     from oscl_core.kernels import Cosine, Gaussian, InverseCityBlock, Kernel
     from oscl_core.similarity_analysis import similarity_analysis, write_similarity
 
-    data = load_dataset(args.data, dtype="float64")
+    data = load_dataset(_features_path(args, Path(args.out)), dtype="float64")
     kernels: dict[str, Kernel] = {
         "icb": InverseCityBlock(xi=args.xi),
         "gaussian": Gaussian(sigma=args.sigma),
@@ -241,7 +257,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="Stream a dataset through a method and write summary.json, "
         "assignments.csv, curves.csv and the paper's plots into --out.",
     )
-    p.add_argument("--data", required=True, help=".npz with X (n × d) and y (n labels)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
+        "features are computed first, into OUT/features.npz)",
+    )
+    p.add_argument(
+        "--dictionaries", help="HMP dictionaries for a dataset folder (default: the generic set)"
+    )
     p.add_argument("--method", choices=("exemplar", "osc", "osc-lp"), default="exemplar")
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=0, help="seed of --shuffle")
@@ -271,12 +295,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="Average within- vs between-class similarity per class for "
         "the ICB, Gaussian and cosine kernels on a seeded sample.",
     )
-    p.add_argument("--data", required=True, help=".npz with X (n × d) and y (n labels)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
+        "features are computed first, into OUT/features.npz)",
+    )
+    p.add_argument(
+        "--dictionaries", help="HMP dictionaries for a dataset folder (default: the generic set)"
+    )
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--sample", type=int, default=2000, help="number of sampled objects")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--xi", type=float, default=1e-6)
     p.add_argument("--sigma", type=float, default=1.0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_similarity)
 
     p = sub.add_parser(

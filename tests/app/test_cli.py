@@ -202,7 +202,7 @@ def test_bad_data_gives_a_clear_error_and_exit_code_2(
     assert main(["experiment", "--data", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "must hold arrays X and y" in capsys.readouterr().err
     assert main(["experiment", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
-    assert "needs HMP features first" in capsys.readouterr().err
+    assert "neither a KITTI crop folder" in capsys.readouterr().err
     nan = tmp_path / "nan.npz"
     np.savez(nan, X=np.full((3, 2), np.nan), y=np.zeros(3))
     assert main(["experiment", "--data", str(nan), "--out", str(tmp_path / "o")]) == 2

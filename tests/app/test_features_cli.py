@@ -197,6 +197,69 @@ def test_default_dictionaries_are_learned_once_and_cached(
         assert z["X"].shape == (10, 21_000)
 
 
+def test_experiment_and_similarity_take_a_dataset_folder(
+    tmp_path: Path, kitti_folder: Path
+) -> None:
+    dicts = tmp_path / "d.npz"
+    main(
+        [
+            "learn-dictionaries",
+            "--data",
+            str(kitti_folder),
+            "--out",
+            str(dicts),
+            "--atoms",
+            "6",
+            "12",
+            "--iterations",
+            "1",
+            "--quiet",
+        ]
+    )
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "experiment",
+                "--data",
+                str(kitti_folder),
+                "--dictionaries",
+                str(dicts),
+                "--out",
+                str(out),
+                "--omega",
+                "2",
+                "--no-plots",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert (out / "features.npz").exists()
+    assert json.loads((out / "summary.json").read_text())["n"] == 10
+    sim = tmp_path / "sim"
+    assert (
+        main(
+            [
+                "similarity",
+                "--data",
+                str(kitti_folder),
+                "--dictionaries",
+                str(dicts),
+                "--out",
+                str(sim),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert set(json.loads((sim / "summary.json").read_text())["kernels"]) == {
+        "icb",
+        "gaussian",
+        "cosine",
+    }
+
+
 def test_unknown_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["features", "--data", str(tmp_path), "--out", str(tmp_path / "x.npz")]) == 2
     assert "neither a KITTI crop folder" in capsys.readouterr().err
