@@ -71,6 +71,9 @@ class _Growable:
 class StreamGraph:
     """Base of the clusterers: stored vectors, star-shaped partition, state round-trip."""
 
+    # Whether a vertex may have no center (−1) in saved state: OSC's deleted vertices.
+    _allows_detached: ClassVar[bool] = False
+
     _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {
         "kernel": Options(("icb", "gaussian", "cosine")),
         "dtype": Options(("float32", "float64")),
@@ -151,7 +154,10 @@ class StreamGraph:
 
     def cluster_size(self, center: int) -> int:
         """Center plus satellites (the C++ ``degree + 1``)."""
-        return len(self._sats[self.check_vertex(center)]) + 1
+        c = self.check_vertex(center)
+        if c not in self._sats:
+            raise InvalidInputError(f"vertex {c} is a satellite, not a center")
+        return len(self._sats[c]) + 1
 
     def centers(self) -> NDArray[np.int64]:
         """Current center ids, ascending."""
@@ -286,8 +292,11 @@ class StreamGraph:
         n = center.shape[0]
         if stored.shape != (n,) or queried.shape != (n,) or (n and X.shape[0] != n):
             raise StateError("state arrays disagree on the number of vertices")
-        if n and (center.min() < -1 or center.max() >= n):
+        lowest = -1 if cls._allows_detached else 0
+        if n and (center.min() < lowest or center.max() >= n):
             raise StateError("state holds a center id out of range")
+        if n and np.isnan(stored[(center >= 0) & (center != np.arange(n))]).any():
+            raise StateError("state holds a satellite without its stored similarity")
         obj = cls(**params)
         if n:
             obj._store = RowStore(X.shape[1], obj._dtype, max(obj.capacity, n))

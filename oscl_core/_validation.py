@@ -113,9 +113,10 @@ def as_vector(x: Any, dim: int | None, dtype: np.dtype[Any]) -> NDArray[Any]:
         raise DimensionMismatchError(
             f"feature vector has {arr.shape[0]} dimensions, this stream has {dim}"
         )
-    out = np.ascontiguousarray(arr, dtype=dtype)
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf
+        out = np.ascontiguousarray(arr, dtype=dtype)
     if not np.isfinite(out).all():
-        raise NonFiniteInputError("feature vector holds NaN or infinity")
+        raise NonFiniteInputError("feature vector holds NaN or infinity (or overflows the dtype)")
     return out
 
 
@@ -126,7 +127,8 @@ def as_matrix(X: Any, dtype: Any, what: str = "feature matrix") -> NDArray[Any]:
         raise InvalidInputError(f"{what} must be numeric, got dtype {arr.dtype}")
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
         raise DimensionMismatchError(f"{what} must be (n, d) with n, d >= 1, got {arr.shape}")
-    out = np.ascontiguousarray(arr, dtype=dtype)
+    with np.errstate(over="ignore"):
+        out = np.ascontiguousarray(arr, dtype=dtype)
     if not np.isfinite(out).all():
-        raise NonFiniteInputError(f"{what} holds NaN or infinity")
+        raise NonFiniteInputError(f"{what} holds NaN or infinity (or overflows the dtype)")
     return out

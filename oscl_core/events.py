@@ -65,8 +65,11 @@ class InsertEvent:
     vertex : the id of the inserted vertex (its stream index).
     role : its role right after the insertion.
     center : its center (itself when it is a center).
-    moved : satellites that changed center, the ones a cluster dissolution moved included.
-    dissolved : centers that became satellites (Recluster, or a broken star in OSC).
+    moved : satellites that changed center — net over the insertion: one record per
+        vertex, from its center before the insertion to its center after it (a
+        Recluster cascade may have moved it twice), dissolution moves included.
+    dissolved : centers that became satellites (Recluster, or a broken star in OSC),
+        with the center they belong to after the insertion.
     promoted : vertices other than ``vertex`` that became centers (OSC only).
     queries : vertices the supervisor should now be asked to label, in order.
     selected : how many centers the insertion examined (the C++ ``center_check_num``).

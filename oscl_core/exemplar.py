@@ -341,21 +341,41 @@ class ExemplarClusterer(StreamGraph):
 
         # Every selected center but c_max has a marked-list entry; c_max only if it lost one.
         candidates = sorted({int(c) for c in selected if c != c_max} | ({c_max} & losers))
-        dissolved: list[Dissolved] = []
+        gone: list[int] = []
         for c in candidates:
             if len(self._sats[c]) + 1 < omega_t:
-                dissolved.append(self._dissolve(c, X, moves))
+                self._dissolve(c, X, moves)
+                gone.append(c)
         return InsertEvent(
             vertex=v,
             role=Role.CENTER,
             center=v,
-            moved=tuple(moves),
-            dissolved=tuple(dissolved),
+            moved=self._net_moves(moves, set(gone)),
+            dissolved=tuple(
+                Dissolved(c, int(self._center.a[c]), to_similarity(float(self._stored.a[c])))
+                for c in gone
+            ),
             queries=(v,),
             selected=n_selected,
         )
 
-    def _dissolve(self, c: int, X: NDArray[Any], moves: list[Move]) -> Dissolved:
+    def _net_moves(self, moves: list[Move], gone: set[int]) -> tuple[Move, ...]:
+        """One record per satellite: its center before the insertion → its center now.
+
+        A cascade can move a vertex twice (to a center that is dissolved later in the
+        same Recluster pass); a dissolved center is reported in ``dissolved``, not here.
+        """
+        first: dict[int, int] = {}
+        for m in moves:
+            first.setdefault(m.vertex, m.source)
+        out = []
+        for u, source in first.items():
+            target = int(self._center.a[u])
+            if u not in gone and target != source:
+                out.append(Move(u, source, target, to_similarity(float(self._stored.a[u]))))
+        return tuple(out)
+
+    def _dissolve(self, c: int, X: NDArray[Any], moves: list[Move]) -> None:
         """Recluster: c and all its satellites join the closest remaining center."""
         self._unmake_center(c)
         centers = self._centers
@@ -369,7 +389,6 @@ class ExemplarClusterer(StreamGraph):
             for u, du in zip(members, d_s.tolist(), strict=True):
                 self._attach(u, target, du)
                 moves.append(Move(u, c, target, to_similarity(du)))
-        return Dissolved(c, target, to_similarity(d_ct))
 
 
 def warm_up() -> None:

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from ._graph import Clusterer, StreamGraph
 from .events import InsertEvent
-from .exceptions import InvalidInputError, StateError
+from .exceptions import InvalidInputError, StateError, UnknownVertexError
 from .exemplar import ExemplarClusterer
 from .propagation import LabelPropagation, affinity_from_edges
 from .star import OnlineStarClustering
@@ -293,7 +293,7 @@ class Learner:
         for v in range(len(self)):
             try:
                 out.append(self.label(v))
-            except KeyError:
+            except UnknownVertexError:
                 out.append(PENDING)
         return out
 
@@ -333,7 +333,11 @@ class Learner:
         )
 
     def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
-        """Record a human label for ``vertex`` (a center, or a correction of any vertex)."""
+        """Record a human label for ``vertex`` (a center, or a correction of any vertex).
+
+        Returns every label change with center copy; with graph propagation nothing
+        (call :meth:`refresh` for the changes, it re-runs the propagation once).
+        """
         v = self.clusterer.check_vertex(vertex)
         value = _check_label(label)
         return self._set_human(v, value)
@@ -347,11 +351,14 @@ class Learner:
 
     def _set_human(self, v: int, value: str | None) -> tuple[LabelChange, ...]:
         if not self.propagation.incremental:
+            # Global propagation is lazy (STYLE 2): an answer only invalidates it; the
+            # next read re-runs it, and refresh() reports what changed since the last one.
             if value is None:
                 del self._human[v]
             else:
                 self._human[v] = value
-            return self.refresh()
+            self.propagation.invalidate(answers=True)
+            return ()
         affected = [v]
         if self.clusterer.center_of(v) == v:
             affected += self.clusterer.satellites(v)
@@ -385,7 +392,7 @@ class Learner:
         for u in sorted(old):
             try:
                 new = self.label(u)
-            except KeyError:
+            except UnknownVertexError:
                 new = PENDING
             if new != old[u]:
                 out.append(LabelChange(u, old[u], new))
@@ -403,7 +410,12 @@ class Learner:
 
     @classmethod
     def from_state(cls, state: Mapping[str, NDArray[Any]]) -> Learner:
-        """Rebuild a learner from :meth:`get_state` (``np.load(..., allow_pickle=False)`` works)."""
+        """Rebuild a learner from :meth:`get_state` (``np.load(..., allow_pickle=False)`` works).
+
+        The graph and the answers come back exactly. Graph propagation's scores are
+        a cache and are not saved: a reloaded learner re-runs propagation on its
+        first read, and its first :meth:`refresh` reports every label.
+        """
         sub = {k[len("clusterer.") :]: v for k, v in state.items() if k.startswith("clusterer.")}
         try:
             kind = _CLUSTERERS[str(sub["class"])]

@@ -112,7 +112,12 @@ class OnlineStarClustering(StreamGraph):
         :class:`~oscl_core.exemplar.ExemplarClusterer`.
     """
 
-    _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {"theta": Param(float)}
+    _allows_detached = True
+
+    # ϑ > 0: an edge's similarity is stored as δ = 1/s, and s ≤ 0 is "not similar at all"
+    _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {
+        "theta": Param(float, 0.0, low_open=True)
+    }
 
     def __init__(
         self,

@@ -97,13 +97,9 @@ def test_recluster_cascade_in_id_order() -> None:
     # Recluster candidates in id order: Z (size 4, kept), A (now size 1: joins its
     # closest center B at 2.5), then B (size 2 after receiving A: joins v at 1.5,
     # taking A along).
-    assert [(d.center, d.target) for d in e.dissolved] == [(1, 2), (2, 9)]
-    assert [(m.vertex, m.source, m.target) for m in e.moved] == [
-        (4, 1, 9),
-        (5, 1, 9),
-        (6, 2, 9),
-        (1, 2, 9),
-    ]
+    # Events are net: A passed through B but is reported as dissolved into v, where it is.
+    assert [(d.center, d.target) for d in e.dissolved] == [(1, 9), (2, 9)]
+    assert [(m.vertex, m.source, m.target) for m in e.moved] == [(4, 1, 9), (5, 1, 9), (6, 2, 9)]
     assert g.partition().tolist() == [0, 9, 9, 0, 9, 9, 9, 0, 0, 9]
     assert g.stored_similarity(1) == pytest.approx(1 / 4.0)  # re-measured to its new center
     assert g.stored_similarity(2) == pytest.approx(1 / 1.5)

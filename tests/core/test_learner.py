@@ -93,8 +93,11 @@ def test_graph_propagation_spreads_labels_over_the_osc_graph() -> None:
             lr.answer(v, "left" if x < 3 else "right")
     assert [lr.label(v).value for v in range(5)] == ["left"] * 3 + ["right"] * 2
     assert lr.label(1).source in ("human", "propagated")
-    changes = lr.answer(1, "middle")
+    lr.refresh()
+    assert lr.answer(1, "middle") == ()  # global propagation is lazy: no changes yet
+    changes = lr.refresh()  # … they come, once, from the refresh
     assert any(c.vertex == 1 and c.new == Label("middle", "human") for c in changes)
+    assert lr.refresh() == ()
 
 
 def test_graph_propagation_between_refreshes_uses_one_eq6_step() -> None:
@@ -131,3 +134,29 @@ def test_labels_of_a_state_with_human_label_out_of_range_are_refused() -> None:
     state["learner.human_label"] = np.array(["x"])
     with pytest.raises(StateError):
         Learner.from_state(state)
+
+
+def test_a_recluster_cascade_reports_the_dissolved_centers_old_labels() -> None:
+    # The cascade of test_exemplar_rules: A (1) passes through B (2) into v (9).
+    from tests.core.test_exemplar_rules import from_graph, make
+
+    g = from_graph(
+        make(3), [0.0, 10.0, 12.5, 0.5, 13.5, 13.6, 14.6, 0.6, 0.7], [0, 1, 2, 0, 1, 1, 2, 0, 0]
+    )
+    lr = Learner(g)
+    lr.answer(2, "b")  # B is labelled, A is not
+    ins = lr.insert([14.0])
+    changes = {c.vertex: (c.old, c.new) for c in ins.changes}
+    assert changes[6] == (Label("b", "propagated"), Label(None, "pending"))
+    assert 1 not in changes  # A was pending and is pending (its new center 9 is unanswered)
+    assert 2 not in changes  # B keeps its human label although it was dissolved
+    lr.answer(9, "v")
+    assert lr.label(1) == Label("v", "propagated")
+
+
+def test_osc_rejects_a_threshold_that_would_link_dissimilar_vertices() -> None:
+    from oscl_core import InvalidParameterError
+
+    for theta in (0.0, -0.5):
+        with pytest.raises(InvalidParameterError):
+            OnlineStarClustering(theta=theta)
