@@ -82,7 +82,9 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
     dictionaries = load_dictionaries(args.dictionaries, args.quiet)
     bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
-        compute_features(folder, dictionaries, target, progress=update)
+        compute_features(
+            folder, dictionaries, target, resolution_deg=args.resolution, progress=update
+        )
     return str(target)
 
 
@@ -243,6 +245,23 @@ def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_dictionaries(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--dictionaries",
+        help="HMP dictionaries (.npz from learn-dictionaries) for a dataset folder; "
+        "default: the generic set, learned once and cached",
+    )
+
+
+def _add_resolution(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=0.2,
+        help="LiDAR range-image resolution in degrees (default: the paper's 0.2)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="oscl",
@@ -263,9 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
         "features are computed first, into OUT/features.npz)",
     )
-    p.add_argument(
-        "--dictionaries", help="HMP dictionaries for a dataset folder (default: the generic set)"
-    )
+    _add_dictionaries(p)
+    _add_resolution(p)
     p.add_argument("--method", choices=("exemplar", "osc", "osc-lp"), default="exemplar")
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=0, help="seed of --shuffle")
@@ -301,9 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
         help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
         "features are computed first, into OUT/features.npz)",
     )
-    p.add_argument(
-        "--dictionaries", help="HMP dictionaries for a dataset folder (default: the generic set)"
-    )
+    _add_dictionaries(p)
+    _add_resolution(p)
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--sample", type=int, default=2000, help="number of sampled objects")
     p.add_argument("--seed", type=int, default=0)
@@ -320,18 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output .npz")
-    p.add_argument(
-        "--dictionaries",
-        help="HMP dictionaries (.npz from learn-dictionaries); "
-        "default: the generic set, learned once and cached",
-    )
+    _add_dictionaries(p)
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    p.add_argument(
-        "--resolution",
-        type=float,
-        default=0.2,
-        help="LiDAR range-image resolution in degrees (default: the paper's 0.2)",
-    )
+    _add_resolution(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_features)
 
@@ -352,12 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--layer2-per-image", type=int, default=50, help="layer-2 patches sampled per object"
     )
     p.add_argument("--max-objects", type=int, default=0, help="use at most N objects (0: all)")
-    p.add_argument(
-        "--resolution",
-        type=float,
-        default=0.2,
-        help="LiDAR range-image resolution in degrees (default: the paper's 0.2)",
-    )
+    _add_resolution(p)
     p.add_argument(
         "--atoms",
         type=int,
