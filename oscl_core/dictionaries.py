@@ -25,12 +25,12 @@ from .hmp import (
     ChannelDictionary,
     HMPConfig,
     HMPDictionaries,
+    encode,
     layer1_patches,
     layer2_patches,
     max_pool,
 )
 from .ksvd import learn_dictionary
-from .omp import batch_omp
 
 __all__ = ["DEFAULT_SIZES", "default_dictionaries", "learn_hmp_dictionaries", "synthetic_scenes"]
 
@@ -109,13 +109,16 @@ def learn_hmp_dictionaries(
         )
 
     # Layer 2, on the pooled codes of the layer-1 dictionaries just learned
+    grams = {c: D.T @ D for c, D in first.items()}
     second_samples: dict[str, list[NDArray[np.float64]]] = {}
     for item in passes():
         for channel, img in item.items():
             if channel not in first:
                 continue
             P, rows, cols = layer1_patches(img, cfg.patch)
-            codes = np.abs(batch_omp(first[channel], P, cfg.sparsity1)).astype(np.float32)
+            # exactly the layer-1 coding of extraction (hmp.encode), so that layer 2
+            # learns from the codes it will later see
+            codes = encode(P, first[channel], grams[channel], cfg.sparsity1)
             pooled = max_pool(codes.reshape(cols, rows, -1).transpose(1, 0, 2), cfg.pool)
             if min(pooled.shape[:2]) < cfg.patch2:
                 continue

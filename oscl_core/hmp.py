@@ -46,6 +46,7 @@ __all__ = [
     "HMPConfig",
     "HMPDictionaries",
     "channel_feature",
+    "encode",
     "layer1_patches",
     "layer2_patches",
     "max_pool",
