@@ -88,10 +88,3 @@ class InsertEvent:
     def ask(self) -> bool:
         """True when this insertion asks for at least one label."""
         return bool(self.queries)
-
-    def touched(self) -> set[int]:
-        """Every vertex whose role or center this insertion may have changed."""
-        out = {self.vertex, *(p.vertex for p in self.promoted)}
-        out.update(m.vertex for m in self.moved)
-        out.update(d.center for d in self.dissolved)
-        return out

@@ -37,7 +37,7 @@ Label(value=None, source='pending')
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -436,10 +436,3 @@ class Learner:
             raise StateError("a human label refers to a vertex out of range")
         learner._human = dict(zip(verts.tolist(), labs.tolist(), strict=True))
         return learner
-
-    def answer_many(self, answers: Iterable[tuple[int, str]]) -> tuple[LabelChange, ...]:
-        """Several answers in one call; the changes of all of them, in order."""
-        out: list[LabelChange] = []
-        for v, lab in answers:
-            out.extend(self.answer(v, lab))
-        return tuple(out)

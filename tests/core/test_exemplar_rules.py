@@ -104,6 +104,8 @@ def test_recluster_cascade_in_id_order() -> None:
     assert g.stored_similarity(1) == pytest.approx(1 / 4.0)  # re-measured to its new center
     assert g.stored_similarity(2) == pytest.approx(1 / 1.5)
     assert g.centers().tolist() == [0, 9]
+    assert [g.cluster_size(c) for c in (0, 9)] == [4, 6]
+    assert list(g.iter_clusters()) == [(0, [3, 7, 8]), (9, [1, 2, 4, 5, 6])]
 
 
 def test_ties_keep_both_centers_and_the_lowest_id_is_c_max() -> None:
