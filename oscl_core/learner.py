@@ -117,6 +117,10 @@ class Propagation(Protocol):
         """The propagated label of a vertex without a human label, or None."""
         ...
 
+    def derived_all(self, clusterer: Clusterer, human: Mapping[int, str]) -> list[str | None]:
+        """``derived`` for every vertex at once (None for a deleted one)."""
+        ...
+
     def invalidate(self, answers: bool = True) -> None:
         """The answers (``answers=True``) or only the graph changed."""
         ...
@@ -137,6 +141,9 @@ class CenterCopy:
 
     def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
         return human.get(clusterer.center_of(vertex))
+
+    def derived_all(self, clusterer: Clusterer, human: Mapping[int, str]) -> list[str | None]:
+        return [human.get(c) for c in clusterer.partition().tolist()]  # −1 (deleted): None
 
     def invalidate(self, answers: bool = True) -> None:
         return None
@@ -210,6 +217,15 @@ class GraphPropagation:
         assert isinstance(clusterer, StreamGraph)
         w = np.array([clusterer.stored_similarity(int(s)) for s in sats], dtype=np.float64)
         return affinity_from_edges(n, sats, part[sats], w)
+
+    def derived_all(self, clusterer: Clusterer, human: Mapping[int, str]) -> list[str | None]:
+        out: list[str | None] = []
+        for v in range(len(clusterer)):
+            try:
+                out.append(self.derived(clusterer, human, v))
+            except UnknownVertexError:  # a deleted OSC vertex
+                out.append(None)
+        return out
 
     def refresh(self, clusterer: Clusterer, human: Mapping[int, str]) -> None:
         """Run label propagation on the current graph and answers."""
@@ -289,12 +305,16 @@ class Learner:
 
     def labels(self) -> list[Label]:
         """``label(v)`` for every vertex, in id order (deleted OSC vertices are pending)."""
+        part = self.clusterer.partition().tolist()
+        derived = self.propagation.derived_all(self.clusterer, self._human)
         out = []
-        for v in range(len(self)):
-            try:
-                out.append(self.label(v))
-            except UnknownVertexError:
+        for v, (c, d) in enumerate(zip(part, derived, strict=True)):
+            if c < 0:
                 out.append(PENDING)
+            elif v in self._human:
+                out.append(Label(self._human[v], "human"))
+            else:
+                out.append(PENDING if d is None else Label(d, "propagated"))
         return out
 
     def human_labels(self) -> dict[int, str]:

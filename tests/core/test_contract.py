@@ -122,6 +122,7 @@ def test_state_round_trips_exactly(learner_factory, stream) -> None:
     loaded = Learner.from_state(lr.get_state())
     assert_same_state(snapshot(lr), snapshot(loaded))
     assert lr.labels() == loaded.labels()
+    assert lr.labels() == [lr.label(v) for v in range(len(lr))]
     for x in X[80:]:
         a, b = lr.insert(x), loaded.insert(x)
         assert a.event == b.event

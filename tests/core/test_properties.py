@@ -108,6 +108,7 @@ def test_learner_labels_follow_the_graph_and_humans_win(
             lr.answer(step, "corrected")
         human = lr.human_labels()
         part = lr.clusterer.partition()
+        assert lr.labels() == [lr.label(u) for u in range(len(lr))]
         for u in range(len(lr)):
             lab = lr.label(u)
             if u in human:
