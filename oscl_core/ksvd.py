@@ -155,48 +155,42 @@ def _approx_coefs(
         coef[s, e % T] = acc
 
 
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _residual(
+    X: Any, Dt: Any, support: Any, coef: Any, s: int, skip: int, row: Any
+) -> None:  # pragma: no cover - compiled
+    # row = x_s − Σ_{t: atom ≠ skip} Γ_{t,s} d_t  (skip = −1: the whole code)
+    x = X[s]
+    for q in range(x.shape[0]):
+        row[q] = x[q]
+    for t in range(support.shape[1]):
+        a = support[s, t]
+        if a < 0:
+            break
+        if a != skip:
+            g = coef[s, t]
+            d = Dt[a]
+            for q in range(row.shape[0]):
+                row[q] -= g * d[q]
+
+
 @numba.njit(fastmath=_FASTMATH, cache=True)
 def _residual_rows(
     X: Any, Dt: Any, support: Any, coef: Any, ent: Any, skip: int, E: Any
 ) -> None:  # pragma: no cover - compiled
-    # E[i] = x_s − Σ_{t: atom ≠ skip} Γ_{t,s} d_t for the signal s of entry i.
+    # E[i]: the residual without atom ``skip`` of the signal of entry i.
     T = support.shape[1]
     for i in range(ent.shape[0]):
-        s = ent[i] // T
-        x = X[s]
-        row = E[i]
-        for q in range(x.shape[0]):
-            row[q] = x[q]
-        for t in range(T):
-            a = support[s, t]
-            if a < 0:
-                break
-            if a != skip:
-                g = coef[s, t]
-                d = Dt[a]
-                for q in range(row.shape[0]):
-                    row[q] -= g * d[q]
+        _residual(X, Dt, support, coef, ent[i] // T, skip, E[i])
 
 
 @numba.njit(fastmath=_FASTMATH, cache=True)
 def _squared_errors(
     X: Any, Dt: Any, support: Any, coef: Any, rows: Any, out: Any
 ) -> None:  # pragma: no cover - compiled
-    T = support.shape[1]
     res = np.empty(X.shape[1])
     for i in range(rows.shape[0]):
-        s = rows[i]
-        x = X[s]
-        for q in range(x.shape[0]):
-            res[q] = x[q]
-        for t in range(T):
-            a = support[s, t]
-            if a < 0:
-                break
-            g = coef[s, t]
-            d = Dt[a]
-            for q in range(res.shape[0]):
-                res[q] -= g * d[q]
+        _residual(X, Dt, support, coef, rows[i], -1, res)
         acc = 0.0
         for q in range(res.shape[0]):
             acc += res[q] * res[q]

@@ -98,19 +98,13 @@ def _plots(result: ExperimentResult, out: Path) -> list[Path]:
     ax.set(xlabel="inserted objects", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
-    paths.append(out / "fig5_quality.png")
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(fig, out / "fig5_quality.png"))
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ax.plot(n, [c["queries"] for c in result.curves], color="#c0392b")
     ax.set(xlabel="inserted objects", ylabel="cumulative label queries", title=title)
     ax.grid(alpha=0.3)
-    paths.append(out / "fig6_queries.png")
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(fig, out / "fig6_queries.png"))
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ms = result.insert_seconds * 1e3
@@ -120,8 +114,14 @@ def _plots(result: ExperimentResult, out: Path) -> list[Path]:
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
-    paths.append(out / "fig7_insertion_time.png")
-    fig.tight_layout()
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save(fig, out / "fig7_insertion_time.png"))
     return paths
+
+
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
