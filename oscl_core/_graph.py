@@ -174,6 +174,14 @@ class StreamGraph:
             raise InvalidInputError(f"vertex {v} is a center; it has no stored similarity")
         return to_similarity(float(self._stored.a[v]))
 
+    def stored_delta(self, vertex: int) -> float:
+        """The dissimilarity δ = 1/s the clusterer stored for ``vertex`` (NaN for a center).
+
+        This is the exact float64 that :meth:`get_state` saves (``1/stored_similarity``
+        may differ from it in the last bit), for stores that persist the graph row by row.
+        """
+        return float(self._stored.a[self.check_vertex(vertex)])
+
     def queried(self) -> NDArray[np.bool_]:
         """``queried()[v]`` is True if a label query was ever raised for vertex ``v``."""
         return self._queried.a.copy()

@@ -1,0 +1,100 @@
+"""The dependency vocabulary of the routes: the app's services and who is calling."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from starlette.requests import HTTPConnection
+
+from ..db.repository import Repository
+from ..errors import AuthError, Forbidden
+from ..security import Principal, same_digest
+from ..services.auth import AuthService
+from ..services.features import FeatureService
+from ..services.notifier import Hub
+from ..services.writer import Writer
+from ..settings import Settings
+
+__all__ = [
+    "SESSION_COOKIE",
+    "Admin",
+    "Robot",
+    "Services",
+    "SignedIn",
+    "Supervisor",
+    "authenticate",
+    "get_services",
+]
+
+SESSION_COOKIE = "oscl_session"
+CSRF_COOKIE = "oscl_csrf"
+CSRF_HEADER = "x-csrf-token"
+_SAFE = {"GET", "HEAD", "OPTIONS"}
+
+
+@dataclass
+class ServiceState:
+    """The long-lived objects built in the lifespan and kept on ``app.state.oscl``."""
+
+    settings: Settings
+    repo: Repository
+    auth: AuthService
+    writer: Writer
+    features: FeatureService
+    hub: Hub
+
+
+def get_services(conn: HTTPConnection) -> ServiceState:
+    state: ServiceState = conn.app.state.oscl
+    return state
+
+
+Services = Annotated[ServiceState, Depends(get_services)]
+
+
+def authenticate(conn: HTTPConnection, method: str) -> Principal:
+    """The caller of a request or WebSocket handshake; raises :class:`AuthError`.
+
+    Robots send ``X-API-Key``; supervisors ``Authorization: Bearer``; browsers the
+    session cookie, with the CSRF token in ``X-CSRF-Token`` on unsafe methods.
+    """
+    svc = get_services(conn)
+    key = conn.headers.get("x-api-key")
+    if key:
+        return svc.auth.robot(key)
+    authz = conn.headers.get("authorization")
+    if authz:
+        scheme, _, token = authz.partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            raise AuthError("the Authorization header must be 'Bearer <token>'")
+        return svc.auth.user(token.strip(), "bearer")[0]
+    session = conn.cookies.get(SESSION_COOKIE)
+    if session:
+        principal, csrf_hash = svc.auth.user(session, "session")
+        if method not in _SAFE:
+            sent = conn.headers.get(CSRF_HEADER) or ""
+            if not csrf_hash or not sent or not same_digest(sent, csrf_hash):
+                raise Forbidden("missing or wrong X-CSRF-Token for a cookie-authenticated request")
+        return principal
+    raise AuthError("sign in: send X-API-Key (robots) or Authorization: Bearer (supervisors)")
+
+
+def require(*roles: str) -> Callable[[Request], Principal]:
+    def dependency(request: Request) -> Principal:
+        principal = authenticate(request, request.method)
+        if principal.role not in roles:
+            raise Forbidden(
+                f"this route is for {' or '.join(roles)}; you are signed in as {principal.role}"
+            )
+        return principal
+
+    return dependency
+
+
+SignedIn = Annotated[Principal, Depends(require("admin", "supervisor", "robot"))]
+Robot = Annotated[Principal, Depends(require("robot", "admin"))]
+Supervisor = Annotated[Principal, Depends(require("supervisor", "admin"))]
+Admin = Annotated[Principal, Depends(require("admin"))]

@@ -1,0 +1,81 @@
+"""Accounts and robot keys (admin only); the CLI's ``oscl users`` / ``oscl keys`` do the same."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+
+from ...db.repository import aware
+from ...errors import NotFound
+from ..deps import Admin, Services
+from ..schemas import KeyCreate, KeyCreated, KeyPublic, UserCreate, UserPublic
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api/v1", tags=["admin"])
+
+
+def _iso(t: Any) -> str | None:
+    return None if t is None else aware(t).isoformat()  # type: ignore[union-attr]
+
+
+@router.get("/users")
+def list_users(svc: Services, who: Admin) -> dict[str, Any]:
+    users = [
+        UserPublic(**{**u, "created_at": _iso(u["created_at"])}) for u in svc.repo.list_users()
+    ]
+    return {"data": users, "count": len(users)}
+
+
+@router.post("/users", status_code=201)
+def add_user(body: UserCreate, svc: Services, who: Admin) -> UserPublic:
+    svc.auth.add_user(body.name, body.role, body.password)
+    u = svc.repo.user_by_name(body.name)
+    assert u is not None
+    return UserPublic(
+        id=u["id"],
+        name=u["name"],
+        role=u["role"],
+        disabled=u["disabled"],
+        created_at=_iso(u["created_at"]) or "",
+    )
+
+
+@router.post("/users/{user_id}/disable", status_code=204)
+def disable_user(user_id: int, svc: Services, who: Admin) -> Response:
+    """Disable an account and sign out all its tokens and sessions."""
+    if not svc.repo.set_user_disabled(user_id, True):
+        raise NotFound(f"no user {user_id}")
+    return Response(status_code=204)
+
+
+@router.get("/keys")
+def list_keys(svc: Services, who: Admin) -> dict[str, Any]:
+    keys = [
+        KeyPublic(**{**k, "created_at": _iso(k["created_at"]), "revoked_at": _iso(k["revoked_at"])})
+        for k in svc.repo.list_keys()
+    ]
+    return {"data": keys, "count": len(keys)}
+
+
+@router.post("/keys", status_code=201)
+def add_key(body: KeyCreate, svc: Services, who: Admin) -> KeyCreated:
+    """Create a robot key. The response is the only time the key is shown."""
+    key_id, key = svc.auth.add_key(body.name)
+    row = next(k for k in svc.repo.list_keys() if k["id"] == key_id)
+    return KeyCreated(
+        id=key_id,
+        name=body.name,
+        prefix=row["prefix"],
+        key=key,
+        created_at=_iso(row["created_at"]) or "",
+        revoked_at=None,
+    )
+
+
+@router.delete("/keys/{key_id}", status_code=204)
+def revoke_key(key_id: int, svc: Services, who: Admin) -> Response:
+    if not svc.repo.revoke_key(key_id):
+        raise NotFound(f"no active key {key_id}")
+    return Response(status_code=204)

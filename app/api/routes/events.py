@@ -1,0 +1,106 @@
+"""``WS /api/v1/events``: committed events, live, with replay from the event log.
+
+A client that connects with ``?after=<id>`` first gets every logged event with a
+larger id, then a ``{"type": "ready", "last_event_id": N}`` message, then live
+events; ids only grow, so a client that keeps the last id it saw and reconnects
+with it misses nothing and sees nothing twice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from starlette.concurrency import run_in_threadpool
+
+from ...errors import ServiceError
+from ..deps import authenticate, get_services
+
+__all__ = ["router"]
+
+router = APIRouter(tags=["events"])
+log = logging.getLogger("oscl.events")
+REPLAY_PAGE = 1000
+SEND_TIMEOUT_S = 10.0
+
+
+def _same_origin(ws: WebSocket) -> bool:
+    """A cookie-authenticated socket must come from our own pages (no cross-site hijack)."""
+    origin = ws.headers.get("origin")
+    if origin is None:
+        return True
+    return urlsplit(origin).netloc == ws.headers.get("host")
+
+
+async def _send(ws: WebSocket, event: dict[str, Any]) -> None:
+    text = json.dumps(event, separators=(",", ":"))
+    await asyncio.wait_for(ws.send_text(text), SEND_TIMEOUT_S)
+
+
+@router.websocket("/api/v1/events")
+async def events(
+    ws: WebSocket,
+    after: int | None = Query(None, ge=0, description="replay logged events after this id"),
+    stream: str | None = Query(None, description="only this stream's events"),
+) -> None:
+    svc = get_services(ws)
+    try:
+        who = await run_in_threadpool(authenticate, ws, "GET")
+    except ServiceError as exc:
+        await ws.close(code=1008, reason=str(exc)[:120])
+        return
+    if who.via == "cookie" and not _same_origin(ws):
+        await ws.close(code=1008, reason="cross-origin WebSocket refused")
+        return
+    await ws.accept()
+    sub = svc.hub.subscribe(stream)
+    last = -1
+    try:
+        if after is not None:
+            last = after
+            while True:
+                rows = await run_in_threadpool(svc.repo.events_after, last, REPLAY_PAGE, stream)
+                for e in rows:
+                    await _send(ws, e)
+                if rows:
+                    last = rows[-1]["id"]
+                if len(rows) < REPLAY_PAGE:
+                    break
+        await ws.send_json({"type": "ready", "last_event_id": last if last >= 0 else None})
+        closed = asyncio.create_task(_until_closed(ws))
+        overflow = asyncio.create_task(sub.overflowed.wait())
+        try:
+            while True:
+                get = asyncio.create_task(sub.queue.get())
+                done, _ = await asyncio.wait(
+                    {get, closed, overflow}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if get not in done:
+                    get.cancel()
+                    if overflow in done:
+                        await ws.close(code=1013, reason=f"too slow; reconnect with ?after={last}")
+                    return
+                e = get.result()
+                if e["id"] > last:
+                    await _send(ws, e)
+                    last = e["id"]
+        finally:
+            closed.cancel()
+            overflow.cancel()
+    except (WebSocketDisconnect, TimeoutError, RuntimeError):
+        return
+    finally:
+        svc.hub.unsubscribe(sub)
+
+
+async def _until_closed(ws: WebSocket) -> None:
+    """Read (and ignore) what the client sends, until it goes away."""
+    try:
+        while True:
+            await ws.receive_text()
+    except (WebSocketDisconnect, RuntimeError):
+        return

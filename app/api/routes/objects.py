@@ -1,0 +1,233 @@
+"""Objects: robots post them; anyone signed in reads them; supervisors relabel them."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import functools
+import io
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from oscl_core.exceptions import InvalidInputError
+from oscl_core.readers import read_rgbd_arrays
+
+from ...db.repository import aware
+from ...errors import NotFound, PayloadTooLarge
+from ...services.writer import NewObject
+from ..deps import Robot, Services, ServiceState, SignedIn, Supervisor
+from ..schemas import (
+    LabelCreate,
+    LabelPublic,
+    ObjectBatchCreate,
+    ObjectCreate,
+    ObjectPublic,
+    ObjectsPublic,
+)
+
+__all__ = ["object_public", "router"]
+
+router = APIRouter(prefix="/api/v1/objects", tags=["objects"])
+
+_ONE = {"content": {"application/json": {"schema": ObjectCreate.model_json_schema()}}}
+_MANY = {
+    "content": {
+        "application/json": {
+            "schema": {
+                "type": "object",
+                "required": ["objects"],
+                "additionalProperties": False,
+                "properties": {
+                    "objects": {
+                        "type": "array",
+                        "minItems": 1,
+                        "items": ObjectCreate.model_json_schema(),
+                    }
+                },
+            }
+        }
+    },
+    "required": True,
+}
+_ONE["required"] = True  # type: ignore[assignment]
+
+
+def object_public(row: dict[str, Any], media: list[str] | None = None) -> ObjectPublic:
+    suggested = None
+    if row["label_source"] == "pending" and row.get("suggested_label") is not None:
+        suggested = {
+            "label": row["suggested_label"],
+            "similarity": row["suggested_similarity"],
+            "from_object": row["suggested_from"],
+        }
+    return ObjectPublic(
+        id=row["id"],
+        stream=row["stream"],
+        vertex=row["vertex"],
+        kind=row["kind"],
+        role="center" if row["role"] == 1 else "satellite",
+        cluster=row["center_id"],
+        label=row["label"],
+        label_source=row["label_source"],
+        suggested=suggested,
+        query_id=row.get("query_id"),
+        source_ref=row["source_ref"],
+        ground_truth=row["ground_truth"],
+        media=media or [],
+        created_at=aware(row["created_at"]).isoformat(),  # type: ignore[union-attr]
+    )
+
+
+def _b64(name: str, text: str) -> bytes:
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise InvalidInputError(f"'{name}' is not valid base64: {exc}") from exc
+
+
+def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObject:
+    """Decode and check one payload (request thread); start its features (workers)."""
+    s = svc.settings
+    at = "" if index is None else f"object {index}: "
+    meta = functools.partial(
+        NewObject, stream=body.stream, source_ref=body.source_ref, ground_truth=body.ground_truth
+    )
+    if body.features is not None:
+        if len(body.features) > s.max_dim:
+            raise PayloadTooLarge(f"{at}{len(body.features)} features; the limit is {s.max_dim}")
+        return meta(vector=np.asarray(body.features, dtype=np.float64))
+    if body.points is not None:
+        if len(body.points) > s.max_points:
+            raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {s.max_points}")
+        pts = np.asarray(body.points, dtype=np.float32)
+        buf = io.BytesIO()
+        np.save(buf, pts, allow_pickle=False)
+        return meta(
+            vector=svc.features.lidar(pts),
+            kind="points",
+            media=[("points", "application/x-npy", buf.getvalue())],
+        )
+    assert body.rgb is not None
+    assert body.depth is not None
+    rgb, depth = _b64("rgb", body.rgb), _b64("depth", body.depth)
+    mask = None if body.mask is None else _b64("mask", body.mask)
+    try:
+        crop = read_rgbd_arrays(rgb, depth, mask, max_pixels=s.max_image_pixels, loc=body.loc)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{at}{exc}") from exc
+    media = [("rgb", "image/png", rgb), ("depth", "image/png", depth)]
+    if mask is not None:
+        media.append(("mask", "image/png", mask))
+    return meta(vector=svc.features.rgbd(crop.rgb, crop.depth, crop.loc), kind="rgbd", media=media)
+
+
+def _parse(model: type[Any], raw: bytes) -> Any:
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from exc
+
+
+async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, Any]]:
+    result: list[dict[str, Any]] = await asyncio.wrap_future(svc.writer.insert(items))
+    return result
+
+
+@router.post("", status_code=201, openapi_extra={"requestBody": _ONE})
+async def create_object(request: Request, svc: Services, robot: Robot) -> ObjectPublic:
+    """Ingest one object; answered once it is durably stored, with its label if known."""
+    raw = await request.body()
+    body = await run_in_threadpool(_parse, ObjectCreate, raw)
+    item = await run_in_threadpool(_prepare, body, svc, None)
+    [rec] = await _insert(svc, [item])
+    return ObjectPublic(**rec, media=[m[0] for m in item.media], ground_truth=body.ground_truth)
+
+
+@router.post("/batch", status_code=201, openapi_extra={"requestBody": _MANY})
+async def create_objects(request: Request, svc: Services, robot: Robot) -> ObjectsPublic:
+    """Ingest many objects in order, all or none (at most ``OSCL_MAX_BATCH``)."""
+    raw = await request.body()
+    body: ObjectBatchCreate = await run_in_threadpool(_parse, ObjectBatchCreate, raw)
+    if len(body.objects) > svc.settings.max_batch:
+        raise PayloadTooLarge(
+            f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
+        )
+    items = await run_in_threadpool(
+        lambda: [_prepare(o, svc, i) for i, o in enumerate(body.objects)]
+    )
+    recs = await _insert(svc, items)
+    data = [
+        ObjectPublic(**r, media=[m[0] for m in it.media], ground_truth=o.ground_truth)
+        for r, it, o in zip(recs, items, body.objects, strict=True)
+    ]
+    return ObjectsPublic(data=data, count=len(data))
+
+
+@router.get("")
+def list_objects(
+    svc: Services,
+    who: SignedIn,
+    stream: str | None = None,
+    after: int = Query(0, ge=0, description="return objects with a larger id"),
+    limit: int = Query(100, ge=1, le=1000),
+    label_source: str | None = Query(None, pattern="^(human|propagated|pending)$"),
+) -> ObjectsPublic:
+    rows = svc.repo.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
+    return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))
+
+
+def _existing(svc: ServiceState, object_id: int) -> dict[str, Any]:
+    row = svc.repo.get_object(object_id)
+    if row is None:
+        raise NotFound(f"no object {object_id}")
+    return row
+
+
+@router.get("/{object_id}")
+def get_object(object_id: int, svc: Services, who: SignedIn) -> ObjectPublic:
+    """One object, its current label (and a guess while it is pending) and its cluster."""
+    row = _existing(svc, object_id)
+    return object_public(row, svc.repo.media_names(object_id))
+
+
+@router.get("/{object_id}/cluster")
+def get_cluster(
+    object_id: int,
+    svc: Services,
+    who: SignedIn,
+    after: int = Query(0, ge=0),
+    limit: int = Query(100, ge=1, le=1000),
+) -> ObjectsPublic:
+    """The members of the object's cluster (its center first if ``after`` is 0)."""
+    center = _existing(svc, object_id)["center_id"]
+    rows = svc.repo.cluster_members(center, limit, after)
+    return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))
+
+
+@router.get("/{object_id}/media/{name}")
+def get_media(object_id: int, name: str, svc: Services, who: SignedIn) -> Response:
+    """What the robot sent: ``rgb``, ``depth``, ``mask`` (PNG) or ``points`` (.npy)."""
+    found = svc.repo.get_media(object_id, name)
+    if found is None:
+        raise NotFound(f"object {object_id} has no {name!r} media")
+    return Response(found[1], media_type=found[0], headers={"Cache-Control": "max-age=86400"})
+
+
+@router.post("/{object_id}/label")
+async def relabel(object_id: int, body: LabelCreate, svc: Services, who: Supervisor) -> LabelPublic:
+    """A human label for any object (a correction); its satellites follow if it is a center."""
+    result = await asyncio.wrap_future(svc.writer.set_label(object_id, body.label, who.id))
+    return LabelPublic(**result)
+
+
+@router.delete("/{object_id}/label")
+async def undo_label(object_id: int, svc: Services, who: Supervisor) -> LabelPublic:
+    """Withdraw the human label (undo); a center's question goes back to the queue."""
+    result = await asyncio.wrap_future(svc.writer.set_label(object_id, None, who.id))
+    return LabelPublic(**result)

@@ -1,0 +1,206 @@
+"""API schemas (pydantic), separate from the tables: ``XCreate`` in, ``XPublic`` out."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+__all__ = [
+    "AnswerCreate",
+    "AnswerPublic",
+    "KeyCreate",
+    "KeyCreated",
+    "KeyPublic",
+    "LabelCreate",
+    "ObjectBatchCreate",
+    "ObjectCreate",
+    "ObjectPublic",
+    "ObjectsPublic",
+    "QueriesPublic",
+    "QueryPublic",
+    "StatsPublic",
+    "Suggestion",
+    "TokenPublic",
+    "UserCreate",
+    "UserPublic",
+]
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+LabelText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
+StreamName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.:-]{1,100}$")]
+Ref = Annotated[str, StringConstraints(max_length=200)]
+Base64 = Annotated[str, StringConstraints(min_length=1)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ObjectCreate(_Strict):
+    """One segmented object: exactly one of ``features``, ``rgb`` + ``depth``, ``points``."""
+
+    features: list[FiniteFloat] | None = Field(None, min_length=1)
+    rgb: Base64 | None = Field(None, description="base64 8-bit RGB PNG crop")
+    depth: Base64 | None = Field(None, description="base64 16-bit PNG crop, millimetres")
+    mask: Base64 | None = Field(None, description="base64 PNG, non-zero on the object")
+    loc: tuple[int, int] | None = Field(
+        None, description="0-based (row, column) of the crop's top-left pixel in the frame"
+    )
+    points: list[list[FiniteFloat]] | None = Field(
+        None, min_length=1, description="n × 3 (x, y, z) or n × 4 (x, y, z, intensity)"
+    )
+    stream: StreamName = "default"
+    source_ref: Ref | None = Field(None, description="the robot's own id for the object")
+    ground_truth: Ref | None = Field(None, description="kept for evaluation, never learned from")
+
+    @model_validator(mode="after")
+    def _one_payload(self) -> ObjectCreate:
+        kinds = [
+            k
+            for k, given in (
+                ("features", self.features is not None),
+                ("rgb/depth", self.rgb is not None or self.depth is not None),
+                ("points", self.points is not None),
+            )
+            if given
+        ]
+        if len(kinds) != 1:
+            raise ValueError(
+                "send exactly one payload: 'features', 'rgb' + 'depth', or 'points' "
+                f"(got {', '.join(kinds) if kinds else 'none'})"
+            )
+        if kinds[0] == "rgb/depth" and (self.rgb is None or self.depth is None):
+            raise ValueError("an RGB-D crop needs both 'rgb' and 'depth'")
+        if (self.mask is not None or self.loc is not None) and kinds[0] != "rgb/depth":
+            raise ValueError("'mask' and 'loc' belong to an RGB-D crop")
+        if self.points is not None:
+            widths = {len(p) for p in self.points}
+            if not widths <= {3, 4} or len(widths) != 1:
+                raise ValueError("'points' must be n × 3 or n × 4 (every row the same length)")
+        return self
+
+    @property
+    def kind(self) -> Literal["features", "rgbd", "points"]:
+        if self.features is not None:
+            return "features"
+        return "points" if self.points is not None else "rgbd"
+
+
+class ObjectBatchCreate(_Strict):
+    objects: list[ObjectCreate] = Field(min_length=1)
+
+
+class Suggestion(BaseModel):
+    """A guess (the label of the most similar answered center), never counted as a label."""
+
+    label: str
+    similarity: float | None
+    from_object: int
+
+
+class ObjectPublic(BaseModel):
+    id: int
+    stream: str
+    vertex: int
+    kind: str
+    role: Literal["center", "satellite"]
+    cluster: int = Field(description="object id of its center")
+    label: str | None
+    label_source: Literal["human", "propagated", "pending"]
+    suggested: Suggestion | None = None
+    query_id: int | None = Field(None, description="the label query this object raised")
+    source_ref: str | None = None
+    ground_truth: str | None = None
+    media: list[str] = Field(default_factory=list, description="names under /media/{name}")
+    created_at: str
+
+
+class ObjectsPublic(BaseModel):
+    data: list[ObjectPublic]
+    count: int
+
+
+class QueryPublic(BaseModel):
+    id: int
+    stream: str
+    object_id: int = Field(description="the center this query asks about")
+    status: Literal["pending", "answered", "withdrawn"]
+    cluster_size: int = Field(description="members without a human label (the query's value)")
+    suggested: Suggestion | None = None
+    leased_by: str | None = None
+    lease_expires_at: str | None = None
+    answer: str | None = None
+    answered_by: str | None = None
+    answered_at: str | None = None
+    created_at: str | None = None
+
+
+class QueriesPublic(BaseModel):
+    data: list[QueryPublic]
+    count: int
+
+
+class AnswerCreate(_Strict):
+    label: LabelText
+
+
+class LabelCreate(_Strict):
+    label: LabelText
+
+
+class AnswerPublic(BaseModel):
+    query: QueryPublic
+    changed: int = Field(description="how many objects' labels changed")
+
+
+class LabelPublic(BaseModel):
+    object: dict[str, object]
+    changed: int
+
+
+class StatsPublic(BaseModel):
+    objects: int
+    clusters: int
+    streams: int
+    queries: dict[str, int]
+    labels: dict[str, int]
+    last_event_id: int
+    writer_backlog: int
+    websocket_clients: int
+
+
+class TokenPublic(BaseModel):
+    access_token: str
+    token_type: Literal["bearer"] = "bearer"
+    expires_at: str
+
+
+class UserCreate(_Strict):
+    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.@-]{1,100}$")]
+    role: Literal["admin", "supervisor"]
+    password: Annotated[str, StringConstraints(min_length=8, max_length=1000)]
+
+
+class UserPublic(BaseModel):
+    id: int
+    name: str
+    role: str
+    disabled: bool
+    created_at: str
+
+
+class KeyCreate(_Strict):
+    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.@-]{1,100}$")]
+
+
+class KeyPublic(BaseModel):
+    id: int
+    name: str
+    prefix: str
+    created_at: str
+    revoked_at: str | None
+
+
+class KeyCreated(KeyPublic):
+    key: str = Field(description="shown once; only its hash is stored")

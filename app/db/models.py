@@ -1,0 +1,193 @@
+"""The tables (SQLAlchemy 2 declarative). API schemas live in ``app.api.schemas``.
+
+The persisted graph is the source of truth: ``objects`` holds each vertex's role,
+center and stored dissimilarity, ``features`` its vector, and together they rebuild
+the clusterer exactly (``StreamGraph.from_state``) without re-running insertions.
+Ids are assigned by the single writer (``app.services.engine``), not by the
+database, so that a batch of rows is written in one ``executemany``.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import (
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+__all__ = [
+    "Answer",
+    "ApiKey",
+    "Base",
+    "Event",
+    "Feature",
+    "Media",
+    "Object",
+    "Query",
+    "Stream",
+    "Token",
+    "User",
+]
+
+# BIGINT on PostgreSQL, INTEGER (the rowid alias) on SQLite.
+Id = BigInteger().with_variant(Integer(), "sqlite")
+
+_NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=_NAMING)
+
+
+class Stream(Base):
+    """One object stream: one clusterer, its parameters, the dimension of its vectors."""
+
+    __tablename__ = "streams"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    params: Mapped[str] = mapped_column(Text)  # JSON: the clusterer's get_params()
+    dim: Mapped[int | None] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class Object(Base):
+    """A posted object = a vertex of its stream's graph, with its current label."""
+
+    __tablename__ = "objects"
+    __table_args__ = (
+        UniqueConstraint("stream_id", "vertex", name="uq_objects_stream_vertex"),
+        Index("ix_objects_center", "center_id"),
+    )
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
+    vertex: Mapped[int] = mapped_column(Integer)  # insertion index within the stream
+    kind: Mapped[str] = mapped_column(String(16))  # features | rgbd | points
+    role: Mapped[int] = mapped_column(Integer)  # oscl_core.events.Role
+    center_id: Mapped[int] = mapped_column(Id)  # object id of its center (itself if a center)
+    # δ = 1/s to its center as the clusterer stored it (NULL for a center).
+    stored_delta: Mapped[float | None] = mapped_column(Float(precision=53))
+    queried: Mapped[bool] = mapped_column(Boolean, default=False)
+    label: Mapped[str | None] = mapped_column(String(200))
+    label_source: Mapped[str] = mapped_column(String(16))  # human | propagated | pending
+    labelled_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    source_ref: Mapped[str | None] = mapped_column(String(200))
+    ground_truth: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class Feature(Base):
+    """An object's feature vector (raw little-endian bytes of ``dtype``)."""
+
+    __tablename__ = "features"
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), primary_key=True)
+    dtype: Mapped[str] = mapped_column(String(16))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class Media(Base):
+    """What the robot sent besides the vector (PNG crops, points), for the supervisor's view."""
+
+    __tablename__ = "media"
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), primary_key=True)
+    name: Mapped[str] = mapped_column(String(16), primary_key=True)  # rgb | depth | mask | points
+    content_type: Mapped[str] = mapped_column(String(64))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class Query(Base):
+    """A label query about a center; most valuable (largest unlabelled cluster) first."""
+
+    __tablename__ = "queries"
+    __table_args__ = (Index("ix_queries_queue", "status", "cluster_size"),)
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), index=True)
+    status: Mapped[str] = mapped_column(String(16))  # pending | answered | withdrawn
+    cluster_size: Mapped[int] = mapped_column(Integer)
+    suggested_label: Mapped[str | None] = mapped_column(String(200))
+    suggested_similarity: Mapped[float | None] = mapped_column(Float(precision=53))
+    suggested_from: Mapped[int | None] = mapped_column(Id)  # object id of that center
+    leased_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    answer: Mapped[str | None] = mapped_column(String(200))
+    answered_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class Answer(Base):
+    """Append-only record of every human input: answers, relabels and undos."""
+
+    __tablename__ = "answers"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), index=True)
+    query_id: Mapped[int | None] = mapped_column(ForeignKey("queries.id"))
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    action: Mapped[str] = mapped_column(String(16))  # answer | relabel | undo
+    label: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class User(Base):
+    __tablename__ = "users"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    role: Mapped[str] = mapped_column(String(16))  # admin | supervisor
+    password_hash: Mapped[str] = mapped_column(String(200))
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class ApiKey(Base):
+    """A robot's key; only its SHA-256 is stored (keys are 256-bit random strings)."""
+
+    __tablename__ = "api_keys"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100))
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    prefix: Mapped[str] = mapped_column(String(16))  # first characters, to tell keys apart
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Token(Base):
+    """A supervisor's bearer token or browser session; only its SHA-256 is stored."""
+
+    __tablename__ = "tokens"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    kind: Mapped[str] = mapped_column(String(16))  # bearer | session
+    csrf_hash: Mapped[str | None] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Event(Base):
+    """The append-only event log; its ids are the WebSocket event ids."""
+
+    __tablename__ = "events"
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    stream_id: Mapped[int | None] = mapped_column(ForeignKey("streams.id"))
+    type: Mapped[str] = mapped_column(String(32))
+    data: Mapped[str] = mapped_column(Text)  # JSON
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))

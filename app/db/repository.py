@@ -1,0 +1,578 @@
+"""All SQL of the service (STYLE 9): reads for the routes, bulk writes for the writer.
+
+Reads open their own short connections (WAL lets them run beside the writer).
+Writes of the learning loop happen only in :meth:`Repository.write`, called by the
+single writer thread with everything one group commit changes.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import Connection, Engine, Table, bindparam, func, insert, select, update
+from sqlalchemy.exc import IntegrityError
+
+from ..errors import Conflict
+from .models import Answer, ApiKey, Event, Feature, Media, Object, Query, Stream, Token, User
+
+__all__ = ["GraphRows", "Repository", "WriteSet", "utcnow"]
+
+objects_t: Table = Object.__table__  # type: ignore[assignment]
+features_t: Table = Feature.__table__  # type: ignore[assignment]
+media_t: Table = Media.__table__  # type: ignore[assignment]
+queries_t: Table = Query.__table__  # type: ignore[assignment]
+answers_t: Table = Answer.__table__  # type: ignore[assignment]
+events_t: Table = Event.__table__  # type: ignore[assignment]
+streams_t: Table = Stream.__table__  # type: ignore[assignment]
+users_t: Table = User.__table__  # type: ignore[assignment]
+keys_t: Table = ApiKey.__table__  # type: ignore[assignment]
+tokens_t: Table = Token.__table__  # type: ignore[assignment]
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def aware(t: datetime | None) -> datetime | None:
+    """SQLite returns naive datetimes; every stored time is UTC."""
+    if t is None or t.tzinfo is not None:
+        return t
+    return t.replace(tzinfo=UTC)
+
+
+@dataclass
+class WriteSet:
+    """Everything one group commit writes, staged by the writer in memory.
+
+    Updates are merged per row id (the last value of each column wins), so a
+    vertex moved twice in one batch is written once.
+    """
+
+    streams: list[dict[str, Any]] = field(default_factory=list)
+    stream_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
+    objects: list[dict[str, Any]] = field(default_factory=list)
+    features: list[dict[str, Any]] = field(default_factory=list)
+    media: list[dict[str, Any]] = field(default_factory=list)
+    object_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
+    queries: list[dict[str, Any]] = field(default_factory=list)
+    query_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
+    answers: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    def update_object(self, object_id: int, **values: Any) -> None:
+        self.object_updates.setdefault(object_id, {}).update(values)
+
+    def update_query(self, query_id: int, **values: Any) -> None:
+        self.query_updates.setdefault(query_id, {}).update(values)
+
+    def __bool__(self) -> bool:
+        return any(
+            (
+                self.streams,
+                self.stream_updates,
+                self.objects,
+                self.object_updates,
+                self.queries,
+                self.query_updates,
+                self.answers,
+                self.events,
+            )
+        )
+
+
+@dataclass
+class GraphRows:
+    """One stream's persisted graph, in vertex order, ready for ``from_state``."""
+
+    ids: NDArray[np.int64]
+    center_ids: NDArray[np.int64]
+    stored: NDArray[np.float64]
+    queried: NDArray[np.bool_]
+    X: NDArray[Any]
+    human: dict[int, str]  # object id → label
+
+
+def _bulk_update(conn: Connection, table: Table, rows: Mapping[int, Mapping[str, Any]]) -> None:
+    """UPDATE ... WHERE id = :_id as one executemany per distinct set of columns."""
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    for row_id, values in rows.items():
+        cols = tuple(sorted(values))
+        groups.setdefault(cols, []).append({"_id": row_id, **values})
+    for cols, params in groups.items():
+        stmt = (
+            update(table)
+            .where(table.c.id == bindparam("_id"))
+            .values({c: bindparam(c) for c in cols})
+        )
+        conn.execute(stmt, params)
+
+
+class Repository:
+    """The SQL of the service over one SQLAlchemy engine."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+
+    # ------------------------------------------------------------ the writer
+    def write(self, ws: WriteSet) -> None:
+        """Write one group commit in one transaction (all or nothing)."""
+        with self.engine.begin() as conn:
+            if ws.streams:
+                conn.execute(insert(streams_t), ws.streams)
+            if ws.stream_updates:
+                _bulk_update(conn, streams_t, ws.stream_updates)
+            if ws.objects:
+                conn.execute(insert(objects_t), ws.objects)
+                conn.execute(insert(features_t), ws.features)
+            if ws.media:
+                conn.execute(insert(media_t), ws.media)
+            if ws.object_updates:
+                _bulk_update(conn, objects_t, ws.object_updates)
+            if ws.queries:
+                conn.execute(insert(queries_t), ws.queries)
+            if ws.query_updates:
+                _bulk_update(conn, queries_t, ws.query_updates)
+            if ws.answers:
+                conn.execute(insert(answers_t), ws.answers)
+            if ws.events:
+                conn.execute(insert(events_t), ws.events)
+
+    def next_ids(self) -> dict[str, int]:
+        """One past the largest id of every table whose ids the writer assigns."""
+        tables = {
+            "streams": streams_t,
+            "objects": objects_t,
+            "queries": queries_t,
+            "answers": answers_t,
+            "events": events_t,
+        }
+        with self.engine.connect() as conn:
+            return {
+                name: int(conn.execute(select(func.coalesce(func.max(t.c.id), 0))).scalar_one()) + 1
+                for name, t in tables.items()
+            }
+
+    def streams(self) -> list[dict[str, Any]]:
+        with self.engine.connect() as conn:
+            rows = conn.execute(select(streams_t).order_by(streams_t.c.id)).mappings().all()
+        return [dict(r) for r in rows]
+
+    def load_graph(self, stream_id: int, dim: int | None, dtype: str) -> GraphRows:
+        """Every vertex of a stream (role, center, stored δ, vector, human label)."""
+        o = objects_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(
+                    o.c.id,
+                    o.c.center_id,
+                    o.c.stored_delta,
+                    o.c.queried,
+                    o.c.label_source,
+                    o.c.label,
+                )
+                .where(o.c.stream_id == stream_id)
+                .order_by(o.c.vertex)
+            ).all()
+            n = len(rows)
+            X = np.empty((n, dim or 0), dtype=dtype)
+            feats = conn.execution_options(yield_per=2000).execute(
+                select(features_t.c.data)
+                .join(o, o.c.id == features_t.c.object_id)
+                .where(o.c.stream_id == stream_id)
+                .order_by(o.c.vertex)
+            )
+            for i, (data,) in enumerate(feats):
+                X[i] = np.frombuffer(data, dtype=dtype)
+        return GraphRows(
+            ids=np.array([r[0] for r in rows], dtype=np.int64),
+            center_ids=np.array([r[1] for r in rows], dtype=np.int64),
+            stored=np.array([np.nan if r[2] is None else r[2] for r in rows], dtype=np.float64),
+            queried=np.array([bool(r[3]) for r in rows], dtype=np.bool_),
+            X=X,
+            human={int(r[0]): str(r[5]) for r in rows if r[4] == "human"},
+        )
+
+    def load_queries(self, stream_id: int) -> list[dict[str, Any]]:
+        """Every query of a stream (the writer keeps the pending ones and the status of all)."""
+        q = queries_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(q).where(q.c.stream_id == stream_id).order_by(q.c.id)
+            ).mappings()
+            return [dict(r) for r in rows]
+
+    # ----------------------------------------------------------------- reads
+    def get_object(self, object_id: int) -> dict[str, Any] | None:
+        """One object with its stream name and, if its label is pending, the suggestion."""
+        with self.engine.connect() as conn:
+            rows = self._objects(conn, [object_id])
+        return rows[0] if rows else None
+
+    def list_objects(
+        self, *, stream: str | None, after: int, limit: int, label_source: str | None = None
+    ) -> list[dict[str, Any]]:
+        o = objects_t
+        stmt = select(o.c.id).where(o.c.id > after).order_by(o.c.id).limit(limit)
+        if stream is not None:
+            stmt = stmt.join(streams_t, streams_t.c.id == o.c.stream_id).where(
+                streams_t.c.name == stream
+            )
+        if label_source is not None:
+            stmt = stmt.where(o.c.label_source == label_source)
+        with self.engine.connect() as conn:
+            ids = list(conn.execute(stmt).scalars())
+            return self._objects(conn, ids)
+
+    def cluster_members(self, center_id: int, limit: int, after: int = 0) -> list[dict[str, Any]]:
+        o = objects_t
+        with self.engine.connect() as conn:
+            ids = list(
+                conn.execute(
+                    select(o.c.id)
+                    .where(o.c.center_id == center_id, o.c.id > after)
+                    .order_by(o.c.id)
+                    .limit(limit)
+                ).scalars()
+            )
+            return self._objects(conn, ids)
+
+    def _objects(self, conn: Connection, ids: Sequence[int]) -> list[dict[str, Any]]:
+        if not ids:
+            return []
+        o, q, s = objects_t, queries_t, streams_t
+        pending = (
+            select(q.c.object_id, q.c.suggested_label, q.c.suggested_similarity, q.c.suggested_from)
+            .where(q.c.status == "pending")
+            .subquery()
+        )
+        asked = (
+            select(q.c.object_id, func.max(q.c.id).label("query_id"))
+            .group_by(q.c.object_id)
+            .subquery()
+        )
+        stmt = (
+            select(
+                o,
+                s.c.name.label("stream"),
+                pending.c.suggested_label,
+                pending.c.suggested_similarity,
+                pending.c.suggested_from,
+                asked.c.query_id,
+            )
+            .join(s, s.c.id == o.c.stream_id)
+            .outerjoin(pending, pending.c.object_id == o.c.center_id)
+            .outerjoin(asked, asked.c.object_id == o.c.id)
+            .where(o.c.id.in_(list(ids)))
+            .order_by(o.c.id)
+        )
+        return [dict(r) for r in conn.execute(stmt).mappings()]
+
+    def get_media(self, object_id: int, name: str) -> tuple[str, bytes] | None:
+        m = media_t
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(m.c.content_type, m.c.data).where(
+                    m.c.object_id == object_id, m.c.name == name
+                )
+            ).first()
+        return None if row is None else (str(row[0]), bytes(row[1]))
+
+    def media_names(self, object_id: int) -> list[str]:
+        with self.engine.connect() as conn:
+            return list(
+                conn.execute(
+                    select(media_t.c.name).where(media_t.c.object_id == object_id)
+                ).scalars()
+            )
+
+    def get_query(self, query_id: int) -> dict[str, Any] | None:
+        rows = self._queries(queries_t.c.id == query_id, limit=1, offset=0)
+        return rows[0] if rows else None
+
+    def list_queries(
+        self, *, status: str | None, stream: str | None, limit: int, offset: int
+    ) -> tuple[list[dict[str, Any]], int]:
+        """Queries, most valuable first (largest unlabelled cluster, then oldest)."""
+        q = queries_t
+        conds = []
+        if status is not None:
+            conds.append(q.c.status == status)
+        if stream is not None:
+            conds.append(
+                q.c.stream_id
+                == select(streams_t.c.id).where(streams_t.c.name == stream).scalar_subquery()
+            )
+        with self.engine.connect() as conn:
+            total = int(
+                conn.execute(select(func.count()).select_from(q).where(*conds)).scalar_one()
+            )
+        return self._queries(*conds, limit=limit, offset=offset), total
+
+    def _queries(self, *conds: Any, limit: int, offset: int) -> list[dict[str, Any]]:
+        q, s, u = queries_t, streams_t, users_t
+        lessee = u.alias("lessee")
+        answerer = u.alias("answerer")
+        stmt = (
+            select(
+                q,
+                s.c.name.label("stream"),
+                lessee.c.name.label("leased_by_name"),
+                answerer.c.name.label("answered_by_name"),
+            )
+            .join(s, s.c.id == q.c.stream_id)
+            .outerjoin(lessee, lessee.c.id == q.c.leased_by)
+            .outerjoin(answerer, answerer.c.id == q.c.answered_by)
+            .where(*conds)
+            .order_by(q.c.cluster_size.desc(), q.c.id)
+            .limit(limit)
+            .offset(offset)
+        )
+        with self.engine.connect() as conn:
+            return [dict(r) for r in conn.execute(stmt).mappings()]
+
+    def stats(self) -> dict[str, Any]:
+        o, q = objects_t, queries_t
+        with self.engine.connect() as conn:
+            n_objects = int(conn.execute(select(func.count()).select_from(o)).scalar_one())
+            clusters = int(
+                conn.execute(select(func.count()).select_from(o).where(o.c.role == 1)).scalar_one()
+            )
+            by_status: dict[str, int] = dict(
+                conn.execute(select(q.c.status, func.count()).group_by(q.c.status)).all()
+            )
+            by_source: dict[str, int] = dict(
+                conn.execute(
+                    select(o.c.label_source, func.count()).group_by(o.c.label_source)
+                ).all()
+            )
+            streams = int(conn.execute(select(func.count()).select_from(streams_t)).scalar_one())
+            last_event = int(
+                conn.execute(select(func.coalesce(func.max(events_t.c.id), 0))).scalar_one()
+            )
+        answered = int(by_status.get("answered", 0))
+        pending = int(by_status.get("pending", 0))
+        withdrawn = int(by_status.get("withdrawn", 0))
+        return {
+            "objects": n_objects,
+            "clusters": clusters,
+            "streams": streams,
+            "queries": {
+                "asked": answered + pending + withdrawn,
+                "answered": answered,
+                "pending": pending,
+                "withdrawn": withdrawn,
+            },
+            "labels": {k: int(by_source.get(k, 0)) for k in ("human", "propagated", "pending")},
+            "last_event_id": last_event,
+        }
+
+    def events_after(
+        self, after: int, limit: int, stream: str | None = None
+    ) -> list[dict[str, Any]]:
+        """Logged events with id > ``after``, oldest first, as they are pushed."""
+        e, s = events_t, streams_t
+        stmt = (
+            select(e.c.id, e.c.type, e.c.data, e.c.created_at, s.c.name.label("stream"))
+            .outerjoin(s, s.c.id == e.c.stream_id)
+            .where(e.c.id > after)
+            .order_by(e.c.id)
+            .limit(limit)
+        )
+        if stream is not None:
+            stmt = stmt.where(s.c.name == stream)
+        with self.engine.connect() as conn:
+            rows = conn.execute(stmt).all()
+        return [
+            {
+                "id": int(r.id),
+                "type": r.type,
+                "stream": r.stream,
+                "time": aware(r.created_at).isoformat(),  # type: ignore[union-attr]
+                "data": json.loads(r.data),
+            }
+            for r in rows
+        ]
+
+    def iter_events(self, batch: int = 5000) -> Iterator[dict[str, Any]]:
+        last = 0
+        while True:
+            rows = self.events_after(last, batch)
+            yield from rows
+            if len(rows) < batch:
+                return
+            last = rows[-1]["id"]
+
+    def answers_of(self, object_id: int) -> list[dict[str, Any]]:
+        a, u = answers_t, users_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(a, u.c.name.label("user"))
+                .outerjoin(u, u.c.id == a.c.user_id)
+                .where(a.c.object_id == object_id)
+                .order_by(a.c.id)
+            ).mappings()
+            return [dict(r) for r in rows]
+
+    def known_labels(self, stream: str | None = None, limit: int = 100) -> list[tuple[str, int]]:
+        """Human labels in use, most frequent first (for the UI's shortcuts)."""
+        o = objects_t
+        stmt = (
+            select(o.c.label, func.count().label("n"))
+            .where(o.c.label_source == "human")
+            .group_by(o.c.label)
+            .order_by(func.count().desc(), o.c.label)
+            .limit(limit)
+        )
+        if stream is not None:
+            stmt = stmt.join(streams_t, streams_t.c.id == o.c.stream_id).where(
+                streams_t.c.name == stream
+            )
+        with self.engine.connect() as conn:
+            return [(str(r[0]), int(r[1])) for r in conn.execute(stmt)]
+
+    # ------------------------------------------------------- users and keys
+    def add_user(self, name: str, role: str, password_hash: str) -> int:
+        try:
+            with self.engine.begin() as conn:
+                return int(
+                    conn.execute(
+                        insert(users_t)
+                        .values(
+                            name=name,
+                            role=role,
+                            password_hash=password_hash,
+                            disabled=False,
+                            created_at=utcnow(),
+                        )
+                        .returning(users_t.c.id)
+                    ).scalar_one()
+                )
+        except IntegrityError as exc:
+            raise Conflict(f"a user named {name!r} already exists") from exc
+
+    def user_by_name(self, name: str) -> dict[str, Any] | None:
+        with self.engine.connect() as conn:
+            row = conn.execute(select(users_t).where(users_t.c.name == name)).mappings().first()
+        return None if row is None else dict(row)
+
+    def list_users(self) -> list[dict[str, Any]]:
+        u = users_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(u.c.id, u.c.name, u.c.role, u.c.disabled, u.c.created_at).order_by(u.c.id)
+            ).mappings()
+            return [dict(r) for r in rows]
+
+    def set_user_disabled(self, user_id: int, disabled: bool) -> bool:
+        with self.engine.begin() as conn:
+            res = conn.execute(
+                update(users_t).where(users_t.c.id == user_id).values(disabled=disabled)
+            )
+            if disabled:
+                conn.execute(
+                    update(tokens_t)
+                    .where(tokens_t.c.user_id == user_id, tokens_t.c.revoked_at.is_(None))
+                    .values(revoked_at=utcnow())
+                )
+        return bool(res.rowcount)
+
+    def add_key(self, name: str, key_hash: str, prefix: str) -> int:
+        with self.engine.begin() as conn:
+            return int(
+                conn.execute(
+                    insert(keys_t)
+                    .values(name=name, key_hash=key_hash, prefix=prefix, created_at=utcnow())
+                    .returning(keys_t.c.id)
+                ).scalar_one()
+            )
+
+    def key_by_hash(self, key_hash: str) -> dict[str, Any] | None:
+        with self.engine.connect() as conn:
+            row = (
+                conn.execute(select(keys_t).where(keys_t.c.key_hash == key_hash)).mappings().first()
+            )
+        return None if row is None else dict(row)
+
+    def list_keys(self) -> list[dict[str, Any]]:
+        k = keys_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(k.c.id, k.c.name, k.c.prefix, k.c.created_at, k.c.revoked_at).order_by(
+                    k.c.id
+                )
+            ).mappings()
+            return [dict(r) for r in rows]
+
+    def revoke_key(self, key_id: int) -> bool:
+        with self.engine.begin() as conn:
+            res = conn.execute(
+                update(keys_t)
+                .where(keys_t.c.id == key_id, keys_t.c.revoked_at.is_(None))
+                .values(revoked_at=utcnow())
+            )
+        return bool(res.rowcount)
+
+    def add_token(
+        self, user_id: int, token_hash: str, kind: str, expires_at: datetime, csrf_hash: str | None
+    ) -> None:
+        with self.engine.begin() as conn:
+            conn.execute(
+                insert(tokens_t).values(
+                    user_id=user_id,
+                    token_hash=token_hash,
+                    kind=kind,
+                    csrf_hash=csrf_hash,
+                    created_at=utcnow(),
+                    expires_at=expires_at,
+                )
+            )
+
+    def token_user(self, token_hash: str) -> dict[str, Any] | None:
+        """The token row joined with its user (``None`` if unknown)."""
+        t, u = tokens_t, users_t
+        with self.engine.connect() as conn:
+            row = (
+                conn.execute(
+                    select(
+                        t.c.kind,
+                        t.c.expires_at,
+                        t.c.revoked_at,
+                        t.c.csrf_hash,
+                        u.c.id.label("user_id"),
+                        u.c.name,
+                        u.c.role,
+                        u.c.disabled,
+                    )
+                    .join(u, u.c.id == t.c.user_id)
+                    .where(t.c.token_hash == token_hash)
+                )
+                .mappings()
+                .first()
+            )
+        return None if row is None else dict(row)
+
+    def revoke_token(self, token_hash: str) -> None:
+        with self.engine.begin() as conn:
+            conn.execute(
+                update(tokens_t)
+                .where(tokens_t.c.token_hash == token_hash, tokens_t.c.revoked_at.is_(None))
+                .values(revoked_at=utcnow())
+            )
+
+    def user_names(self, ids: Iterable[int]) -> dict[int, str]:
+        ids = list(ids)
+        if not ids:
+            return {}
+        with self.engine.connect() as conn:
+            return {
+                int(r[0]): str(r[1])
+                for r in conn.execute(
+                    select(users_t.c.id, users_t.c.name).where(users_t.c.id.in_(ids))
+                )
+            }

@@ -1,0 +1,41 @@
+"""Errors of the service; ``app.api.errors`` maps them (and the core's) to HTTP status codes."""
+
+from __future__ import annotations
+
+__all__ = [
+    "AuthError",
+    "Conflict",
+    "Forbidden",
+    "NotFound",
+    "PayloadTooLarge",
+    "ServiceError",
+    "Unavailable",
+]
+
+
+class ServiceError(Exception):
+    """Base of the service's errors; the message is shown to the client."""
+
+
+class NotFound(ServiceError):
+    """An id that does not exist."""
+
+
+class Conflict(ServiceError):
+    """The request is valid but the state forbids it (answered, withdrawn, leased)."""
+
+
+class AuthError(ServiceError):
+    """Missing or wrong credentials."""
+
+
+class Forbidden(ServiceError):
+    """Valid credentials whose role may not use this route."""
+
+
+class PayloadTooLarge(ServiceError):
+    """A body, image or point cloud beyond the configured limits."""
+
+
+class Unavailable(ServiceError):
+    """The store cannot take writes now (disk full, read-only, locked); retry later."""

@@ -1,0 +1,145 @@
+"""The FastAPI application: ``create_app(settings)`` builds it; the lifespan owns its state.
+
+Start-up migrates the database (Alembic), loads every stream's graph from it
+(no insertion is re-run), and starts the single writer. Shutdown lets the writer
+finish what was queued.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request, Response
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .api.deps import ServiceState
+from .api.errors import install_error_handlers
+from .api.routes import admin, auth, events, objects, queries, stats
+from .db.engine import make_engine, migrate
+from .db.repository import Repository
+from .logs import configure_logging
+from .services.auth import AuthService
+from .services.features import FeatureService
+from .services.notifier import Hub
+from .services.writer import Writer
+from .settings import Settings, get_settings
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("oscl.app")
+
+
+class BodyLimit:
+    """Refuse request bodies over ``limit`` bytes with 413, before reading them whole."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
+            await self._refuse(scope, receive, send)
+            return
+        seen = 0
+
+        async def counted() -> Message:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge()
+            return msg
+
+        try:
+            await self.app(scope, counted, send)
+        except _TooLarge:
+            await self._refuse(scope, receive, send)
+
+    async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
+        response = JSONResponse(
+            {"detail": f"request body over the limit of {self.limit} bytes"}, status_code=413
+        )
+        await response(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    configure_logging(settings.log_level, settings.log_format)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = make_engine(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
+        migrate(engine)
+        repo = Repository(engine)
+        auth_service = AuthService(repo, settings)
+        if settings.dev:
+            log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
+            auth_service.ensure_dev()
+        hub = Hub(asyncio.get_running_loop(), settings.ws_queue)
+        writer = Writer(repo, settings, publish=hub.publish_threadsafe)
+        writer.load()
+        writer.start()
+        log.info(
+            "graph loaded",
+            extra={"streams": len(writer.stream_names()), "load_s": round(writer.loaded_s, 3)},
+        )
+        features = FeatureService(settings)
+        app.state.oscl = ServiceState(settings, repo, auth_service, writer, features, hub)
+        try:
+            yield
+        finally:
+            writer.stop()
+            features.close()
+            engine.dispose()
+
+    app = FastAPI(
+        title="oscl",
+        version="0.1.0",
+        summary="Label a live stream of 3D objects by asking only about exemplars",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    for module in (objects, queries, auth, admin, stats, events):
+        app.include_router(module.router)
+
+    @app.middleware("http")
+    async def access_log(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        ms = (time.perf_counter() - t0) * 1000
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        log.info(
+            "request",
+            extra={
+                "method": request.method,
+                "path": request.url.path,
+                "status": response.status_code,
+                "ms": round(ms, 2),
+            },
+        )
+        return response
+
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app
+
+
+def app_factory() -> Any:
+    """For ``uvicorn --factory app.main:app_factory`` (settings from the environment)."""
+    return create_app()

@@ -1,0 +1,72 @@
+"""Secrets: password hashing (Argon2id), random keys and tokens, and their digests.
+
+Passwords are low-entropy, so they get a slow salted hash (argon2-cffi). API keys,
+bearer tokens and session ids are 256-bit random strings: a plain SHA-256 of them
+cannot be brute-forced, and it lets the store look a presented secret up by index.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+from typing import Literal
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+
+__all__ = [
+    "Principal",
+    "digest",
+    "hash_password",
+    "new_api_key",
+    "new_token",
+    "same_digest",
+    "verify_password",
+]
+
+Role = Literal["admin", "supervisor", "robot"]
+API_KEY_PREFIX = "oscl_"
+_hasher = PasswordHasher()
+
+
+@dataclass(frozen=True, slots=True)
+class Principal:
+    """Who is calling: a user (admin or supervisor) or a robot key."""
+
+    kind: Literal["user", "robot"]
+    id: int
+    name: str
+    role: Role
+    via: Literal["key", "bearer", "cookie"]
+
+
+def hash_password(password: str) -> str:
+    return _hasher.hash(password)
+
+
+def verify_password(password_hash: str, password: str) -> bool:
+    try:
+        return _hasher.verify(password_hash, password)
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def new_api_key() -> str:
+    """A robot key: ``oscl_`` + 43 URL-safe characters (256 random bits)."""
+    return API_KEY_PREFIX + secrets.token_urlsafe(32)
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(32)
+
+
+def digest(secret: str) -> str:
+    """SHA-256 hex digest of a high-entropy secret (never of a password)."""
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def same_digest(secret: str, expected: str) -> bool:
+    """Constant-time comparison of ``digest(secret)`` with a stored digest."""
+    return hmac.compare_digest(digest(secret), expected)

@@ -1,0 +1,1 @@
+"""Services: the single writer (engine), feature extraction and the push notifier."""

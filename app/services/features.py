@@ -1,0 +1,105 @@
+"""Server-side HMP features for posted RGB-D crops and point clouds.
+
+Decoding and checking the payload happens in the request's thread (a bad PNG is a
+422 before anything is queued); the sparse coding itself runs in spawned,
+single-threaded worker processes, so that it never blocks the event loop nor the
+writer, and two crops use both cores.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from oscl_core.features import FeatureExtractor
+from oscl_core.hmp import HMPDictionaries
+
+from ..settings import Settings
+
+__all__ = ["FeatureService"]
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
+    import numba
+    from threadpoolctl import threadpool_limits
+
+    numba.set_num_threads(1)
+    _WORKER["limits"] = threadpool_limits(1)
+    _WORKER["extractor"] = FeatureExtractor(
+        HMPDictionaries.load(dictionaries_path), resolution_deg=resolution_deg
+    )
+
+
+def _rgbd(
+    rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None
+) -> NDArray[np.float32]:
+    extractor: FeatureExtractor = _WORKER["extractor"]
+    return extractor.rgbd(rgb, depth, loc)
+
+
+def _lidar(points: NDArray[np.float32]) -> NDArray[np.float32]:
+    extractor: FeatureExtractor = _WORKER["extractor"]
+    return extractor.lidar(points)
+
+
+class FeatureService:
+    """A lazily started pool of feature workers with one set of dictionaries."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self._pool: ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
+        self._dims: tuple[int, int] | None = None
+        self._path: Path | None = None
+
+    def _dictionaries_path(self) -> Path:
+        if self._path is None:
+            from ..cli import default_dictionaries_path, load_dictionaries
+
+            path = self.settings.dictionaries
+            d = load_dictionaries(str(path) if path else None, quiet=True)
+            self._path = path if path else default_dictionaries_path()
+            probe = FeatureExtractor(d)
+            self._dims = (probe.rgbd_dim, probe.lidar_dim)
+        return self._path
+
+    @property
+    def dims(self) -> tuple[int, int]:
+        """(RGB-D dimension, LiDAR dimension) of the features this server computes."""
+        with self._lock:
+            self._dictionaries_path()
+            assert self._dims is not None
+            return self._dims
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    self.settings.feature_workers,
+                    mp_context=get_context("spawn"),
+                    initializer=_init_worker,
+                    initargs=(str(self._dictionaries_path()), self.settings.resolution_deg),
+                )
+            return self._pool
+
+    def rgbd(
+        self, rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None
+    ) -> Future[NDArray[np.float32]]:
+        return self._executor().submit(_rgbd, rgb, depth, loc)
+
+    def lidar(self, points: NDArray[np.float32]) -> Future[NDArray[np.float32]]:
+        return self._executor().submit(_lidar, points)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool = None

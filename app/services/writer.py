@@ -1,0 +1,892 @@
+"""The single writer: every mutation of the learning loop, in order, with group commit.
+
+One thread owns the learners (a clusterer is not thread-safe) and applies the
+commands the routes submit — insert objects, answer a query, relabel or undo, lease
+a query — strictly in submission order. It drains whatever is queued (up to
+``commit_batch`` commands), applies them to the in-memory learners while staging
+the rows they change in a :class:`~app.db.repository.WriteSet`, writes that in one
+transaction, and only then resolves the commands' futures and publishes their
+events: a robot is acknowledged once its object is durably stored, and one fsync
+serves many objects (group commit).
+
+If the commit fails (disk full, read-only file), the in-memory learners are ahead
+of the store: they are rebuilt from the store, which still holds the last committed
+graph, and every command of the batch fails with :class:`~app.errors.Unavailable`.
+A command that is refused (bad dimension, answered query) changes nothing: the core
+validates before it mutates, and the writer checks before it calls the core.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from oscl_core.events import InsertEvent, Role
+from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, OsclError
+from oscl_core.exemplar import ExemplarClusterer
+from oscl_core.learner import Label, LabelChange, Learner
+
+from ..db.repository import Repository, WriteSet, aware, utcnow
+from ..errors import Conflict, NotFound, ServiceError, Unavailable
+from ..settings import Settings
+
+__all__ = ["NewObject", "Writer"]
+
+log = logging.getLogger("oscl.writer")
+FEATURE_DTYPE = "float32"
+
+
+@dataclass
+class NewObject:
+    """One object to insert; ``vector`` may still be computing in a worker process."""
+
+    stream: str
+    vector: NDArray[Any] | Future[NDArray[np.float32]]
+    kind: str = "features"
+    source_ref: str | None = None
+    ground_truth: str | None = None
+    media: Sequence[tuple[str, str, bytes]] = ()  # (name, content type, bytes)
+
+
+@dataclass
+class _Suggestion:
+    label: str
+    similarity: float
+    center: int  # vertex of the answered center
+
+
+@dataclass
+class _Query:
+    id: int
+    center: int  # vertex
+    status: str
+    cluster_size: int = 0
+    suggestion: _Suggestion | None = None
+    leased_by: int | None = None
+    lease_expires: datetime | None = None
+
+
+@dataclass
+class _Stream:
+    id: int
+    name: str
+    learner: Learner
+    ids: list[int]  # vertex → object id
+    queries: dict[int, _Query] = field(default_factory=dict)  # query id → query
+    open_query: dict[int, int] = field(default_factory=dict)  # center vertex → pending query id
+    answered_query: dict[int, int] = field(default_factory=dict)  # center vertex → its answer
+
+    @property
+    def clusterer(self) -> ExemplarClusterer:
+        c = self.learner.clusterer
+        assert isinstance(c, ExemplarClusterer)
+        return c
+
+
+@dataclass
+class _Command:
+    kind: str
+    args: dict[str, Any]
+    future: Future[Any] = field(default_factory=Future)
+
+
+class Writer:
+    """The one thread that mutates the learners and writes the learning loop's rows.
+
+    Parameters
+    ----------
+    repo : the store.
+    settings : learning parameters for new streams, lease time, batch size.
+    publish : called (from the writer thread) with each committed batch's events.
+    """
+
+    def __init__(
+        self,
+        repo: Repository,
+        settings: Settings,
+        publish: Callable[[list[dict[str, Any]]], None] | None = None,
+    ) -> None:
+        self.repo = repo
+        self.settings = settings
+        self.publish = publish or (lambda events: None)
+        self._queue: queue.Queue[_Command | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._streams: dict[str, _Stream] = {}
+        self._where: dict[int, tuple[_Stream, int]] = {}  # object id → (stream, vertex)
+        self._query_stream: dict[int, _Stream] = {}
+        self._next: dict[str, int] = {}
+        self.loaded_s = 0.0
+
+    # ------------------------------------------------------------ lifecycle
+    def load(self) -> None:
+        """Rebuild every stream's learner from the store (no insertion is re-run)."""
+        t0 = time.perf_counter()
+        self._streams.clear()
+        self._where.clear()
+        self._query_stream.clear()
+        self._next = self.repo.next_ids()
+        for row in self.repo.streams():
+            st = self._load_stream(row)
+            self._streams[st.name] = st
+        self.loaded_s = time.perf_counter() - t0
+
+    def _load_stream(self, row: dict[str, Any]) -> _Stream:
+        params = json.loads(row["params"])
+        g = self.repo.load_graph(row["id"], row["dim"], params.get("dtype", FEATURE_DTYPE))
+        vertex = {int(oid): v for v, oid in enumerate(g.ids.tolist())}
+        center = np.array([vertex[int(c)] for c in g.center_ids.tolist()], dtype=np.int64)
+        human_v = sorted(vertex[oid] for oid in g.human)
+        state = {
+            "clusterer.class": np.array("ExemplarClusterer"),
+            "clusterer.version": np.array(1),
+            "clusterer.params": np.array(json.dumps(params, sort_keys=True)),
+            "clusterer.X": g.X,
+            "clusterer.center": center,
+            "clusterer.stored": g.stored,
+            "clusterer.queried": g.queried,
+            "learner.human_vertex": np.array(human_v, dtype=np.int64),
+            "learner.human_label": np.array([g.human[int(g.ids[v])] for v in human_v], dtype=str),
+            "learner.propagation": np.array(json.dumps({"propagation": "center-copy"})),
+        }
+        st = _Stream(row["id"], row["name"], Learner.from_state(state), g.ids.tolist())
+        for v, oid in enumerate(st.ids):
+            self._where[oid] = (st, v)
+        for q in self.repo.load_queries(row["id"]):
+            qs = _Query(int(q["id"]), vertex[int(q["object_id"])], q["status"], q["cluster_size"])
+            if q["suggested_label"] is not None and q["suggested_from"] in vertex:
+                qs.suggestion = _Suggestion(
+                    q["suggested_label"], q["suggested_similarity"], vertex[q["suggested_from"]]
+                )
+            qs.leased_by, qs.lease_expires = q["leased_by"], aware(q["lease_expires_at"])
+            st.queries[qs.id] = qs
+            self._query_stream[qs.id] = st
+            if qs.status == "pending":
+                st.open_query[qs.center] = qs.id
+            elif qs.status == "answered":
+                st.answered_query[qs.center] = qs.id
+        return st
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="oscl-writer", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Finish what is queued, then stop the thread."""
+        if self._thread is None:
+            return
+        self._queue.put(None)
+        self._thread.join(timeout)
+        self._thread = None
+
+    @property
+    def backlog(self) -> int:
+        return self._queue.qsize()
+
+    # -------------------------------------------------------------- submit
+    def submit(self, kind: str, **args: Any) -> Future[Any]:
+        cmd = _Command(kind, args)
+        if self._thread is None:
+            cmd.future.set_exception(Unavailable("the service is shutting down"))
+        else:
+            self._queue.put(cmd)
+        return cmd.future
+
+    def insert(self, objects: Sequence[NewObject]) -> Future[list[dict[str, Any]]]:
+        """Insert objects in order, all or none; resolves to their public records."""
+        return self.submit("insert", objects=list(objects))
+
+    def answer(self, query_id: int, label: str, user_id: int | None) -> Future[dict[str, Any]]:
+        return self.submit("answer", query_id=query_id, label=label, user_id=user_id)
+
+    def set_label(
+        self, object_id: int, label: str | None, user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """A human label for any object (relabel), or ``None`` to withdraw it (undo)."""
+        return self.submit("set_label", object_id=object_id, label=label, user_id=user_id)
+
+    def claim(self, stream: str | None, user_id: int, skip: Sequence[int] = ()) -> Future[Any]:
+        return self.submit("claim", stream=stream, user_id=user_id, skip=set(skip))
+
+    def release(self, query_id: int, user_id: int) -> Future[Any]:
+        return self.submit("release", query_id=query_id, user_id=user_id)
+
+    # -------------------------------------------------------------- reading
+    def stream_names(self) -> list[str]:
+        return list(self._streams)
+
+    # ------------------------------------------------------------ the loop
+    def _run(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch = [first]
+            stop = False
+            while len(batch) < self.settings.commit_batch:
+                try:
+                    nxt = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if nxt is None:
+                    stop = True
+                    break
+                batch.append(nxt)
+            self._apply_batch(batch)
+            if stop:
+                return
+
+    def _apply_batch(self, batch: list[_Command]) -> None:
+        ws = WriteSet()
+        results: list[tuple[_Command, Any, BaseException | None]] = []
+        for cmd in batch:
+            mark = _mark(ws)
+            try:
+                result = getattr(self, f"_do_{cmd.kind}")(ws, **cmd.args)
+                results.append((cmd, result, None))
+            except (ServiceError, OsclError) as exc:
+                _rollback_to(ws, mark)
+                results.append((cmd, None, exc))
+            except BaseException as exc:  # a bug: the learners may be half-updated
+                log.exception("writer command %s failed", cmd.kind)
+                self._recover(batch, Unavailable(f"internal error in {cmd.kind}: {exc!r}"))
+                return
+        try:
+            if ws:
+                self.repo.write(ws)
+        except Exception as exc:
+            log.error("group commit of %d commands failed: %s", len(batch), exc)
+            self._recover(batch, Unavailable(f"the store refused the write: {_short(exc)}"))
+            return
+        for cmd, result, err in results:
+            if err is None:
+                cmd.future.set_result(result)
+            else:
+                cmd.future.set_exception(err)
+        if ws.events:
+            try:
+                self.publish([_public_event(e, self._stream_name(e)) for e in ws.events])
+            except Exception:  # pushing is best effort; the log holds every event
+                log.exception("publishing events failed")
+
+    def _recover(self, batch: list[_Command], error: ServiceError) -> None:
+        """Rebuild the learners from the store after a failed batch; fail the whole batch."""
+        for cmd in batch:
+            if not cmd.future.done():
+                cmd.future.set_exception(error)
+        try:
+            self.load()
+        except Exception:
+            log.exception("reloading the graph after a failed commit failed")
+
+    def _stream_name(self, event: dict[str, Any]) -> str | None:
+        sid = event.get("stream_id")
+        for st in self._streams.values():
+            if st.id == sid:
+                return st.name
+        return None
+
+    def _alloc(self, table: str) -> int:
+        i = self._next[table]
+        self._next[table] = i + 1
+        return i
+
+    def _event(self, ws: WriteSet, st: _Stream | None, type_: str, data: dict[str, Any]) -> None:
+        ws.events.append(
+            {
+                "id": self._alloc("events"),
+                "stream_id": None if st is None else st.id,
+                "type": type_,
+                "data": json.dumps(data, separators=(",", ":"), allow_nan=False),
+                "created_at": utcnow(),
+            }
+        )
+
+    # ------------------------------------------------------------ insert
+    def _stream(self, ws: WriteSet, name: str, dim: int) -> _Stream:
+        st = self._streams.get(name)
+        if st is not None:
+            return st
+        s = self.settings
+        clusterer = ExemplarClusterer(
+            omega=s.omega,
+            q=s.q,
+            tau_omega=s.tau,
+            tau_q=s.tau,
+            kernel=s.kernel,
+            xi=s.xi,
+            sigma=s.sigma,
+            dtype=FEATURE_DTYPE,
+        )
+        st = _Stream(self._alloc("streams"), name, Learner(clusterer), [])
+        ws.streams.append(
+            {
+                "id": st.id,
+                "name": name,
+                "params": json.dumps(clusterer.get_params(), sort_keys=True),
+                "dim": dim,
+                "created_at": utcnow(),
+            }
+        )
+        self._streams[name] = st
+        return st
+
+    def _do_insert(self, ws: WriteSet, objects: list[NewObject]) -> list[dict[str, Any]]:
+        vectors = [self._vector(o) for o in objects]
+        # Validate the whole request before the first insertion (all or nothing).
+        dims: dict[str, int] = {}
+        for i, (o, x) in enumerate(zip(objects, vectors, strict=True)):
+            st = self._streams.get(o.stream)
+            want = dims.setdefault(o.stream, x.shape[0] if st is None else st.clusterer.dim or 0)
+            if x.shape[0] != want:
+                where = f"object {i}: " if len(objects) > 1 else ""
+                raise DimensionMismatchError(
+                    f"{where}stream {o.stream!r} holds {want}-dimensional vectors, got {x.shape[0]}"
+                )
+            if not np.isfinite(x).all():
+                raise InvalidInputError(f"object {i}: the vector is not finite in float32")
+        out: list[dict[str, Any]] = []
+        try:
+            for o, x in zip(objects, vectors, strict=True):
+                st = self._stream(ws, o.stream, x.shape[0])
+                out.append(self._insert_one(ws, st, o, x))
+        except OsclError as exc:
+            # Checked above, so this is a bug: the learners may be half-updated.
+            raise RuntimeError(f"insertion failed after validation: {exc}") from exc
+        return out
+
+    def _vector(self, o: NewObject) -> NDArray[np.float32]:
+        if isinstance(o.vector, Future):
+            try:
+                x = o.vector.result()
+            except (OsclError, ServiceError):
+                raise
+            except Exception as exc:
+                raise Unavailable(f"feature extraction failed: {_short(exc)}") from exc
+        else:
+            x = o.vector
+        with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 → inf, refused
+            return np.ascontiguousarray(x, dtype=np.float32).reshape(-1)
+
+    def _insert_one(
+        self, ws: WriteSet, st: _Stream, o: NewObject, x: NDArray[np.float32]
+    ) -> dict[str, Any]:
+        lr, cl = st.learner, st.clusterer
+        ins = lr.insert(x)
+        ev = ins.event
+        v = ev.vertex
+        oid = self._alloc("objects")
+        st.ids.append(oid)
+        self._where[oid] = (st, v)
+        now = utcnow()
+        ws.objects.append(
+            {
+                "id": oid,
+                "stream_id": st.id,
+                "vertex": v,
+                "kind": o.kind,
+                "role": int(ev.role),
+                "center_id": st.ids[ev.center],
+                "stored_delta": None if ev.role == Role.CENTER else cl.stored_delta(v),
+                "queried": v in ev.queries,
+                "label": ins.label.value,
+                "label_source": ins.label.source,
+                "labelled_by": None,
+                "source_ref": o.source_ref,
+                "ground_truth": o.ground_truth,
+                "created_at": now,
+            }
+        )
+        ws.features.append({"object_id": oid, "dtype": FEATURE_DTYPE, "data": x.tobytes()})
+        ws.media.extend(
+            {"object_id": oid, "name": n, "content_type": ct, "data": data}
+            for n, ct, data in o.media
+        )
+        self._apply_graph_changes(ws, st, ev)
+        query_id = None
+        for qv in ev.queries:
+            q = self._open_query(ws, st, qv)
+            if qv == v:
+                query_id = q.id
+            if qv != v:
+                ws.update_object(st.ids[qv], queried=True)
+        self._changed_labels(ws, st, [c for c in ins.changes if c.vertex != v], "insert", None)
+        public = self._public_object(st, v, oid, o, now, query_id)
+        self._event(ws, st, "object.created", public)
+        return public
+
+    def _apply_graph_changes(self, ws: WriteSet, st: _Stream, ev: InsertEvent) -> None:
+        cl, ids = st.clusterer, st.ids
+        affected = {ev.center}
+        for m in ev.moved:
+            ws.update_object(
+                ids[m.vertex], center_id=ids[m.target], stored_delta=cl.stored_delta(m.vertex)
+            )
+            affected.update((m.source, m.target))
+        for d in ev.dissolved:
+            ws.update_object(
+                ids[d.center],
+                role=int(Role.SATELLITE),
+                center_id=ids[d.target],
+                stored_delta=cl.stored_delta(d.center),
+            )
+            affected.add(d.target)
+            qid = st.open_query.pop(d.center, None)
+            if qid is not None:
+                q = st.queries[qid]
+                q.status, q.leased_by, q.lease_expires = "withdrawn", None, None
+                ws.update_query(qid, status="withdrawn", leased_by=None, lease_expires_at=None)
+                self._event(
+                    ws,
+                    st,
+                    "query.withdrawn",
+                    {"query_id": qid, "object_id": ids[d.center], "cluster": ids[d.target]},
+                )
+            if st.answered_query.get(d.center) is not None:
+                # An answered center is no longer a center: suggestions drawn from it go.
+                self._resuggest_from(ws, st, d.center)
+        sizes = self._resize(ws, st, affected - {-1})
+        if ev.moved or ev.dissolved:
+            self._event(
+                ws,
+                st,
+                "cluster.changed",
+                {
+                    "moves": [
+                        {
+                            "object_id": ids[m.vertex],
+                            "from": ids[m.source] if m.source >= 0 else None,
+                            "to": ids[m.target],
+                        }
+                        for m in ev.moved
+                    ],
+                    "dissolved": [
+                        {"object_id": ids[d.center], "into": ids[d.target]} for d in ev.dissolved
+                    ],
+                    "queries": sizes,
+                },
+            )
+
+    def _unlabelled(self, st: _Stream, center: int) -> int:
+        """Members of a cluster without a human label: what answering its center labels."""
+        human = st.learner.human_labels()
+        members = [*st.clusterer.satellites(center), center]
+        return sum(1 for u in members if u not in human)
+
+    def _resize(self, ws: WriteSet, st: _Stream, centers: set[int]) -> list[dict[str, int]]:
+        sizes = []
+        for c in sorted(centers):
+            qid = st.open_query.get(c)
+            if qid is None:
+                continue
+            q = st.queries[qid]
+            size = self._unlabelled(st, c)
+            if size != q.cluster_size:
+                q.cluster_size = size
+                ws.update_query(qid, cluster_size=size)
+                sizes.append({"query_id": qid, "cluster_size": size})
+        return sizes
+
+    def _open_query(self, ws: WriteSet, st: _Stream, center: int) -> _Query:
+        q = _Query(self._alloc("queries"), center, "pending", self._unlabelled(st, center))
+        q.suggestion = self._best_answered(st, center)
+        st.queries[q.id] = q
+        st.open_query[center] = q.id
+        self._query_stream[q.id] = st
+        ws.queries.append(
+            {
+                "id": q.id,
+                "stream_id": st.id,
+                "object_id": st.ids[center],
+                "status": "pending",
+                "cluster_size": q.cluster_size,
+                **self._suggestion_columns(st, q.suggestion),
+                "created_at": utcnow(),
+            }
+        )
+        self._event(ws, st, "query.created", self._public_query(st, q))
+        return q
+
+    # ------------------------------------------------------- suggestions
+    def _answered_centers(self, st: _Stream) -> list[int]:
+        cl = st.clusterer
+        return [v for v in st.learner.human_labels() if cl.center_of(v) == v]
+
+    def _best_answered(self, st: _Stream, center: int) -> _Suggestion | None:
+        """The label of the answered center most similar to ``center`` (a guess)."""
+        answered = self._answered_centers(st)
+        if not answered:
+            return None
+        cl = st.clusterer
+        X = cl.features()
+        s = cl.kernel.similarity(X[center], X, np.array(answered, dtype=np.int64))
+        k = int(np.argmax(s))
+        return _Suggestion(st.learner.human_labels()[answered[k]], float(s[k]), answered[k])
+
+    def _suggestion_columns(self, st: _Stream, s: _Suggestion | None) -> dict[str, Any]:
+        if s is None:
+            return {"suggested_label": None, "suggested_similarity": None, "suggested_from": None}
+        sim = s.similarity if np.isfinite(s.similarity) else None
+        return {
+            "suggested_label": s.label,
+            "suggested_similarity": sim,
+            "suggested_from": st.ids[s.center],
+        }
+
+    def _suggest_from(self, ws: WriteSet, st: _Stream, center: int, label: str) -> None:
+        """A newly answered center may be the best guess for other pending queries."""
+        pending = [st.queries[q] for q in st.open_query.values()]
+        if not pending:
+            return
+        cl = st.clusterer
+        X = cl.features()
+        rows = np.array([q.center for q in pending], dtype=np.int64)
+        sims = cl.kernel.similarity(X[center], X, rows)
+        for q, s in zip(pending, sims.tolist(), strict=True):
+            if q.suggestion is None or s > q.suggestion.similarity or q.suggestion.center == center:
+                q.suggestion = _Suggestion(label, s, center)
+                ws.update_query(q.id, **self._suggestion_columns(st, q.suggestion))
+
+    def _resuggest_from(self, ws: WriteSet, st: _Stream, center: int) -> None:
+        """Recompute the guesses that came from ``center`` (its label changed or went)."""
+        for qid in st.open_query.values():
+            q = st.queries[qid]
+            if q.suggestion is not None and q.suggestion.center == center:
+                q.suggestion = self._best_answered(st, q.center)
+                ws.update_query(q.id, **self._suggestion_columns(st, q.suggestion))
+
+    # ------------------------------------------------------------ labels
+    def _changed_labels(
+        self,
+        ws: WriteSet,
+        st: _Stream,
+        changes: Sequence[LabelChange],
+        cause: str,
+        query_id: int | None,
+        user_id: int | None = None,
+    ) -> None:
+        if not changes:
+            return
+        for c in changes:
+            ws.update_object(
+                st.ids[c.vertex],
+                label=c.new.value,
+                label_source=c.new.source,
+                labelled_by=user_id if c.new.source == "human" else None,
+            )
+        self._event(
+            ws,
+            st,
+            "labels.changed",
+            {
+                "cause": cause,
+                "query_id": query_id,
+                "changes": [
+                    {"object_id": st.ids[c.vertex], "label": c.new.value, "source": c.new.source}
+                    for c in changes
+                ],
+            },
+        )
+
+    def _do_answer(
+        self, ws: WriteSet, query_id: int, label: str, user_id: int | None
+    ) -> dict[str, Any]:
+        st = self._query_stream.get(query_id)
+        if st is None:
+            raise NotFound(f"no query {query_id}")
+        q = st.queries[query_id]
+        if q.status == "answered":
+            raise Conflict(f"query {query_id} was already answered; relabel its object instead")
+        if q.status == "withdrawn":
+            center = st.ids[st.clusterer.center_of(q.center)]
+            raise Conflict(
+                f"query {query_id} was withdrawn: its center joined the cluster of object {center}"
+            )
+        now = utcnow()
+        if q.leased_by not in (None, user_id) and q.lease_expires and q.lease_expires > now:
+            raise Conflict(
+                f"query {query_id} is leased by another supervisor until "
+                f"{q.lease_expires.isoformat()}"
+            )
+        changed = self._label_center(ws, st, q, label, user_id, "answer")
+        return {"query": self._public_query(st, q), "changed": changed}
+
+    def _label_center(
+        self, ws: WriteSet, st: _Stream, q: _Query, label: str, user_id: int | None, cause: str
+    ) -> int:
+        """Answer a pending query: label its center, propagate, close the query."""
+        changes = st.learner.answer(q.center, label)
+        now = utcnow()
+        q.status, q.leased_by, q.lease_expires = "answered", None, None
+        st.open_query.pop(q.center, None)
+        st.answered_query[q.center] = q.id
+        ws.update_query(
+            q.id,
+            status="answered",
+            answer=label,
+            answered_by=user_id,
+            answered_at=now,
+            leased_by=None,
+            lease_expires_at=None,
+        )
+        ws.answers.append(
+            {
+                "id": self._alloc("answers"),
+                "object_id": st.ids[q.center],
+                "query_id": q.id,
+                "user_id": user_id,
+                "action": cause,
+                "label": label,
+                "created_at": now,
+            }
+        )
+        self._event(
+            ws,
+            st,
+            "query.answered",
+            {"query_id": q.id, "object_id": st.ids[q.center], "label": label},
+        )
+        self._changed_labels(ws, st, changes, cause, q.id, user_id)
+        self._suggest_from(ws, st, q.center, label)
+        return len(changes)
+
+    def _do_set_label(
+        self,
+        ws: WriteSet,
+        object_id: int,
+        label: str | None,
+        user_id: int | None,
+    ) -> dict[str, Any]:
+        where = self._where.get(object_id)
+        if where is None:
+            raise NotFound(f"no object {object_id}")
+        st, v = where
+        cl, lr = st.clusterer, st.learner
+        qid = st.open_query.get(v)
+        if label is not None and qid is not None:
+            # Labelling a center with an open query answers that query.
+            changed = self._label_center(ws, st, st.queries[qid], label, user_id, "relabel")
+            return {"object": self.object_record(object_id), "changed": changed}
+        now = utcnow()
+        if label is None:
+            if v not in lr.human_labels():
+                raise Conflict(f"object {object_id} has no human label to undo")
+            changes = lr.forget(v)
+        else:
+            changes = lr.answer(v, label)
+            if v in st.answered_query:
+                ws.update_query(st.answered_query[v], answer=label)
+        ws.answers.append(
+            {
+                "id": self._alloc("answers"),
+                "object_id": object_id,
+                "query_id": st.answered_query.get(v),
+                "user_id": user_id,
+                "action": "undo" if label is None else "relabel",
+                "label": label,
+                "created_at": now,
+            }
+        )
+        is_center = cl.center_of(v) == v
+        if label is None and v in st.answered_query and is_center:
+            # Undoing a center's answer puts its question back in the queue.
+            aq = st.queries[st.answered_query.pop(v)]
+            aq.status, aq.cluster_size = "pending", self._unlabelled(st, v)
+            aq.suggestion = self._best_answered(st, v)
+            st.open_query[v] = aq.id
+            ws.update_query(
+                aq.id,
+                status="pending",
+                answer=None,
+                answered_by=None,
+                answered_at=None,
+                cluster_size=aq.cluster_size,
+                **self._suggestion_columns(st, aq.suggestion),
+            )
+            self._event(ws, st, "query.reopened", self._public_query(st, aq))
+        elif label is None:
+            st.answered_query.pop(v, None)
+        self._changed_labels(ws, st, changes, "undo" if label is None else "relabel", None, user_id)
+        if is_center:
+            if label is None:
+                self._resuggest_from(ws, st, v)
+            else:
+                self._suggest_from(ws, st, v, label)
+        else:
+            self._resize(ws, st, {cl.center_of(v)})
+        return {"object": self.object_record(object_id), "changed": len(changes)}
+
+    # ------------------------------------------------------------ leases
+    def _do_claim(
+        self, ws: WriteSet, stream: str | None, user_id: int, skip: set[int]
+    ) -> dict[str, Any] | None:
+        now = utcnow()
+        streams = (
+            [self._streams[stream]]
+            if stream is not None and stream in self._streams
+            else []
+            if stream is not None
+            else list(self._streams.values())
+        )
+        best: tuple[int, int, _Stream, _Query] | None = None
+        for st in streams:
+            for qid in st.open_query.values():
+                q = st.queries[qid]
+                if q.id in skip:
+                    continue
+                if q.leased_by not in (None, user_id) and q.lease_expires and q.lease_expires > now:
+                    continue
+                key = (q.cluster_size, -q.id)
+                if best is None or key > best[:2]:
+                    best = (q.cluster_size, -q.id, st, q)
+        # One lease per supervisor: claiming the next query releases the previous one.
+        for st in self._streams.values():
+            for qid in st.open_query.values():
+                q = st.queries[qid]
+                if q.leased_by == user_id and (best is None or q is not best[3]):
+                    q.leased_by, q.lease_expires = None, None
+                    ws.update_query(q.id, leased_by=None, lease_expires_at=None)
+        if best is None:
+            return None
+        st, q = best[2], best[3]
+        q.leased_by = user_id
+        q.lease_expires = now + timedelta(seconds=self.settings.lease_s)
+        ws.update_query(q.id, leased_by=user_id, lease_expires_at=q.lease_expires)
+        return self._public_query(st, q)
+
+    def _do_release(self, ws: WriteSet, query_id: int, user_id: int) -> dict[str, Any]:
+        st = self._query_stream.get(query_id)
+        if st is None:
+            raise NotFound(f"no query {query_id}")
+        q = st.queries[query_id]
+        if q.leased_by == user_id:
+            q.leased_by, q.lease_expires = None, None
+            ws.update_query(q.id, leased_by=None, lease_expires_at=None)
+        return self._public_query(st, q)
+
+    # ------------------------------------------------------------ records
+    def _public_query(self, st: _Stream, q: _Query) -> dict[str, Any]:
+        s = q.suggestion
+        return {
+            "id": q.id,
+            "stream": st.name,
+            "object_id": st.ids[q.center],
+            "status": q.status,
+            "cluster_size": q.cluster_size,
+            "suggested": None
+            if s is None
+            else {
+                "label": s.label,
+                "similarity": s.similarity if np.isfinite(s.similarity) else None,
+                "from_object": st.ids[s.center],
+            },
+            "lease_expires_at": None if q.lease_expires is None else q.lease_expires.isoformat(),
+        }
+
+    def _public_object(
+        self,
+        st: _Stream,
+        v: int,
+        oid: int,
+        o: NewObject,
+        created: datetime,
+        query_id: int | None,
+    ) -> dict[str, Any]:
+        cl, lr = st.clusterer, st.learner
+        lab: Label = lr.label(v)
+        center = cl.center_of(v)
+        suggested = None
+        if lab.source == "pending":
+            qid = st.open_query.get(center)
+            s = st.queries[qid].suggestion if qid is not None else None
+            if s is not None:
+                suggested = {
+                    "label": s.label,
+                    "similarity": s.similarity if np.isfinite(s.similarity) else None,
+                    "from_object": st.ids[s.center],
+                }
+        return {
+            "id": oid,
+            "stream": st.name,
+            "vertex": v,
+            "kind": o.kind,
+            "role": str(cl.role(v)),
+            "cluster": st.ids[center],
+            "label": lab.value,
+            "label_source": lab.source,
+            "suggested": suggested,
+            "query_id": query_id,
+            "source_ref": o.source_ref,
+            "created_at": created.isoformat(),
+        }
+
+    def object_record(self, object_id: int) -> dict[str, Any]:
+        """The in-memory view of one object (writer thread only)."""
+        st, v = self._where[object_id]
+        cl, lr = st.clusterer, st.learner
+        lab = lr.label(v)
+        return {
+            "id": object_id,
+            "stream": st.name,
+            "vertex": v,
+            "role": str(cl.role(v)),
+            "cluster": st.ids[cl.center_of(v)],
+            "label": lab.value,
+            "label_source": lab.source,
+        }
+
+    # ---------------------------------------------- for tests and benchmarks
+    def snapshot(self, stream: str) -> dict[str, Any]:
+        """The in-memory graph of a stream as plain lists (compare with a reload)."""
+        st = self._streams[stream]
+        cl = st.clusterer
+        return {
+            "ids": list(st.ids),
+            "center": [st.ids[c] for c in cl.partition().tolist()],
+            "stored": [cl.stored_delta(v) for v in range(len(cl))],
+            "human": {st.ids[v]: lab for v, lab in st.learner.human_labels().items()},
+            "open": {st.ids[c]: q for c, q in st.open_query.items()},
+        }
+
+
+def _mark(ws: WriteSet) -> dict[str, int]:
+    return {
+        "streams": len(ws.streams),
+        "objects": len(ws.objects),
+        "features": len(ws.features),
+        "media": len(ws.media),
+        "queries": len(ws.queries),
+        "answers": len(ws.answers),
+        "events": len(ws.events),
+    }
+
+
+def _rollback_to(ws: WriteSet, mark: dict[str, int]) -> None:
+    """Drop rows a refused command staged (it raised before mutating anything else)."""
+    for name, n in mark.items():
+        del getattr(ws, name)[n:]
+
+
+def _public_event(e: dict[str, Any], stream: str | None) -> dict[str, Any]:
+    return {
+        "id": e["id"],
+        "type": e["type"],
+        "stream": stream,
+        "time": e["created_at"].isoformat(),
+        "data": json.loads(e["data"]),
+    }
+
+
+def _short(exc: BaseException) -> str:
+    text = str(getattr(exc, "orig", exc)) or type(exc).__name__
+    return text.splitlines()[0][:200]

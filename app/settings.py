@@ -1,0 +1,86 @@
+"""Service settings: one pydantic-settings class, read from ``OSCL_*`` environment variables.
+
+Every field can be set as ``OSCL_<FIELD>`` (``OSCL_DATABASE_URL``, ``OSCL_DEV``, …).
+The core never reads the environment; only this module does (STYLE 11).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings"]
+
+
+class Settings(BaseSettings):
+    """Configuration of one ``oscl serve`` process."""
+
+    model_config = SettingsConfigDict(env_prefix="OSCL_", extra="ignore")
+
+    data_dir: Path = Field(Path("oscl-data"), description="where the SQLite file lives")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default sqlite:///<data_dir>/oscl.db"
+    )
+    dev: bool = Field(
+        False,
+        description="development mode: creates the account dev/dev and the robot key "
+        "'oscl-dev-key' on start-up. Never use it on a network.",
+    )
+
+    # Learning (the paper's parameter names and defaults).
+    kernel: Literal["icb", "cosine", "gaussian"] = "icb"
+    xi: float = Field(1e-6, ge=0)
+    sigma: float = Field(1.0, gt=0)
+    omega: int = Field(25, ge=1)
+    q: float = Field(0.9, gt=0, le=1)
+    tau: float = Field(2e-4, ge=0)
+
+    # Features computed by the server for RGB-D crops and point clouds.
+    dictionaries: Path | None = Field(None, description="HMP dictionaries .npz (default set)")
+    resolution_deg: float = Field(0.2, gt=0, description="LiDAR range-image resolution")
+    feature_workers: int = Field(1, ge=1, description="processes computing HMP features")
+    max_image_pixels: int = Field(1_000_000, ge=1)
+    max_points: int = Field(500_000, ge=1)
+
+    # Limits and timing.
+    max_body_bytes: int = Field(64 * 2**20, ge=1024)
+    max_batch: int = Field(256, ge=1, description="objects per POST /objects/batch")
+    max_dim: int = Field(200_000, ge=1, description="longest accepted feature vector")
+    lease_s: float = Field(120.0, gt=0, description="how long a claimed query stays leased")
+    token_ttl_s: float = Field(12 * 3600.0, gt=0, description="bearer token / session lifetime")
+    commit_batch: int = Field(
+        512, ge=1, description="most commands the writer groups into one transaction"
+    )
+    sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
+        "FULL", description="FULL survives power loss; NORMAL only process crashes"
+    )
+    ws_queue: int = Field(1000, ge=1, description="events buffered per WebSocket client")
+    cookie_secure: bool = Field(False, description="mark the session cookie Secure (HTTPS)")
+
+    log_level: str = "INFO"
+    log_format: Literal["json", "text"] = "json"
+
+    @model_validator(mode="after")
+    def _resolve(self) -> Settings:
+        if self.database_url is None:
+            self.database_url = f"sqlite:///{(self.data_dir / 'oscl.db').as_posix()}"
+        return self
+
+    @property
+    def url(self) -> str:
+        assert self.database_url is not None  # set by the validator
+        return self.database_url
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.url.startswith("sqlite")
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process's settings (cached; tests build their own ``Settings``)."""
+    return Settings()
