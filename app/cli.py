@@ -1,8 +1,8 @@
 """The ``oscl`` command line.
 
-Subcommands available in this version: ``experiment``, ``similarity``,
-``features`` and ``learn-dictionaries``. The service (``serve``, ``push``,
-``users``, ``keys``) is not built yet (see the README).
+Research: ``experiment``, ``similarity``, ``features``, ``learn-dictionaries``.
+Service: ``serve`` (the labelling service), ``push`` (stream a dataset to it as a
+robot would), ``users`` and ``keys`` (accounts and robot keys, straight in the store).
 """
 
 from __future__ import annotations
@@ -371,7 +371,159 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_learn_dictionaries)
+    _add_service_commands(sub)
     return parser
+
+
+# ------------------------------------------------------------------ service
+def _service_settings(args: argparse.Namespace, **extra: Any) -> Any:
+    """Settings from the environment (``OSCL_*``), with the command line's --data-dir on top."""
+    from app.settings import Settings
+
+    overrides = dict(extra)
+    if getattr(args, "data_dir", None):
+        overrides["data_dir"] = Path(args.data_dir)
+    return Settings(**overrides)
+
+
+def _auth_service(args: argparse.Namespace) -> Any:
+    from app.db.engine import make_engine, migrate
+    from app.db.repository import Repository
+    from app.services.auth import AuthService
+
+    settings = _service_settings(args)
+    engine = make_engine(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
+    migrate(engine)
+    return AuthService(Repository(engine), settings)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.main import create_app
+
+    extra: dict[str, Any] = {}
+    if args.dev:
+        extra["dev"] = True
+    settings = _service_settings(args, **extra)
+    app = create_app(settings)
+    print(
+        f"oscl serving on http://{args.host}:{args.port} (store: {settings.url})", file=sys.stderr
+    )
+    # One process: the clusterer of a stream has one writer (see app.services.writer).
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+    return 0
+
+
+def _cmd_users_add(args: argparse.Namespace) -> int:
+    from app.errors import ServiceError
+
+    if not args.password_stdin:
+        print(
+            "oscl: error: give the password on standard input with --password-stdin",
+            file=sys.stderr,
+        )
+        return 2
+    password = sys.stdin.readline().rstrip("\r\n")
+    if len(password) < 8 and not args.allow_short:
+        print("oscl: error: the password needs at least 8 characters", file=sys.stderr)
+        return 2
+    try:
+        user_id = _auth_service(args).add_user(args.name, args.role, password)
+    except ServiceError as exc:
+        print(f"oscl: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"user {args.name} ({args.role}) created with id {user_id}")
+    return 0
+
+
+def _cmd_users_list(args: argparse.Namespace) -> int:
+    for u in _auth_service(args).repo.list_users():
+        state = "disabled" if u["disabled"] else "active"
+        print(f"{u['id']}\t{u['name']}\t{u['role']}\t{state}")
+    return 0
+
+
+def _cmd_keys_add(args: argparse.Namespace) -> int:
+    key_id, key = _auth_service(args).add_key(args.name)
+    print(f"robot key {args.name} created with id {key_id}; it is shown only now:", file=sys.stderr)
+    print(key)
+    return 0
+
+
+def _cmd_keys_list(args: argparse.Namespace) -> int:
+    for k in _auth_service(args).repo.list_keys():
+        state = "revoked" if k["revoked_at"] else "active"
+        print(f"{k['id']}\t{k['name']}\t{k['prefix']}…\t{state}")
+    return 0
+
+
+def _cmd_keys_revoke(args: argparse.Namespace) -> int:
+    if not _auth_service(args).repo.revoke_key(args.id):
+        print(f"oscl: error: no active key {args.id}", file=sys.stderr)
+        return 1
+    print(f"key {args.id} revoked")
+    return 0
+
+
+def _add_service_commands(sub: Any) -> None:
+    from app.push import add_push_arguments, run_push
+
+    def data_dir(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--data-dir",
+            help="folder of the SQLite store (default ./oscl-data, or $OSCL_DATA_DIR; "
+            "$OSCL_DATABASE_URL selects another database)",
+        )
+
+    p = sub.add_parser(
+        "serve",
+        help="run the labelling service",
+        description="Run the labelling service (REST, WebSocket, OpenAPI at /docs). "
+        "Settings come from OSCL_* environment variables (see the README).",
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    data_dir(p)
+    p.add_argument(
+        "--dev",
+        action="store_true",
+        help="development mode: creates the admin dev/dev and the robot key oscl-dev-key",
+    )
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("push", help="stream a dataset folder to a running server")
+    add_push_arguments(p)
+    p.set_defaults(func=run_push)
+
+    users = sub.add_parser("users", help="supervisor accounts").add_subparsers(
+        dest="users_command", required=True, metavar="ACTION"
+    )
+    p = users.add_parser("add", help="create an account")
+    p.add_argument("name")
+    p.add_argument("--role", choices=("admin", "supervisor"), default="supervisor")
+    p.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
+    p.add_argument("--allow-short", action="store_true", help=argparse.SUPPRESS)
+    data_dir(p)
+    p.set_defaults(func=_cmd_users_add)
+    p = users.add_parser("list", help="list accounts")
+    data_dir(p)
+    p.set_defaults(func=_cmd_users_list)
+
+    keys = sub.add_parser("keys", help="robot API keys").add_subparsers(
+        dest="keys_command", required=True, metavar="ACTION"
+    )
+    p = keys.add_parser("add", help="create a robot key (printed once)")
+    p.add_argument("name")
+    data_dir(p)
+    p.set_defaults(func=_cmd_keys_add)
+    p = keys.add_parser("list", help="list robot keys")
+    data_dir(p)
+    p.set_defaults(func=_cmd_keys_list)
+    p = keys.add_parser("revoke", help="revoke a robot key")
+    p.add_argument("id", type=int)
+    data_dir(p)
+    p.set_defaults(func=_cmd_keys_revoke)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from oscl_core.exceptions import (
@@ -62,5 +63,15 @@ def install_error_handlers(app: FastAPI) -> None:
             headers = {"Retry-After": "1"}
         return JSONResponse({"detail": str(exc)}, status_code=code, headers=headers)
 
+    async def invalid(request: Request, exc: Exception) -> JSONResponse:
+        # Without the offending input: it may be huge, or NaN (not representable in JSON).
+        assert isinstance(exc, RequestValidationError)
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    app.add_exception_handler(RequestValidationError, invalid)
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(OsclError, handle)

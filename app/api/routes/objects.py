@@ -131,7 +131,7 @@ def _parse(model: type[Any], raw: bytes) -> Any:
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:
-        raise RequestValidationError(exc.errors(include_url=False, include_context=False)) from exc
+        raise RequestValidationError(exc.errors(include_url=False, include_input=False)) from exc
 
 
 async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, Any]]:
