@@ -32,7 +32,7 @@ class JsonFormatter(logging.Formatter):
 class TextFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         extra = " ".join(
-            f"{k}={v}" for k, v in vars(record).items() if k not in _STANDARD and not k[0] == "_"
+            f"{k}={v}" for k, v in vars(record).items() if k not in _STANDARD and k[0] != "_"
         )
         line = super().format(record)
         return f"{line} {extra}" if extra else line
