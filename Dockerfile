@@ -1,0 +1,16 @@
+# oscl service image: `docker compose up` runs it with PostgreSQL (see docker-compose.yml).
+FROM python:3.11-slim
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 XDG_CACHE_HOME=/srv/oscl/cache
+WORKDIR /srv/oscl
+COPY pyproject.toml README.md alembic.ini ./
+COPY oscl_core oscl_core
+COPY app app
+COPY migrations migrations
+# Editable, so that the Alembic scripts in ./migrations sit next to the package.
+RUN pip install --no-cache-dir -e '.[postgres]' \
+ && python -c "import oscl_core; oscl_core.warm_up()" \
+ && python -c "from app.cli import load_dictionaries; load_dictionaries(None, quiet=True)"
+RUN useradd --system --home /srv/oscl oscl && mkdir -p /srv/oscl/data && chown -R oscl /srv/oscl
+USER oscl
+EXPOSE 8000
+CMD ["oscl", "serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/srv/oscl/data"]
