@@ -220,10 +220,16 @@ def _features_items(path: Path) -> tuple[int, Iterator[tuple[str | None, str, di
 
     # dtype=None keeps the file's precision: float64 vectors are sent as float64.
     data = load_dataset(path, dtype=None)
+    refs: list[str | None] = [None] * len(data)
+    # `oscl features` also stores where each row came from: the crop's file name
+    # is what the folder form sends as source_ref, so the two forms agree.
+    with np.load(path, allow_pickle=False) as z:
+        if "source" in z.files and z["source"].shape == (len(data),):
+            refs = [Path(str(s)).name for s in z["source"]]
 
     def items() -> Iterator[tuple[str | None, str, dict[str, Any]]]:
-        for x, y in zip(data.X, data.y, strict=True):
-            yield None, str(y), {"features": x.tolist()}
+        for x, y, ref in zip(data.X, data.y, refs, strict=True):
+            yield ref, str(y), {"features": x.tolist()}
 
     return len(data), items()
 
@@ -305,6 +311,8 @@ def _open(
 
 def _take(it: Iterator[Any], n: int) -> Iterator[Any]:
     # Stops before asking for item n + 1, so a --limit never reads a file beyond it.
+    if n <= 0:
+        return
     for k, item in enumerate(it):
         yield item
         if k + 1 >= n:
@@ -528,7 +536,8 @@ class _Sender:
                 status=status,
             )
         first, last = group[0], group[-1]
-        if status == 413:
+        bad = 0 if len(group) == 1 else _bad_index(detail, len(group))
+        if status == 413 and bad is None:
             return PushError(
                 f"the server refused the request for objects {first.index}–{last.index} as too "
                 f"large (413: {text}); use a smaller --batch",
@@ -542,7 +551,6 @@ class _Sender:
                 acknowledged=done,
                 status=status,
             )
-        bad = 0 if len(group) == 1 else _bad_index(detail, len(group))
         where = (
             _describe(group[bad])
             if bad is not None

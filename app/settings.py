@@ -52,6 +52,12 @@ class Settings(BaseSettings):
     max_dim: int = Field(200_000, ge=1, description="longest accepted feature vector")
     lease_s: float = Field(120.0, gt=0, description="how long a claimed query stays leased")
     token_ttl_s: float = Field(12 * 3600.0, gt=0, description="bearer token / session lifetime")
+    writer_threads: int = Field(
+        1,
+        ge=1,
+        description="threads of the clusterer's kernels; 1 keeps the other core for HTTP and "
+        "the store (numba's parallel loops stall badly when the cores are shared)",
+    )
     commit_batch: int = Field(
         512, ge=1, description="most commands the writer groups into one transaction"
     )

@@ -118,6 +118,8 @@ class Repository:
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
+        # Bumped on every revocation, so that caches of credentials know to drop entries.
+        self.revocations = 0
 
     # ------------------------------------------------------------ the writer
     def write(self, ws: WriteSet) -> None:
@@ -516,6 +518,7 @@ class Repository:
                 .where(keys_t.c.id == key_id, keys_t.c.revoked_at.is_(None))
                 .values(revoked_at=utcnow())
             )
+        self.revocations += 1
         return bool(res.rowcount)
 
     def add_token(

@@ -63,10 +63,17 @@ class _Throttle:
 
 
 class AuthService:
+    # Robots present their key on every post: a verified key is trusted for this long
+    # without a database round trip. A revocation in this process clears the cache at
+    # once; one made by another process (``oscl keys revoke``) takes effect within it.
+    KEY_CACHE_S = 5.0
+
     def __init__(self, repo: Repository, settings: Settings) -> None:
         self.repo = repo
         self.settings = settings
         self.throttle = _Throttle()
+        self._keys: dict[str, tuple[float, Principal]] = {}
+        self._generation = repo.revocations
 
     # --------------------------------------------------------- accounts
     def add_user(self, name: str, role: str, password: str) -> int:
@@ -112,10 +119,23 @@ class AuthService:
 
     # ---------------------------------------------------- who is calling
     def robot(self, key: str) -> Principal:
-        row = self.repo.key_by_hash(digest(key))
+        h = digest(key)
+        now = time.monotonic()
+        if self._generation != self.repo.revocations:
+            self._keys.clear()
+            self._generation = self.repo.revocations
+        hit = self._keys.get(h)
+        if hit is not None and now - hit[0] < self.KEY_CACHE_S:
+            return hit[1]
+        row = self.repo.key_by_hash(h)
         if row is None or row["revoked_at"] is not None:
+            self._keys.pop(h, None)
             raise AuthError("unknown or revoked API key")
-        return Principal("robot", int(row["id"]), str(row["name"]), "robot", "key")
+        principal = Principal("robot", int(row["id"]), str(row["name"]), "robot", "key")
+        if len(self._keys) > 10_000:
+            self._keys.clear()
+        self._keys[h] = (now, principal)
+        return principal
 
     def user(self, token: str, kind: Literal["bearer", "session"]) -> tuple[Principal, str | None]:
         """The user of a bearer token or session, and the session's CSRF hash."""

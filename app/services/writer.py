@@ -227,6 +227,10 @@ class Writer:
 
     # ------------------------------------------------------------ the loop
     def _run(self) -> None:
+        import numba
+
+        most = int(getattr(numba.config, "NUMBA_NUM_THREADS", 1))
+        numba.set_num_threads(min(self.settings.writer_threads, most))
         while True:
             first = self._queue.get()
             if first is None:

@@ -84,11 +84,11 @@ def object_public(row: dict[str, Any], media: list[str] | None = None) -> Object
     )
 
 
-def _b64(name: str, text: str) -> bytes:
+def _b64(name: str, text: str, at: str = "") -> bytes:
     try:
         return base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError) as exc:
-        raise InvalidInputError(f"'{name}' is not valid base64: {exc}") from exc
+        raise InvalidInputError(f"{at}'{name}' is not valid base64: {exc}") from exc
 
 
 def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObject:
@@ -115,8 +115,8 @@ def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObj
         )
     assert body.rgb is not None
     assert body.depth is not None
-    rgb, depth = _b64("rgb", body.rgb), _b64("depth", body.depth)
-    mask = None if body.mask is None else _b64("mask", body.mask)
+    rgb, depth = _b64("rgb", body.rgb, at), _b64("depth", body.depth, at)
+    mask = None if body.mask is None else _b64("mask", body.mask, at)
     try:
         crop = read_rgbd_arrays(rgb, depth, mask, max_pixels=s.max_image_pixels, loc=body.loc)
     except InvalidInputError as exc:
