@@ -97,13 +97,13 @@ def _mark_one(
     return d * r < stored, d
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True)
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
 def _mark_l1_serial(X, x, cand, r, stored, d_min, xi, prune, hit, d_out):  # type: ignore[no-untyped-def]  # pragma: no cover
     for k in range(cand.shape[0]):
         hit[k], d_out[k] = _mark_one(X, x, cand[k], r[k], stored[k], d_min, xi, prune)
 
 
-@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True)
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
 def _mark_l1_parallel(X, x, cand, r, stored, d_min, xi, prune, hit, d_out):  # type: ignore[no-untyped-def]  # pragma: no cover
     for k in numba.prange(cand.shape[0]):
         hit[k], d_out[k] = _mark_one(X, x, cand[k], r[k], stored[k], d_min, xi, prune)

@@ -85,37 +85,37 @@ def _cos(a: Any, b: Any) -> float:  # pragma: no cover - compiled
     return dot / den if den > 0.0 else 0.0
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True)
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
 def _l1_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in range(rows.shape[0]):
         out[k] = _l1(x, X[rows[k]])
 
 
-@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True)
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
 def _l1_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in numba.prange(rows.shape[0]):
         out[k] = _l1(x, X[rows[k]])
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True)
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
 def _sq_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in range(rows.shape[0]):
         out[k] = _sq(x, X[rows[k]])
 
 
-@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True)
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
 def _sq_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in numba.prange(rows.shape[0]):
         out[k] = _sq(x, X[rows[k]])
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True)
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
 def _cos_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in range(rows.shape[0]):
         out[k] = _cos(x, X[rows[k]])
 
 
-@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True)
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
 def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in numba.prange(rows.shape[0]):
         out[k] = _cos(x, X[rows[k]])
