@@ -75,6 +75,7 @@ API = "/api/v1"
 # the size of float32's shortest round-trip text.
 DECIMALS = 7
 RETRY_503 = (0.1, 0.2, 0.5, 1.0, 2.0)
+_LOAD_AT_START: list[float] = []
 
 
 class BenchError(Exception):
@@ -100,6 +101,32 @@ def _fmt(stats: dict[str, float]) -> str:
     if not stats.get("n"):
         return "—"
     return f"{stats['p50_ms']:.1f} / {stats['p99_ms']:.1f} / {stats['max_ms']:.1f}"
+
+
+def _cpu_s(pid: int | None = None) -> float | None:
+    """CPU seconds (user + system, all threads) of this process or of ``pid`` (Linux /proc)."""
+    if pid is None:
+        t = os.times()
+        return t.user + t.system
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    # utime and stime are fields 14 and 15 of proc(5); [0] here is field 3.
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@contextlib.contextmanager
+def cpu_meter(server_pid: int | None, into: dict[str, Any]) -> Iterator[None]:
+    """Record the client's and (when started here) the server's CPU seconds of a block."""
+    c0, s0 = _cpu_s(), _cpu_s(server_pid) if server_pid else None
+    t0 = time.perf_counter()
+    yield
+    wall = time.perf_counter() - t0
+    c1, s1 = _cpu_s(), _cpu_s(server_pid) if server_pid else None
+    into["client_cpu_s"] = (c1 or 0.0) - (c0 or 0.0)
+    into["server_cpu_s"] = None if s0 is None or s1 is None else s1 - s0
+    into["scenario_wall_s"] = wall
 
 
 # --------------------------------------------------------------------------- payloads
@@ -270,10 +297,11 @@ def _run_oscl(argv: list[str], data_dir: Path, stdin: bytes | None = None) -> st
 
 
 def _log_tail(path: Path | None, lines: int = 20) -> str:
+    """The server log's last lines, indented, on a new line; "" without a log."""
     if path is None or not path.exists():
         return ""
     tail = path.read_text(errors="replace").splitlines()[-lines:]
-    return "\n".join(f"    {ln}" for ln in tail)
+    return "".join(f"\n    {ln}" for ln in tail)
 
 
 def _wait_healthy(server: Server, timeout_s: float) -> None:
@@ -282,7 +310,7 @@ def _wait_healthy(server: Server, timeout_s: float) -> None:
     while time.monotonic() < deadline:
         if server.process is not None and server.process.poll() is not None:
             raise BenchError(
-                f"oscl serve exited with {server.process.returncode} before it was healthy:\n"
+                f"oscl serve exited with {server.process.returncode} before it was healthy:"
                 + _log_tail(server.log)
             )
         try:
@@ -293,7 +321,7 @@ def _wait_healthy(server: Server, timeout_s: float) -> None:
             last = type(exc).__name__
         time.sleep(0.2)
     raise BenchError(
-        f"{server.url}/healthz did not answer 200 within {timeout_s:.0f} s ({last})\n"
+        f"{server.url}/healthz did not answer 200 within {timeout_s:.0f} s ({last})"
         + _log_tail(server.log)
     )
 
@@ -311,7 +339,7 @@ def own_server(args: argparse.Namespace) -> Iterator[Server]:
             stdin=password.encode(),
         )
         port = _free_port()
-        log = data / "serve.log"
+        log = args.server_log or data / "serve.log"
         cmd = [*_oscl(), "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", tmp]
         with log.open("wb") as fh:
             proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -654,52 +682,71 @@ def _run(args: argparse.Namespace, server: Server) -> dict[str, Any]:
     wanted = args.scenario or list(SCENARIOS)
     if "throughput" in wanted or "latency" in wanted:
         asyncio.run(_warm_up(server, args.d, run, args.seed))
+    pid = server.process.pid if server.process is not None else None
+    cpu: dict[str, Any] = {}
     if "throughput" in wanted:
         X, y = feature_stream(args.n, args.d, classes=args.classes, seed=args.seed)
         for b in sorted({1, args.batch}):
             key = "throughput_single" if b == 1 else f"throughput_batch{b}"
             print(f"… {key}: {args.robots} robots, {args.n} objects", file=sys.stderr)
-            results[key] = asyncio.run(
-                throughput(server, X, y, robots=args.robots, batch=b, stream=f"{run}-{key}")
-            )
+            with cpu_meter(pid, cpu):
+                results[key] = asyncio.run(
+                    throughput(server, X, y, robots=args.robots, batch=b, stream=f"{run}-{key}")
+                )
+            results[key] |= cpu
     if "latency" in wanted:
         n = min(max(1, int(args.rate * args.duration)), args.max_unique)
         X, y = feature_stream(n, args.d, classes=args.classes, seed=args.seed + 1)
         print(f"… latency: {args.rate:g}/s for {args.duration:g} s", file=sys.stderr)
-        results["latency"] = asyncio.run(
-            latency(
-                server,
-                X,
-                y,
-                rate=args.rate,
-                duration=args.duration,
-                stream=f"{run}-latency",
-                connections=args.connections,
+        with cpu_meter(pid, cpu):
+            results["latency"] = asyncio.run(
+                latency(
+                    server,
+                    X,
+                    y,
+                    rate=args.rate,
+                    duration=args.duration,
+                    stream=f"{run}-latency",
+                    connections=args.connections,
+                )
             )
-        )
+        results["latency"] |= cpu
     if "propagation" in wanted:
         print(
             f"… propagation: {args.clusters} clusters of {args.satellites} satellites",
             file=sys.stderr,
         )
-        results["propagation"] = asyncio.run(
-            propagation(
-                server,
-                clusters=args.clusters,
-                satellites=args.satellites,
-                d=args.d,
-                run=run,
-                seed=args.seed,
-                wait_s=args.wait,
+        with cpu_meter(pid, cpu):
+            results["propagation"] = asyncio.run(
+                propagation(
+                    server,
+                    clusters=args.clusters,
+                    satellites=args.satellites,
+                    d=args.d,
+                    run=run,
+                    seed=args.seed,
+                    wait_s=args.wait,
+                )
             )
-        )
+        results["propagation"] |= cpu
     return results
+
+
+def _cpu_note(r: dict[str, Any]) -> str:
+    wall = r.get("scenario_wall_s") or 0.0
+    if not wall:
+        return ""
+    client = f"client {r['client_cpu_s'] / wall:.0%}"
+    server = "" if r.get("server_cpu_s") is None else f", server {r['server_cpu_s'] / wall:.0%}"
+    return f"CPU {client}{server} of one core"
 
 
 def _print(args: argparse.Namespace, server: Server, results: dict[str, Any]) -> None:
     where = "started here, SQLite in a temp dir" if server.started_here else "given"
+    load = ", ".join(f"{x:.2f}" for x in _LOAD_AT_START) if _LOAD_AT_START else "n/a"
     print(
-        f"oscl service  {server.url} ({where})  CPUs {os.cpu_count()}  d={args.d}  seed={args.seed}"
+        f"oscl service  {server.url} ({where})  CPUs {os.cpu_count()}  d={args.d}  "
+        f"seed={args.seed}  load average before the run {load}"
     )
     head = f"  {'scenario':<28} {'objects':>8} {'obj/s':>8}  {'ms p50 / p99 / max':<26} notes"
     print(head)
@@ -711,7 +758,10 @@ def _print(args: argparse.Namespace, server: Server, results: dict[str, Any]) ->
                 f"{'request ' + _fmt(r['request']):<26} {r['robots']} robots, "
                 f"{r['centers']} centers, {r['retried_503']} retried 503"
             )
-            print(f"  {'':<28} {'':>8} {'':>8}  {'object  ' + _fmt(r['per_object']):<26}")
+            print(
+                f"  {'':<28} {'':>8} {'':>8}  {'object  ' + _fmt(r['per_object']):<26} "
+                f"{_cpu_note(r)}"
+            )
         elif key == "latency":
             errors = ", ".join(f"{k}×{v}" for k, v in r["errors"].items()) or "no errors"
             mode = f"latency, {r['rate']:g}/s open loop"
@@ -720,6 +770,7 @@ def _print(args: argparse.Namespace, server: Server, results: dict[str, Any]) ->
                 f"{r['achieved_per_s']:>8.1f}  {'ack     ' + _fmt(r['latency']):<26} "
                 f"{r['duration_s']:g} s, {errors}, max send lag {r['max_send_lag_ms']:.1f} ms"
             )
+            print(f"  {'':<28} {'':>8} {'':>8}  {'':<26} {_cpu_note(r)}")
         elif key == "propagation":
             size = r["cluster_size"]
             changed = r["changed"]
@@ -729,7 +780,10 @@ def _print(args: argparse.Namespace, server: Server, results: dict[str, Any]) ->
                 f"{size['max']:.0f}, {changed['min']:.0f}–{changed['max']:.0f} labels changed"
             )
             print(f"  {'':<28} {'':>8} {'':>8}  {'first   ' + _fmt(r['first_event']):<26}")
-            print(f"  {'':<28} {'':>8} {'':>8}  {'answer  ' + _fmt(r['answer_http']):<26}")
+            print(
+                f"  {'':<28} {'':>8} {'':>8}  {'answer  ' + _fmt(r['answer_http']):<26} "
+                f"{_cpu_note(r)}"
+            )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -745,6 +799,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     g.add_argument("--username", help="supervisor for --url (propagation)")
     g.add_argument("--password", help="the supervisor's password (default: $OSCL_PASSWORD)")
     g.add_argument("--startup-timeout", type=float, default=120.0, help="seconds (default 120)")
+    g.add_argument(
+        "--server-log", type=Path, help="keep the output of the server started here in this file"
+    )
     g = p.add_argument_group("stream")
     g.add_argument("--d", type=int, default=2000, help="feature dimensions (default 2000)")
     g.add_argument("--classes", type=int, default=20, help="synthetic classes (default 20)")
@@ -780,6 +837,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--rate and --duration must be positive")
 
     started = time.perf_counter()
+    # Printed with the figures: other work on the machine skews every number here.
+    with contextlib.suppress(OSError):
+        _LOAD_AT_START.extend(os.getloadavg())
     try:
         with given_server(args) if args.url else own_server(args) as server:
             results = _run(args, server)
@@ -795,6 +855,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "args": vars(args) | {"json": str(args.json), "password": None, "api_key": None},
             "machine": {
                 "cpu_count": os.cpu_count(),
+                "load_average_at_start": _LOAD_AT_START,
                 "platform": platform.platform(),
                 "python": platform.python_version(),
             },

@@ -460,7 +460,7 @@ class Writer:
                 # An answered center is no longer a center: suggestions drawn from it go.
                 self._resuggest_from(ws, st, d.center)
         sizes = self._resize(ws, st, affected - {-1})
-        if ev.moved or ev.dissolved:
+        if ev.moved or ev.dissolved or sizes:
             self._event(
                 ws,
                 st,

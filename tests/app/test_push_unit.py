@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,15 @@ def test_float32_vectors_round_trip_exactly(tmp_path: Path) -> None:
     sent = np.array([o["features"] for o in server.stored], dtype=np.float32)
     np.testing.assert_array_equal(sent, X)
     assert [o["ground_truth"] for o in server.stored] == ["1", "2", "3"]
+
+
+def test_npz_source_column_becomes_source_ref(tmp_path: Path) -> None:
+    path = tmp_path / "features.npz"
+    sources = np.array(["/data/mug/mug_1/mug_1_1_1_crop.png", "/data/mug/mug_1/mug_1_1_2_crop.png"])
+    np.savez(path, X=np.ones((2, 3)), y=np.array(["mug", "mug"]), source=sources)
+    server = FakeServer()
+    _push(server, path, batch=1)
+    assert [o["source_ref"] for o in server.stored] == ["mug_1_1_1_crop.png", "mug_1_1_2_crop.png"]
 
 
 # --------------------------------------------------------------------------- retries and errors
@@ -410,11 +420,15 @@ def test_run_push_against_an_unreachable_server(
 ) -> None:
     monkeypatch.setenv(push.API_KEY_ENV, KEY)
     monkeypatch.setattr(push, "_BACKOFF_S", (0.0,))
-    # Port 9 (discard) on loopback: nothing listens, the connection is refused at once.
-    rc = push.run_push(_parse(["--url", "http://127.0.0.1:9", "--quiet", str(npz)]))
+    # A port that was free a moment ago: nothing listens, the connection is refused at once.
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{s.getsockname()[1]}"
+    rc = push.run_push(_parse(["--url", url, "--quiet", str(npz)]))
     err = capsys.readouterr().err
     assert rc == 1
-    assert err.startswith("oscl push: error: cannot reach the server at http://127.0.0.1:9")
+    assert err.startswith(f"oscl push: error: cannot reach the server at {url}")
+    assert "gave up after 2 tries at object 0" in err
     assert "Traceback" not in err
 
 
