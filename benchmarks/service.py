@@ -33,8 +33,12 @@ Scenarios (``--scenario``, default all):
     every satellite's new label (and the answer's own HTTP round trip).
 
 The client runs on the same machine as a server it starts and shares its cores;
-request bodies are encoded before the clock starts. Prints a table and the
-CPU count; ``--json FILE`` writes the same figures.
+request bodies are encoded before the clock starts. Each scenario also reports
+the CPU time the client and (a server started here, without its feature worker
+processes) the server spent, as a share of one core over the scenario's wall
+time, and the header the machine's CPU count and load average before the run:
+other work on the machine moves every figure. ``--json FILE`` writes the same
+figures.
 """
 
 from __future__ import annotations
