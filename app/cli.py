@@ -411,7 +411,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"oscl serving on http://{args.host}:{args.port} (store: {settings.url})", file=sys.stderr
     )
     # One process: the clusterer of a stream has one writer (see app.services.writer).
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", access_log=False)
+    # A long keep-alive: a robot posting every few seconds keeps its connection, and the
+    # race of a client reusing a connection the server is closing becomes rare.
+    uvicorn.run(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level="warning",
+        access_log=False,
+        timeout_keep_alive=75,
+    )
     return 0
 
 
