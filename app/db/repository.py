@@ -64,6 +64,8 @@ class WriteSet:
     query_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
     answers: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
+    # The same events as they are pushed (not written: ``events`` holds their rows).
+    pushed: list[dict[str, Any]] = field(default_factory=list)
 
     def update_object(self, object_id: int, **values: Any) -> None:
         self.object_updates.setdefault(object_id, {}).update(values)
@@ -232,17 +234,24 @@ class Repository:
             return self._objects(conn, ids)
 
     def cluster_members(self, center_id: int, limit: int, after: int = 0) -> list[dict[str, Any]]:
+        """The center (on the first page, ``after`` = 0), then its satellites by id.
+
+        A center usually has older satellites (it stole them), so id order alone
+        would not put it first; ``after`` pages through the satellites.
+        """
         o = objects_t
+        first = after == 0
         with self.engine.connect() as conn:
             ids = list(
                 conn.execute(
                     select(o.c.id)
-                    .where(o.c.center_id == center_id, o.c.id > after)
+                    .where(o.c.center_id == center_id, o.c.id != center_id, o.c.id > after)
                     .order_by(o.c.id)
-                    .limit(limit)
+                    .limit(limit - 1 if first else limit)
                 ).scalars()
             )
-            return self._objects(conn, ids)
+            rows = {r["id"]: r for r in self._objects(conn, [center_id, *ids] if first else ids)}
+        return [rows[i] for i in ([center_id, *ids] if first else ids) if i in rows]
 
     def _objects(self, conn: Connection, ids: Sequence[int]) -> list[dict[str, Any]]:
         if not ids:

@@ -277,9 +277,9 @@ class Writer:
                 cmd.future.set_result(result)
             else:
                 cmd.future.set_exception(err)
-        if ws.events:
+        if ws.pushed:
             try:
-                self.publish([_public_event(e, self._stream_name(e)) for e in ws.events])
+                self.publish(ws.pushed)
             except Exception:  # pushing is best effort; the log holds every event
                 log.exception("publishing events failed")
 
@@ -293,26 +293,29 @@ class Writer:
         except Exception:
             log.exception("reloading the graph after a failed commit failed")
 
-    def _stream_name(self, event: dict[str, Any]) -> str | None:
-        sid = event.get("stream_id")
-        for st in self._streams.values():
-            if st.id == sid:
-                return st.name
-        return None
-
     def _alloc(self, table: str) -> int:
         i = self._next[table]
         self._next[table] = i + 1
         return i
 
     def _event(self, ws: WriteSet, st: _Stream | None, type_: str, data: dict[str, Any]) -> None:
+        event_id, now = self._alloc("events"), utcnow()
         ws.events.append(
             {
-                "id": self._alloc("events"),
+                "id": event_id,
                 "stream_id": None if st is None else st.id,
                 "type": type_,
                 "data": json.dumps(data, separators=(",", ":"), allow_nan=False),
-                "created_at": utcnow(),
+                "created_at": now,
+            }
+        )
+        ws.pushed.append(
+            {
+                "id": event_id,
+                "type": type_,
+                "stream": None if st is None else st.name,
+                "time": now.isoformat(),
+                "data": data,
             }
         )
 
@@ -872,6 +875,7 @@ def _mark(ws: WriteSet) -> dict[str, int]:
         "queries": len(ws.queries),
         "answers": len(ws.answers),
         "events": len(ws.events),
+        "pushed": len(ws.pushed),
     }
 
 
@@ -879,16 +883,6 @@ def _rollback_to(ws: WriteSet, mark: dict[str, int]) -> None:
     """Drop rows a refused command staged (it raised before mutating anything else)."""
     for name, n in mark.items():
         del getattr(ws, name)[n:]
-
-
-def _public_event(e: dict[str, Any], stream: str | None) -> dict[str, Any]:
-    return {
-        "id": e["id"],
-        "type": e["type"],
-        "stream": stream,
-        "time": e["created_at"].isoformat(),
-        "data": json.loads(e["data"]),
-    }
 
 
 def _short(exc: BaseException) -> str:
