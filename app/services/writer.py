@@ -284,14 +284,18 @@ class Writer:
                 log.exception("publishing events failed")
 
     def _recover(self, batch: list[_Command], error: ServiceError) -> None:
-        """Rebuild the learners from the store after a failed batch; fail the whole batch."""
-        for cmd in batch:
-            if not cmd.future.done():
-                cmd.future.set_exception(error)
+        """Rebuild the learners from the store after a failed batch; fail the whole batch.
+
+        The futures fail only once the reload is done: a caller that sees the error
+        (and retries, or reads the state) finds memory equal to the store again.
+        """
         try:
             self.load()
         except Exception:
             log.exception("reloading the graph after a failed commit failed")
+        for cmd in batch:
+            if not cmd.future.done():
+                cmd.future.set_exception(error)
 
     def _alloc(self, table: str) -> int:
         i = self._next[table]
@@ -619,12 +623,7 @@ class Writer:
             raise Conflict(
                 f"query {query_id} was withdrawn: its center joined the cluster of object {center}"
             )
-        now = utcnow()
-        if q.leased_by not in (None, user_id) and q.lease_expires and q.lease_expires > now:
-            raise Conflict(
-                f"query {query_id} is leased by another supervisor until "
-                f"{q.lease_expires.isoformat()}"
-            )
+        _check_lease(q, user_id)
         changed = self._label_center(ws, st, q, label, user_id, "answer")
         return {"query": self._public_query(st, q), "changed": changed}
 
@@ -681,7 +680,8 @@ class Writer:
         cl, lr = st.clusterer, st.learner
         qid = st.open_query.get(v)
         if label is not None and qid is not None:
-            # Labelling a center with an open query answers that query.
+            # Labelling a center with an open query answers that query (so its lease holds).
+            _check_lease(st.queries[qid], user_id)
             changed = self._label_center(ws, st, st.queries[qid], label, user_id, "relabel")
             return {"object": self.object_record(object_id), "changed": changed}
         now = utcnow()
@@ -864,6 +864,14 @@ class Writer:
             "human": {st.ids[v]: lab for v, lab in st.learner.human_labels().items()},
             "open": {st.ids[c]: q for c, q in st.open_query.items()},
         }
+
+
+def _check_lease(q: _Query, user_id: int | None) -> None:
+    """Refuse to answer a query that another supervisor holds an unexpired lease on."""
+    if q.leased_by not in (None, user_id) and q.lease_expires and q.lease_expires > utcnow():
+        raise Conflict(
+            f"query {q.id} is leased by another supervisor until {q.lease_expires.isoformat()}"
+        )
 
 
 def _mark(ws: WriteSet) -> dict[str, int]:

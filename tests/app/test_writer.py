@@ -1,0 +1,455 @@
+"""The single writer on a real SQLite file: reload, failed commits, group commit, events.
+
+These tests drive :class:`app.services.writer.Writer` directly (no HTTP). To put
+several commands into one group commit deterministically, the writer thread is
+held inside ``publish`` (called after a commit) while the next commands queue up.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
+
+from app.db.engine import make_engine, migrate
+from app.db.repository import Repository, WriteSet
+from app.errors import Conflict, NotFound, Unavailable
+from app.services.writer import NewObject, Writer
+from app.settings import Settings
+from oscl_core.exceptions import DimensionMismatchError
+from tests.app.conftest import make_settings
+
+D = 8
+STREAM = "s"
+WAIT_S = 30.0
+
+
+class CountingRepository(Repository):
+    """A store that counts group commits and can be told to fail the next ones."""
+
+    def __init__(self, engine: Engine) -> None:
+        super().__init__(engine)
+        self.writes = 0
+        self.fail_next = 0
+
+    def write(self, ws: WriteSet) -> None:
+        self.writes += 1
+        if self.fail_next:
+            self.fail_next -= 1
+            raise OperationalError(
+                "INSERT INTO objects", {}, sqlite3.OperationalError("disk I/O error")
+            )
+        super().write(ws)
+
+
+class Gate:
+    """A ``publish`` that records every event and can hold the writer thread."""
+
+    def __init__(self) -> None:
+        self.events: list[dict[str, Any]] = []
+        self._hold = False
+        self._held = threading.Event()
+        self._release = threading.Event()
+
+    def __call__(self, events: list[dict[str, Any]]) -> None:
+        self.events.extend(events)
+        if self._hold:
+            self._hold = False
+            self._held.set()
+            assert self._release.wait(WAIT_S)
+
+    def hold_next(self) -> None:
+        self._hold = True
+        self._held.clear()
+        self._release.clear()
+
+    def wait_held(self) -> None:
+        assert self._held.wait(WAIT_S), "the writer never reached publish"
+
+    def release(self) -> None:
+        self._release.set()
+
+
+Opener = Callable[..., tuple[Writer, CountingRepository]]
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    # ω_t grows quickly (τ = 0.05), so the streams below move satellites and dissolve centers.
+    return make_settings(tmp_path, omega=4, tau=0.05)
+
+
+@pytest.fixture
+def open_writer(settings: Settings) -> Iterator[Opener]:
+    """``open_writer(db_path, publish=None, start=True)``: a loaded writer on a SQLite file."""
+    engines: list[Engine] = []
+    writers: list[Writer] = []
+
+    def open_(
+        path: Path, publish: Gate | None = None, start: bool = True, **overrides: Any
+    ) -> tuple[Writer, CountingRepository]:
+        engine = make_engine(f"sqlite:///{path}", sqlite_synchronous="NORMAL")
+        migrate(engine)
+        engines.append(engine)
+        repo = CountingRepository(engine)
+        s = settings.model_copy(update=overrides) if overrides else settings
+        w = Writer(repo, s, publish=publish)
+        w.load()
+        if start:
+            w.start()
+            writers.append(w)
+        return w, repo
+
+    yield open_
+    for w in writers:
+        w.stop()
+    for e in engines:
+        e.dispose()
+
+
+def _vectors(n: int, seed: int) -> list[np.ndarray]:
+    """Noisy draws from five cluster means (the means are fixed, the noise is seeded)."""
+    means = np.random.default_rng(7).normal(0.0, 3.0, (5, D))
+    rng = np.random.default_rng(seed)
+    return [(means[rng.integers(5)] + rng.normal(0.0, 0.5, D)).astype(np.float32) for _ in range(n)]
+
+
+def _obj(x: np.ndarray, stream: str = STREAM, **kw: Any) -> NewObject:
+    return NewObject(stream=stream, vector=x, **kw)
+
+
+def _insert(w: Writer, *xs: np.ndarray) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = w.insert([_obj(x) for x in xs]).result(WAIT_S)
+    return out
+
+
+def _canon(snap: dict[str, Any]) -> dict[str, Any]:
+    """A snapshot with the stored δ as exact bit patterns (NaN for a center compares equal)."""
+    return {**snap, "stored": [float(d).hex() for d in snap["stored"]]}
+
+
+def _records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [{k: v for k, v in r.items() if k != "created_at"} for r in recs]
+
+
+def _table(repo: Repository, name: str) -> list[dict[str, Any]]:
+    from sqlalchemy import text
+
+    with repo.engine.connect() as conn:
+        rows = conn.execute(text(f"SELECT * FROM {name} ORDER BY 1")).mappings().all()
+    drop = {"created_at", "answered_at", "lease_expires_at"}
+    return [{k: v for k, v in r.items() if k not in drop} for r in rows]
+
+
+def _events(events: list[dict[str, Any]]) -> list[tuple[int, str, Any]]:
+    """Events without their wall-clock times."""
+    out = []
+    for e in events:
+        data = {k: v for k, v in e["data"].items() if k != "created_at"}
+        out.append((e["id"], e["type"], data))
+    return out
+
+
+def _human_session(w: Writer, repo: Repository) -> int:
+    """Answers, corrections and undos on a filled stream; returns the supervisor's id."""
+    user = repo.add_user("sup", "supervisor", "not-a-real-hash")
+    snap = w.snapshot(STREAM)
+    open_q = list(snap["open"].items())  # (center object id, query id)
+    assert len(open_q) >= 4
+    for (_, qid), label in zip(open_q[:3], ("mug", "cup", "bowl"), strict=False):
+        w.answer(qid, label, user).result(WAIT_S)
+    # Label a pending center directly (answers its query), correct a satellite, undo an answer.
+    w.set_label(open_q[3][0], "plate", user).result(WAIT_S)
+    centers = set(snap["center"])
+    satellite = next(oid for oid in snap["ids"] if oid not in centers)
+    w.set_label(satellite, "spoon", user).result(WAIT_S)
+    w.set_label(open_q[0][0], None, user).result(WAIT_S)
+    # A correction taken back, and a lease.
+    other = [oid for oid in snap["ids"] if oid not in centers and oid != satellite][-1]
+    w.set_label(other, "fork", user).result(WAIT_S)
+    w.set_label(other, None, user).result(WAIT_S)
+    assert w.claim(STREAM, user).result(WAIT_S) is not None
+    return user
+
+
+def _copy_db(src: Path, dst: Path) -> None:
+    for suffix in ("", "-wal"):
+        if Path(f"{src}{suffix}").exists():
+            shutil.copyfile(f"{src}{suffix}", f"{dst}{suffix}")
+
+
+def test_a_reloaded_writer_has_the_same_graph_and_continues_identically(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    db1, db2 = tmp_path / "one.db", tmp_path / "two.db"
+    gate1 = Gate()
+    w1, repo1 = open_writer(db1, publish=gate1)
+    xs = _vectors(80, seed=1)
+    for i in range(0, 40):
+        _insert(w1, xs[i])
+    for i in range(40, 80, 5):  # some multi-object inserts too
+        _insert(w1, *xs[i : i + 5])
+    user = _human_session(w1, repo1)
+    snap = _canon(w1.snapshot(STREAM))
+    assert len(set(snap["center"])) >= 5
+    assert snap["human"]
+    assert snap["open"]
+
+    w1.stop()
+    repo1.engine.dispose()
+    _copy_db(db1, db2)
+
+    # A fresh writer on the stored graph has the same in-memory graph.
+    w_check, _ = open_writer(db1, start=False)
+    assert _canon(w_check.snapshot(STREAM)) == snap
+    gate2 = Gate()
+    w2, repo2 = open_writer(db2, publish=gate2)
+    assert _canon(w2.snapshot(STREAM)) == snap
+
+    # The same next 20 vectors on the original (never reloaded) and on the reloaded one.
+    w1.start()
+    gate1.events.clear()
+    more = _vectors(20, seed=2)
+    got1 = [_insert(w1, x) for x in more]
+    got2 = [_insert(w2, x) for x in more]
+    assert [_records(r) for r in got1] == [_records(r) for r in got2]
+    assert any(r[0]["role"] == "center" for r in got1)
+    [qid] = list(w1.snapshot(STREAM)["open"].values())[-1:]
+    a1 = w1.answer(qid, "knife", user).result(WAIT_S)
+    a2 = w2.answer(qid, "knife", user).result(WAIT_S)
+    assert a1 == a2
+    w1.stop()
+    w2.stop()
+    assert _canon(w1.snapshot(STREAM)) == _canon(w2.snapshot(STREAM))
+    assert _events(gate1.events) == _events(gate2.events)
+    for table in ("objects", "features", "queries", "answers", "streams"):
+        assert _table(repo1, table) == _table(repo2, table), table
+
+
+def test_a_failed_commit_fails_the_batch_and_keeps_memory_equal_to_the_store(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    db = tmp_path / "flaky.db"
+    gate = Gate()
+    w, repo = open_writer(db, publish=gate)
+    xs = _vectors(30, seed=3)
+    for x in xs[:20]:
+        _insert(w, x)
+    open_q = list(w.snapshot(STREAM)["open"].values())
+    w.answer(open_q[0], "mug", None).result(WAIT_S)
+
+    gate.hold_next()
+    held = w.insert([_obj(xs[20])])
+    gate.wait_held()
+    assert held.result(WAIT_S)[0]["vertex"] == 20
+    before = _canon(w.snapshot(STREAM))
+    stats_before = repo.stats()
+    events_before = list(repo.iter_events())
+    writes_before = repo.writes
+
+    repo.fail_next = 1
+    doomed = [
+        w.insert([_obj(xs[21]), _obj(xs[22])]),
+        w.answer(open_q[1], "cup", None),
+        w.set_label(w.snapshot(STREAM)["ids"][3], "spoon", None),
+        w.insert([_obj(xs[23])]),
+    ]
+    gate.release()
+    for f in doomed:
+        exc = f.exception(WAIT_S)
+        assert isinstance(exc, Unavailable)
+        assert "the store refused the write: disk I/O error" in str(exc)
+    assert repo.writes == writes_before + 1  # one group commit, refused as a whole
+    assert _canon(w.snapshot(STREAM)) == before
+    assert repo.stats() == stats_before
+    assert list(repo.iter_events()) == events_before
+    w_fresh, _ = open_writer(db, start=False)
+    assert _canon(w_fresh.snapshot(STREAM)) == before
+
+    # The next insert works and takes the vertex and id the failed one would have had.
+    [rec] = _insert(w, xs[21])
+    assert rec["vertex"] == 21
+    assert rec["id"] == held.result()[0]["id"] + 1
+    assert w.answer(open_q[1], "cup", None).result(WAIT_S)["changed"] >= 1
+    assert repo.stats()["objects"] == stats_before["objects"] + 1
+
+
+def test_a_crashed_feature_worker_fails_only_its_insert(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    w, repo = open_writer(tmp_path / "w.db")
+    _insert(w, *_vectors(3, seed=4))
+    before = repo.stats()
+    broken: Future[Any] = Future()
+    broken.set_exception(RuntimeError("worker died"))
+    f = w.insert([_obj(np.zeros(D, np.float32)), NewObject(stream=STREAM, vector=broken)])
+    exc = f.exception(WAIT_S)
+    assert isinstance(exc, Unavailable)
+    assert "feature extraction failed" in str(exc)
+    assert repo.stats() == before
+    assert _insert(w, np.zeros(D, np.float32))[0]["vertex"] == 3
+
+
+def test_many_inserts_share_one_commit_and_keep_their_order(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "group.db", publish=gate)
+    xs = _vectors(201, seed=5)
+    gate.hold_next()
+    first = w.insert([_obj(xs[0])])
+    gate.wait_held()
+    futures = [w.insert([_obj(x)]) for x in xs[1:]]
+    assert not any(f.done() for f in futures)
+    gate.release()
+    recs = [f.result(WAIT_S)[0] for f in futures]
+    assert [r["vertex"] for r in recs] == list(range(1, 201))
+    ids = [first.result()[0]["id"], *(r["id"] for r in recs)]
+    assert ids == sorted(set(ids))
+    assert repo.writes == 2  # the first insert, then the 200 queued behind it
+    assert repo.stats()["objects"] == 201
+
+
+def test_a_group_commit_holds_at_most_commit_batch_commands(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "small-groups.db", publish=gate, commit_batch=64)
+    xs = _vectors(201, seed=6)
+    gate.hold_next()
+    w.insert([_obj(xs[0])])
+    gate.wait_held()
+    futures = [w.insert([_obj(x)]) for x in xs[1:]]
+    gate.release()
+    assert [f.result(WAIT_S)[0]["vertex"] for f in futures] == list(range(1, 201))
+    assert repo.writes == 1 + 4  # 64 + 64 + 64 + 8
+
+
+def test_refused_commands_in_a_group_change_nothing(tmp_path: Path, open_writer: Opener) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "mixed.db", publish=gate)
+    xs = _vectors(4, seed=7)
+    answered = _insert(w, xs[0])[0]["query_id"]
+    w.answer(answered, "mug", None).result(WAIT_S)
+    gate.hold_next()
+    _ = w.insert([_obj(xs[1])])
+    gate.wait_held()
+    n_events = len(gate.events)
+    futures = [
+        w.insert([_obj(xs[2])]),
+        w.answer(999, "mug", None),
+        w.answer(answered, "cup", None),
+        w.insert([_obj(np.zeros(D + 1, np.float32))]),
+        w.set_label(999, "mug", None),
+        w.insert([_obj(xs[3])]),
+    ]
+    gate.release()
+    assert futures[0].result(WAIT_S)[0]["vertex"] == 2
+    assert isinstance(futures[1].exception(WAIT_S), NotFound)
+    assert isinstance(futures[2].exception(WAIT_S), Conflict)
+    assert isinstance(futures[3].exception(WAIT_S), DimensionMismatchError)
+    assert isinstance(futures[4].exception(WAIT_S), NotFound)
+    assert futures[5].result(WAIT_S)[0]["vertex"] == 3
+    assert repo.writes == 4  # insert, answer, the held insert, then one group of six
+    created = [e for e in gate.events[n_events:] if e["type"] == "object.created"]
+    assert [e["data"]["vertex"] for e in created] == [2, 3]
+    assert repo.stats()["objects"] == 4
+    assert w.snapshot(STREAM)["human"] == {1: "mug"}
+
+
+def test_event_ids_increase_and_the_log_holds_what_was_published(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "events.db", publish=gate)
+    for i in range(0, 60, 3):
+        _insert(w, *_vectors(60, seed=8)[i : i + 3])
+    _human_session(w, repo)
+    _insert(w, *_vectors(10, seed=9))
+    w.insert([_obj(np.zeros(D + 2, np.float32))]).exception(WAIT_S)  # refused: no event
+    w.stop()
+    ids = [e["id"] for e in gate.events]
+    assert ids == list(range(1, len(ids) + 1))
+    types = {e["type"] for e in gate.events}
+    assert {"object.created", "query.created", "query.answered", "labels.changed"} <= types
+    assert "cluster.changed" in types
+    assert list(repo.iter_events()) == gate.events
+    assert repo.stats()["last_event_id"] == ids[-1]
+
+
+def test_stop_finishes_what_is_queued_then_refuses(tmp_path: Path, open_writer: Opener) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "stop.db", publish=gate)
+    xs = _vectors(6, seed=10)
+    gate.hold_next()
+    w.insert([_obj(xs[0])])
+    gate.wait_held()
+    queued = [w.insert([_obj(x)]) for x in xs[1:]]
+    stopper = threading.Thread(target=w.stop)
+    stopper.start()
+    gate.release()
+    stopper.join(WAIT_S)
+    assert not stopper.is_alive()
+    assert [f.result(0)[0]["vertex"] for f in queued] == [1, 2, 3, 4, 5]
+    assert repo.stats()["objects"] == 6
+    late = w.insert([_obj(xs[0])])
+    assert isinstance(late.exception(0), Unavailable)
+
+
+def test_stored_labels_and_queue_sizes_follow_the_graph(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    """After moves, dissolutions, answers, corrections and undos, every stored row is current."""
+    w, repo = open_writer(tmp_path / "derived.db")
+    xs = _vectors(120, seed=11)
+    for x in xs[:60]:
+        _insert(w, x)
+    user = _human_session(w, repo)
+    for x in xs[60:100]:
+        _insert(w, x)
+    for qid in list(w.snapshot(STREAM)["open"].values())[:2]:
+        w.answer(qid, "late", user).result(WAIT_S)
+    for i in range(100, 120, 4):
+        _insert(w, *xs[i : i + 4])
+    w.stop()
+
+    snap = w.snapshot(STREAM)
+    center_of = dict(zip(snap["ids"], snap["center"], strict=True))
+    stored = {r["id"]: r for r in repo.list_objects(stream=STREAM, after=0, limit=1000)}
+    assert sorted(stored) == snap["ids"]
+    wrong = []
+    for oid in snap["ids"]:
+        mem = w.object_record(oid)
+        row = stored[oid]
+        got = {
+            "role": "center" if row["role"] == 1 else "satellite",
+            "cluster": row["center_id"],
+            "label": row["label"],
+            "label_source": row["label_source"],
+        }
+        want = {k: mem[k] for k in got}
+        if got != want:
+            wrong.append((oid, got, want))
+    assert wrong == []
+    for oid, label in snap["human"].items():
+        assert (stored[oid]["label"], stored[oid]["label_source"]) == (label, "human")
+
+    pending, _ = repo.list_queries(status="pending", stream=STREAM, limit=1000, offset=0)
+    assert {q["object_id"]: q["id"] for q in pending} == snap["open"]
+    for q in pending:
+        members = [u for u, c in center_of.items() if c == q["object_id"]]
+        unlabelled = [u for u in members if u not in snap["human"]]
+        assert q["cluster_size"] == len(unlabelled), q
+    # Every withdrawn query's object is no longer a center.
+    withdrawn, n = repo.list_queries(status="withdrawn", stream=STREAM, limit=1000, offset=0)
+    assert n > 0
+    assert all(center_of[q["object_id"]] != q["object_id"] for q in withdrawn)
