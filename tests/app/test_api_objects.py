@@ -250,16 +250,37 @@ def test_a_restart_reloads_the_graph(tmp_path: Path, fast_passwords: None) -> No
     settings = make_settings(tmp_path)
     with TestClient(create_app(settings)) as client:
         svc = Service(client, settings)
-        robot = svc.robot()
-        posted = svc.post_many(robot, "AABB")
-        before = svc.get(robot, "/api/v1/objects")["data"]
+        robot, sup = svc.robot(), svc.user("sup1")
+        posted = svc.post_many(robot, "AAB")
+        svc.answer(sup, posted[0]["query_id"], "mug")
+        posted += svc.post_many(robot, "BC")
+        leased = svc.client.post("/api/v1/queries/next", headers=sup).json()
+        before = (
+            svc.get(robot, "/api/v1/objects")["data"],
+            svc.queries(sup),
+            svc.queries(sup, status="answered"),
+            svc.stats(sup),
+        )
+        assert before[1][0]["suggested"]["label"] == "mug"
+        assert before[1][0]["leased_by"] == "sup1"
+    # The stream keeps the parameters it was created with, whatever the new settings say.
+    settings = make_settings(tmp_path, omega=25, tau=1.0)
     with TestClient(create_app(settings)) as client:
         svc = Service(client, settings)
-        assert svc.get(robot, "/api/v1/objects")["data"] == before
-        nxt = svc.post(robot, vec("B"))
-        assert nxt["vertex"] == 4
+        after = (
+            svc.get(robot, "/api/v1/objects")["data"],
+            svc.queries(sup),
+            svc.queries(sup, status="answered"),
+            svc.stats(sup),
+        )
+        assert after == before
+        r = svc.answer(svc.user("sup2"), leased["id"], "box", status=409)  # the lease survived
+        assert "leased" in r["detail"]
+        nxt = svc.post(robot, vec("C"))
+        assert nxt["vertex"] == 5
         assert nxt["id"] == posted[-1]["id"] + 1
-        assert nxt["cluster"] == posted[3]["id"]
+        assert nxt["role"] == "center"  # with ω = 2 as before, not ω = 25
+        assert nxt["suggested"]["label"] == "mug"
 
 
 # ------------------------------------------------ server-side features (worker processes)

@@ -5,12 +5,17 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Iterator
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from app import security
 from tests.app.conftest import (
     DIM,
     Service,
@@ -401,3 +406,51 @@ def test_png_helper_makes_8_bit_rgb_and_16_bit_depth() -> None:
     assert Image.open(BytesIO(rgb)).mode == "RGB"
     assert Image.open(BytesIO(depth)).mode == "I;16"
     assert Image.open(BytesIO(png(np.zeros((2, 2), np.uint8)))).mode == "L"
+
+
+# ------------------------------------------------------------------ fuzzing
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=20,
+)
+_FIELDS = [
+    "features",
+    "rgb",
+    "depth",
+    "mask",
+    "loc",
+    "points",
+    "stream",
+    "source_ref",
+    "ground_truth",
+]
+_BODIES = _JSON | st.dictionaries(st.sampled_from(_FIELDS), _JSON, max_size=4)
+
+
+@given(body=_BODIES)
+@settings(
+    max_examples=150,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
+def test_no_body_gets_a_server_error(svc: Service, body: Any) -> None:
+    robot = {"X-API-Key": "oscl-fuzz-key"}
+    if svc.state.repo.key_by_hash(security.digest(robot["X-API-Key"])) is None:
+        svc.state.auth.add_key("fuzz", robot["X-API-Key"])
+        # No feature worker: a well-formed point cloud gets a vector of the right length.
+        done: Future[Any] = Future()
+        done.set_result(np.zeros(21_000, np.float32))
+        svc.state.features.lidar = lambda pts: done  # type: ignore[method-assign]
+    for path, payload in (
+        ("/api/v1/objects", body),
+        ("/api/v1/objects/batch", {"objects": [body]}),
+    ):
+        # json.dumps writes NaN and Infinity as the bare tokens a sloppy client would send.
+        raw = json.dumps(payload).encode()
+        r = svc.client.post(path, content=raw, headers={**robot, **JSON})
+        assert r.status_code in (201, 413, 422), (path, payload, r.status_code, r.text)
+        if r.status_code != 201:
+            assert r.json()["detail"]

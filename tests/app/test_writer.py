@@ -212,7 +212,8 @@ def test_a_reloaded_writer_has_the_same_graph_and_continues_identically(
     w_check, _ = open_writer(db1, start=False)
     assert _canon(w_check.snapshot(STREAM)) == snap
     gate2 = Gate()
-    w2, repo2 = open_writer(db2, publish=gate2)
+    # Other settings for new streams: the stored stream keeps its own parameters.
+    w2, repo2 = open_writer(db2, publish=gate2, omega=25, tau=2e-4, q=0.5)
     assert _canon(w2.snapshot(STREAM)) == snap
 
     # The same next 20 vectors on the original (never reloaded) and on the reloaded one.
