@@ -61,6 +61,8 @@ def install_error_handlers(app: FastAPI) -> None:
         headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
         if code == 503:
             headers = {"Retry-After": "1"}
+        if code == 429:
+            headers = {"Retry-After": str(getattr(exc, "retry_after", 60))}
         return JSONResponse({"detail": str(exc)}, status_code=code, headers=headers)
 
     async def invalid(request: Request, exc: Exception) -> JSONResponse:

@@ -27,6 +27,7 @@ __all__ = [
 ]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[int, Field(ge=0, le=100_000)]
 LabelText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
 StreamName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.:-]{1,100}$")]
 Ref = Annotated[str, StringConstraints(max_length=200)]
@@ -44,7 +45,7 @@ class ObjectCreate(_Strict):
     rgb: Base64 | None = Field(None, description="base64 8-bit RGB PNG crop")
     depth: Base64 | None = Field(None, description="base64 16-bit PNG crop, millimetres")
     mask: Base64 | None = Field(None, description="base64 PNG, non-zero on the object")
-    loc: tuple[int, int] | None = Field(
+    loc: tuple[NonNegative, NonNegative] | None = Field(
         None, description="0-based (row, column) of the crop's top-left pixel in the frame"
     )
     points: list[list[FiniteFloat]] | None = Field(

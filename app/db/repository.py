@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Engine, Table, bindparam, func, insert, select, update
+from sqlalchemy import Connection, Engine, Table, bindparam, case, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from ..errors import Conflict
@@ -40,10 +40,10 @@ def utcnow() -> datetime:
 
 
 def aware(t: datetime | None) -> datetime | None:
-    """SQLite returns naive datetimes; every stored time is UTC."""
-    if t is None or t.tzinfo is not None:
-        return t
-    return t.replace(tzinfo=UTC)
+    """Every stored time is UTC: SQLite returns it naive, PostgreSQL in the session's zone."""
+    if t is None:
+        return None
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
 
 
 @dataclass
@@ -237,21 +237,24 @@ class Repository:
         """The center (on the first page, ``after`` = 0), then its satellites by id.
 
         A center usually has older satellites (it stole them), so id order alone
-        would not put it first; ``after`` pages through the satellites.
+        would not put it first. ``after`` is the last id a client saw: the center's
+        own id means "the satellites from the start", any other id pages on after it.
         """
         o = objects_t
         first = after == 0
+        start = 0 if after == center_id else after
         with self.engine.connect() as conn:
             ids = list(
                 conn.execute(
                     select(o.c.id)
-                    .where(o.c.center_id == center_id, o.c.id != center_id, o.c.id > after)
+                    .where(o.c.center_id == center_id, o.c.id != center_id, o.c.id > start)
                     .order_by(o.c.id)
                     .limit(limit - 1 if first else limit)
                 ).scalars()
             )
-            rows = {r["id"]: r for r in self._objects(conn, [center_id, *ids] if first else ids)}
-        return [rows[i] for i in ([center_id, *ids] if first else ids) if i in rows]
+            wanted = [center_id, *ids] if first else ids
+            rows = {r["id"]: r for r in self._objects(conn, wanted)}
+        return [rows[i] for i in wanted if i in rows]
 
     def _objects(self, conn: Connection, ids: Sequence[int]) -> list[dict[str, Any]]:
         if not ids:
@@ -588,3 +591,141 @@ class Repository:
                     select(users_t.c.id, users_t.c.name).where(users_t.c.id.in_(ids))
                 )
             }
+
+    # ---- UI queries
+    # Read-only queries of the browser pages and their API routes (app.web, app.api.routes.views).
+    def last_event_id(self) -> int:
+        """The id of the newest logged event (0 when the log is empty)."""
+        with self.engine.connect() as conn:
+            return int(conn.execute(select(func.coalesce(func.max(events_t.c.id), 0))).scalar_one())
+
+    def feature_vector(self, object_id: int) -> NDArray[Any] | None:
+        """An object's stored feature vector (as the clusterer saw it), or ``None``."""
+        f = features_t
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(f.c.dtype, f.c.data).where(f.c.object_id == object_id)
+            ).first()
+        if row is None:
+            return None
+        return np.frombuffer(bytes(row[1]), dtype=np.dtype(str(row[0])).newbyteorder("<"))
+
+    def satellites_by_similarity(self, center_id: int) -> list[tuple[int, float | None]]:
+        """``(object id, stored δ)`` of a center's satellites, most similar (smallest δ) first."""
+        o = objects_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(o.c.id, o.c.stored_delta)
+                .where(o.c.center_id == center_id, o.c.id != center_id)
+                .order_by(o.c.stored_delta, o.c.id)
+            ).all()
+        return [(int(r[0]), None if r[1] is None else float(r[1])) for r in rows]
+
+    def objects_by_id(self, ids: Sequence[int]) -> list[dict[str, Any]]:
+        """Several objects as :meth:`get_object` returns them, in id order."""
+        with self.engine.connect() as conn:
+            return self._objects(conn, list(ids))
+
+    def list_clusters(
+        self,
+        *,
+        stream: str | None = None,
+        label_source: str | None = None,
+        sort: str = "size",
+        limit: int = 50,
+        offset: int = 0,
+    ) -> tuple[list[dict[str, Any]], int]:
+        """Clusters (centers) with their member counts by label source, and the total.
+
+        ``label_source`` filters on the center's own source (the cluster's label);
+        ``sort`` is ``size`` (most members first), ``pending`` (most members without a
+        label first) or ``recent`` (the newest member first). One GROUP BY over the
+        objects (``ix_objects_center``) per call.
+        """
+        o, s, q = objects_t, streams_t, queries_t
+        is_human = case((o.c.label_source == "human", 1), else_=0)
+        is_prop = case((o.c.label_source == "propagated", 1), else_=0)
+        is_pending = case((o.c.label_source == "pending", 1), else_=0)
+        members = (
+            select(
+                o.c.center_id.label("cid"),
+                func.count().label("size"),
+                func.sum(is_human).label("human"),
+                func.sum(is_prop).label("propagated"),
+                func.sum(is_pending).label("pending"),
+                func.max(o.c.id).label("newest"),
+            )
+            .group_by(o.c.center_id)
+            .subquery()
+        )
+        c = o.alias("c")
+        open_q = (
+            select(q.c.object_id, func.max(q.c.id).label("query_id"))
+            .where(q.c.status == "pending")
+            .group_by(q.c.object_id)
+            .subquery()
+        )
+        conds: list[Any] = [c.c.role == 1]
+        if stream is not None:
+            conds.append(s.c.name == stream)
+        if label_source is not None:
+            conds.append(c.c.label_source == label_source)
+        order = {
+            "size": (members.c.size.desc(), c.c.id),
+            "pending": (members.c.pending.desc(), members.c.size.desc(), c.c.id),
+            "recent": (members.c.newest.desc(), c.c.id),
+        }[sort]
+        base = (
+            select(
+                c.c.id,
+                c.c.kind,
+                c.c.label,
+                c.c.label_source,
+                c.c.created_at,
+                s.c.name.label("stream"),
+                members.c.size,
+                members.c.human,
+                members.c.propagated,
+                members.c.pending,
+                members.c.newest,
+                open_q.c.query_id,
+            )
+            .join(members, members.c.cid == c.c.id)
+            .join(s, s.c.id == c.c.stream_id)
+            .outerjoin(open_q, open_q.c.object_id == c.c.id)
+            .where(*conds)
+        )
+        with self.engine.connect() as conn:
+            total = int(
+                conn.execute(
+                    select(func.count())
+                    .select_from(c)
+                    .join(s, s.c.id == c.c.stream_id)
+                    .where(*conds)
+                ).scalar_one()
+            )
+            rows = conn.execute(base.order_by(*order).limit(limit).offset(offset)).mappings()
+            return [dict(r) for r in rows], total
+
+    def ground_truths_between(self, after: int, upto: int) -> dict[int, str]:
+        """``object id → ground truth`` for objects with ``after < id ≤ upto`` that carry one."""
+        o = objects_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(o.c.id, o.c.ground_truth).where(
+                    o.c.id > after, o.c.id <= upto, o.c.ground_truth.is_not(None)
+                )
+            ).all()
+        return {int(r[0]): str(r[1]) for r in rows}
+
+    def cluster_counts(self, center_id: int) -> dict[str, int]:
+        """How many members of one cluster (its center included) have each label source."""
+        o = objects_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(o.c.label_source, func.count())
+                .where(o.c.center_id == center_id)
+                .group_by(o.c.label_source)
+            ).all()
+        found = {str(r[0]): int(r[1]) for r in rows}
+        return {k: found.get(k, 0) for k in ("human", "propagated", "pending")}

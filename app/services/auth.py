@@ -7,6 +7,7 @@ stored (``app.security``). Failed logins are throttled per account name.
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections import deque
@@ -31,8 +32,17 @@ DEV_USER, DEV_PASSWORD, DEV_KEY = "dev", "dev", "oscl-dev-key"
 USER_ROLES = ("admin", "supervisor")
 
 
+@functools.cache
+def _dummy_hash() -> str:
+    return hash_password("not the password of anyone")
+
+
 class TooManyAttempts(AuthError):
     """Too many failed logins for one account in a short time."""
+
+    def __init__(self, message: str, retry_after: int) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
 
 
 class _Throttle:
@@ -51,11 +61,17 @@ class _Throttle:
                 q.popleft()
             if q and len(q) >= self.limit:
                 wait = int(self.window - (now - q[0])) + 1
-                raise TooManyAttempts(f"too many failed logins for {name!r}; retry in {wait} s")
+                raise TooManyAttempts(
+                    f"too many failed logins for {name!r}; retry in {wait} s", retry_after=wait
+                )
 
     def fail(self, name: str) -> None:
+        now = time.monotonic()
         with self._lock:
-            self._fails.setdefault(name, deque()).append(time.monotonic())
+            if len(self._fails) > 10_000:  # forget names whose failures have all aged out
+                for k in [k for k, q in self._fails.items() if not q or now - q[-1] > self.window]:
+                    del self._fails[k]
+            self._fails.setdefault(name, deque()).append(now)
 
     def clear(self, name: str) -> None:
         with self._lock:
@@ -102,7 +118,9 @@ class AuthService:
         """Check a password; returns (token, expiry, CSRF token for a session or None)."""
         self.throttle.check(name)
         user = self.repo.user_by_name(name)
-        if user is None or user["disabled"] or not verify_password(user["password_hash"], password):
+        # An unknown name costs a hash check too, so timing does not tell which names exist.
+        stored = _dummy_hash() if user is None else user["password_hash"]
+        if not verify_password(stored, password) or user is None or user["disabled"]:
             self.throttle.fail(name)
             raise AuthError("wrong user name or password")
         self.throttle.clear(name)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -90,13 +91,24 @@ class FeatureService:
                 )
             return self._pool
 
+    def _submit(self, fn: Any, *args: Any) -> Future[NDArray[np.float32]]:
+        try:
+            return self._executor().submit(fn, *args)
+        except BrokenProcessPool:
+            # A worker died (killed, out of memory): start a fresh pool and retry once.
+            with self._lock:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+            return self._executor().submit(fn, *args)
+
     def rgbd(
         self, rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None
     ) -> Future[NDArray[np.float32]]:
-        return self._executor().submit(_rgbd, rgb, depth, loc)
+        return self._submit(_rgbd, rgb, depth, loc)
 
     def lidar(self, points: NDArray[np.float32]) -> Future[NDArray[np.float32]]:
-        return self._executor().submit(_lidar, points)
+        return self._submit(_lidar, points)
 
     def close(self) -> None:
         with self._lock:

@@ -302,25 +302,40 @@ class Writer:
         self._next[table] = i + 1
         return i
 
-    def _event(self, ws: WriteSet, st: _Stream | None, type_: str, data: dict[str, Any]) -> None:
-        event_id, now = self._alloc("events"), utcnow()
-        ws.events.append(
+    def _event(
+        self,
+        ws: WriteSet,
+        st: _Stream | None,
+        type_: str,
+        data: dict[str, Any],
+        *,
+        event_id: int | None = None,
+        at: int | None = None,
+    ) -> None:
+        """Stage an event (``event_id``/``at``: an id reserved earlier, and its list position)."""
+        if event_id is None:
+            event_id = self._alloc("events")
+        now = utcnow()
+        pos = len(ws.events) if at is None else at
+        ws.events.insert(
+            pos,
             {
                 "id": event_id,
                 "stream_id": None if st is None else st.id,
                 "type": type_,
                 "data": json.dumps(data, separators=(",", ":"), allow_nan=False),
                 "created_at": now,
-            }
+            },
         )
-        ws.pushed.append(
+        ws.pushed.insert(
+            pos,
             {
                 "id": event_id,
                 "type": type_,
                 "stream": None if st is None else st.name,
                 "time": now.isoformat(),
                 "data": data,
-            }
+            },
         )
 
     # ------------------------------------------------------------ insert
@@ -395,6 +410,8 @@ class Writer:
         lr, cl = st.learner, st.clusterer
         ins = lr.insert(x)
         ev = ins.event
+        # object.created comes first among this insertion's events: reserve its place.
+        slot, created_id = len(ws.events), self._alloc("events")
         v = ev.vertex
         oid = self._alloc("objects")
         st.ids.append(oid)
@@ -433,7 +450,7 @@ class Writer:
                 ws.update_object(st.ids[qv], queried=True)
         self._changed_labels(ws, st, [c for c in ins.changes if c.vertex != v], "insert", None)
         public = self._public_object(st, v, oid, o, now, query_id)
-        self._event(ws, st, "object.created", public)
+        self._event(ws, st, "object.created", public, event_id=created_id, at=slot)
         return public
 
     def _apply_graph_changes(self, ws: WriteSet, st: _Stream, ev: InsertEvent) -> None:
@@ -738,13 +755,9 @@ class Writer:
         self, ws: WriteSet, stream: str | None, user_id: int, skip: set[int]
     ) -> dict[str, Any] | None:
         now = utcnow()
-        streams = (
-            [self._streams[stream]]
-            if stream is not None and stream in self._streams
-            else []
-            if stream is not None
-            else list(self._streams.values())
-        )
+        if stream is not None and stream not in self._streams:
+            return None  # nothing to lease there; keep the caller's current lease
+        streams = [self._streams[stream]] if stream is not None else list(self._streams.values())
         best: tuple[int, int, _Stream, _Query] | None = None
         for st in streams:
             for qid in st.open_query.values():

@@ -192,11 +192,6 @@ def test_cluster_pages_reach_every_member(svc: Service, robot: dict[str, str]) -
     assert [o["id"] for o in rest] == [o["id"] for o in objs[2:]]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: with limit=1 the first page is only the center; paging on with after=<its id> "
-    "skips the satellites whose ids are smaller than the center's (Repository.cluster_members)",
-)
 def test_cluster_pages_of_one_reach_every_member(svc: Service, robot: dict[str, str]) -> None:
     objs = svc.post_many(robot, "ABBBB")[1:]
     center = objs[1]["id"]

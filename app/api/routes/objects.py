@@ -7,19 +7,23 @@ import base64
 import binascii
 import functools
 import io
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
+from numpy.typing import NDArray
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from oscl_core.exceptions import InvalidInputError
+from oscl_core.exceptions import InvalidInputError, OsclError
 from oscl_core.readers import read_rgbd_arrays
 
 from ...db.repository import aware
-from ...errors import NotFound, PayloadTooLarge
+from ...errors import NotFound, PayloadTooLarge, ServiceError, Unavailable
 from ...services.writer import NewObject
 from ..deps import Robot, Services, ServiceState, SignedIn, Supervisor
 from ..schemas import (
@@ -91,8 +95,16 @@ def _b64(name: str, text: str, at: str = "") -> bytes:
         raise InvalidInputError(f"{at}'{name}' is not valid base64: {exc}") from exc
 
 
-def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObject:
-    """Decode and check one payload (request thread); start its features (workers)."""
+@dataclass
+class _Decoded:
+    """A checked payload; ``job`` starts its feature extraction (None: a given vector)."""
+
+    obj: NewObject
+    job: Callable[[], Future[NDArray[np.float32]]] | None = None
+
+
+def _decode(body: ObjectCreate, svc: ServiceState, index: int | None) -> _Decoded:
+    """Decode and check one payload (request thread); nothing is started yet."""
     s = svc.settings
     at = "" if index is None else f"object {index}: "
     meta = functools.partial(
@@ -101,18 +113,19 @@ def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObj
     if body.features is not None:
         if len(body.features) > s.max_dim:
             raise PayloadTooLarge(f"{at}{len(body.features)} features; the limit is {s.max_dim}")
-        return meta(vector=np.asarray(body.features, dtype=np.float64))
+        return _Decoded(meta(vector=np.asarray(body.features, dtype=np.float64)))
     if body.points is not None:
         if len(body.points) > s.max_points:
             raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {s.max_points}")
         pts = np.asarray(body.points, dtype=np.float32)
         buf = io.BytesIO()
         np.save(buf, pts, allow_pickle=False)
-        return meta(
-            vector=svc.features.lidar(pts),
+        obj = meta(
+            vector=np.empty(0, np.float32),
             kind="points",
             media=[("points", "application/x-npy", buf.getvalue())],
         )
+        return _Decoded(obj, functools.partial(svc.features.lidar, pts))
     assert body.rgb is not None
     assert body.depth is not None
     rgb, depth = _b64("rgb", body.rgb, at), _b64("depth", body.depth, at)
@@ -124,7 +137,27 @@ def _prepare(body: ObjectCreate, svc: ServiceState, index: int | None) -> NewObj
     media = [("rgb", "image/png", rgb), ("depth", "image/png", depth)]
     if mask is not None:
         media.append(("mask", "image/png", mask))
-    return meta(vector=svc.features.rgbd(crop.rgb, crop.depth, crop.loc), kind="rgbd", media=media)
+    obj = meta(vector=np.empty(0, np.float32), kind="rgbd", media=media)
+    return _Decoded(obj, functools.partial(svc.features.rgbd, crop.rgb, crop.depth, crop.loc))
+
+
+async def _ready(decoded: list[_Decoded]) -> list[NewObject]:
+    """Compute the features of every decoded payload (worker processes, in parallel).
+
+    The writer gets an object only once its vector exists, so a slow crop never
+    holds up the answers and the other robots queued behind it. Objects are then
+    inserted in the order they become ready (one request's objects stay in order).
+    """
+    jobs = [(d, asyncio.wrap_future(d.job())) for d in decoded if d.job is not None]
+    for d, fut in jobs:
+        try:
+            d.obj.vector = await fut
+        except (OsclError, ServiceError):
+            raise
+        except Exception as exc:  # a crashed worker: the pool is rebuilt on the next call
+            svc_error = Unavailable(f"feature extraction failed: {type(exc).__name__}: {exc}")
+            raise svc_error from exc
+    return [d.obj for d in decoded]
 
 
 def _parse(model: type[Any], raw: bytes) -> Any:
@@ -144,7 +177,7 @@ async def create_object(request: Request, svc: Services, robot: Robot) -> Object
     """Ingest one object; answered once it is durably stored, with its label if known."""
     raw = await request.body()
     body = await run_in_threadpool(_parse, ObjectCreate, raw)
-    item = await run_in_threadpool(_prepare, body, svc, None)
+    [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
     [rec] = await _insert(svc, [item])
     return ObjectPublic(**rec, media=[m[0] for m in item.media], ground_truth=body.ground_truth)
 
@@ -158,9 +191,10 @@ async def create_objects(request: Request, svc: Services, robot: Robot) -> Objec
         raise PayloadTooLarge(
             f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
         )
-    items = await run_in_threadpool(
-        lambda: [_prepare(o, svc, i) for i, o in enumerate(body.objects)]
+    decoded = await run_in_threadpool(
+        lambda: [_decode(o, svc, i) for i, o in enumerate(body.objects)]
     )
+    items = await _ready(decoded)
     recs = await _insert(svc, items)
     data = [
         ObjectPublic(**r, media=[m[0] for m in it.media], ground_truth=o.ground_truth)
