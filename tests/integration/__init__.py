@@ -1,0 +1,1 @@
+"""Service tests against a real ``oscl serve`` process (STYLE 15)."""
