@@ -16,12 +16,13 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .api.deps import ServiceState
 from .api.errors import install_error_handlers
-from .api.routes import admin, auth, events, objects, queries, stats
-from .db.engine import make_engine, migrate
+from .api.routes import admin, auth, events, objects, queries, stats, views
+from .db.engine import Checkpointer, make_engine, migrate
 from .db.repository import Repository
 from .logs import configure_logging
 from .services.auth import AuthService
@@ -29,6 +30,8 @@ from .services.features import FeatureService
 from .services.notifier import Hub
 from .services.writer import Writer
 from .settings import Settings, get_settings
+from .web import STATIC, pages
+from .web.headers import SecurityHeaders
 
 __all__ = ["create_app"]
 
@@ -121,8 +124,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        engine = make_engine(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
+        engine = make_engine(
+            settings.url, sqlite_synchronous=settings.sqlite_synchronous, auto_checkpoint=False
+        )
         migrate(engine)
+        checkpointer = Checkpointer(engine) if settings.is_sqlite else None
+        if checkpointer is not None:
+            checkpointer.start()
         repo = Repository(engine)
         auth_service = AuthService(repo, settings)
         if settings.dev:
@@ -143,6 +151,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             writer.stop()
             features.close()
+            if checkpointer is not None:
+                checkpointer.stop()
             engine.dispose()
 
     app = FastAPI(
@@ -152,8 +162,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     install_error_handlers(app)
-    for module in (objects, queries, auth, admin, stats, events):
+    for module in (objects, queries, auth, admin, stats, events, views, pages):
         app.include_router(module.router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    app.add_middleware(SecurityHeaders)
 
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(AccessLog)

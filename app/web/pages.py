@@ -1,0 +1,331 @@
+"""The page routes: sign-in, labelling, clusters, dashboard, admin.
+
+Pages are server-rendered shells (Jinja2, autoescaped); the scripts in ``static/js``
+then talk to the REST API and the WebSocket with the session cookie (and the CSRF
+token from the ``oscl_csrf`` cookie on unsafe requests). A page request without a
+valid session is redirected to ``/login?next=<page>``; pages need the role
+``supervisor`` or ``admin``, and ``/admin`` needs ``admin``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Annotated, Any
+from urllib.parse import quote
+
+from fastapi import APIRouter, Form, Request, Response
+from fastapi.responses import RedirectResponse
+from fastapi.templating import Jinja2Templates
+from starlette.concurrency import run_in_threadpool
+
+from ..api.deps import CSRF_COOKIE, SESSION_COOKIE, ServiceState, authenticate, get_services
+from ..api.routes.views import object_views
+from ..db.repository import aware
+from ..errors import AuthError, ServiceError
+from ..security import Principal, same_digest
+from ..services.auth import TooManyAttempts
+from . import STATIC, TEMPLATES
+
+__all__ = ["router", "templates"]
+
+router = APIRouter(include_in_schema=False)
+templates = Jinja2Templates(directory=TEMPLATES)
+_versions: dict[str, str] = {}
+PAGE_ROLES = ("supervisor", "admin")
+SORTS = {"size": "largest first", "pending": "most unlabelled first", "recent": "recently grown"}
+SOURCES = {"human": "labelled by a human", "pending": "waiting for an answer"}
+CLUSTERS_PER_PAGE = 50
+MEMBERS_PER_PAGE = 100
+
+
+def static_url(path: str) -> str:
+    """``/static/<path>?v=<mtime>``: a new URL when the file changes, so caches never go stale."""
+    if path not in _versions:
+        try:
+            _versions[path] = format(int(os.stat(STATIC / path).st_mtime), "x")
+        except OSError:
+            _versions[path] = "0"
+    return f"/static/{path}?v={_versions[path]}"
+
+
+templates.env.globals["static"] = static_url
+
+
+def _iso(t: Any) -> str:
+    return "" if t is None else aware(t).isoformat()  # type: ignore[union-attr]
+
+
+templates.env.filters["iso"] = _iso
+
+
+def _safe_next(target: str | None) -> str:
+    """Only a path on this site (no open redirect through ``next``)."""
+    if not target or not target.startswith("/") or target.startswith(("//", "/\\")):
+        return "/"
+    return target
+
+
+def _to_login(request: Request) -> RedirectResponse:
+    here = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+    return RedirectResponse(f"/login?next={quote(here, safe='/')}", status_code=303)
+
+
+def _signed_in(request: Request) -> Principal | None:
+    try:
+        return authenticate(request, "GET")
+    except ServiceError:
+        return None
+
+
+def _guard(request: Request, *roles: str) -> Principal | Response:
+    """The signed-in user of a page, or the response that sends them elsewhere."""
+    who = _signed_in(request)
+    if who is None:
+        return _to_login(request)
+    if who.role not in (roles or PAGE_ROLES):
+        return _page(
+            request,
+            "error.html",
+            who,
+            status_code=403,
+            title="Not for your role",
+            message=f"This page is for {' or '.join(roles or PAGE_ROLES)}; "
+            f"you are signed in as {who.role}.",
+        )
+    return who
+
+
+def _page(
+    request: Request, name: str, who: Principal | None, status_code: int = 200, **context: Any
+) -> Response:
+    svc = get_services(request)
+    base = {
+        "user": who,
+        "csrf": request.cookies.get(CSRF_COOKIE, ""),
+        "last_event_id": svc.repo.last_event_id() if who is not None else 0,
+        "path": request.url.path,
+    }
+    return templates.TemplateResponse(
+        request,
+        name,
+        {**base, **context},
+        status_code=status_code,
+        headers={"Cache-Control": "no-store"},
+    )
+
+
+# ------------------------------------------------------------------ sign in
+@router.get("/login")
+def login_form(request: Request, next: str | None = None) -> Response:
+    who = _signed_in(request)
+    if who is not None and who.role in PAGE_ROLES:
+        return RedirectResponse(_safe_next(next), status_code=303)
+    return _page(request, "login.html", None, next=_safe_next(next), username="", error=None)
+
+
+@router.post("/login")
+async def login(
+    request: Request,
+    username: Annotated[str, Form(max_length=100)] = "",
+    password: Annotated[str, Form(max_length=1000)] = "",
+    next: Annotated[str, Form(max_length=2000)] = "/",
+) -> Response:
+    """Check the password, set the session and CSRF cookies, go where the user was going."""
+    svc: ServiceState = get_services(request)
+    target = _safe_next(next)
+    if not username.strip() or not password:
+        return _page(
+            request,
+            "login.html",
+            None,
+            status_code=422,
+            next=target,
+            username=username,
+            error="Enter your user name and password.",
+        )
+    try:
+        tok, _, csrf = await run_in_threadpool(svc.auth.login, username, password, "session")
+    except TooManyAttempts as exc:
+        return _page(
+            request, "login.html", None, 429, next=target, username=username, error=str(exc)
+        )
+    except AuthError:
+        return _page(
+            request,
+            "login.html",
+            None,
+            status_code=401,
+            next=target,
+            username=username,
+            error="Wrong user name or password.",
+        )
+    response = RedirectResponse(target, status_code=303)
+    # The same cookies as POST /api/v1/auth/session.
+    secure, max_age = svc.settings.cookie_secure, int(svc.settings.token_ttl_s)
+    response.set_cookie(
+        SESSION_COOKIE, tok, max_age=max_age, httponly=True, samesite="strict", secure=secure
+    )
+    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
+    return response
+
+
+@router.get("/logout")
+def logout_form(request: Request) -> Response:
+    """A confirmation form: signing out is a POST (with the CSRF token)."""
+    who = _signed_in(request)
+    if who is None:
+        return RedirectResponse("/login", status_code=303)
+    return _page(request, "logout.html", who)
+
+
+@router.post("/logout")
+def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") -> Response:
+    svc = get_services(request)
+    token = request.cookies.get(SESSION_COOKIE)
+    if token:
+        try:
+            _, csrf_hash = svc.auth.user(token, "session")
+        except AuthError:
+            csrf_hash = None  # already signed out or expired: just clear the cookies
+        else:
+            if not csrf_hash or not csrf or not same_digest(csrf, csrf_hash):
+                return _page(
+                    request,
+                    "error.html",
+                    None,
+                    status_code=403,
+                    title="Could not sign out",
+                    message="The form was stale or not sent by this site. Reload and try again.",
+                )
+            svc.auth.logout(token)
+    response = RedirectResponse("/login", status_code=303)
+    response.delete_cookie(SESSION_COOKIE)
+    response.delete_cookie(CSRF_COOKIE)
+    return response
+
+
+# ------------------------------------------------------------------- pages
+@router.get("/")
+def label_page(request: Request, stream: str | None = None) -> Response:
+    """Label the most valuable pending query; the next one is prefetched."""
+    who = _guard(request)
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    streams = [s["name"] for s in svc.repo.streams()]
+    boot = {
+        "stream": stream if stream in streams else None,
+        "labels": [{"label": lab, "count": n} for lab, n in svc.repo.known_labels(stream)],
+        "user": who.name,
+    }
+    return _page(request, "label.html", who, streams=streams, stream=boot["stream"], boot=boot)
+
+
+@router.get("/clusters")
+def clusters_page(
+    request: Request,
+    sort: str = "size",
+    label_source: str = "",
+    stream: str = "",
+    page: int = 1,
+) -> Response:
+    """Browse clusters by size and label source."""
+    who = _guard(request)
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    sort = sort if sort in SORTS else "size"
+    source = label_source if label_source in SOURCES else None
+    streams = [s["name"] for s in svc.repo.streams()]
+    chosen = stream if stream in streams else None
+    page = max(page, 1)
+    rows, total = svc.repo.list_clusters(
+        stream=chosen,
+        label_source=source,
+        sort=sort,
+        limit=CLUSTERS_PER_PAGE,
+        offset=(page - 1) * CLUSTERS_PER_PAGE,
+    )
+    pages = max(1, -(-total // CLUSTERS_PER_PAGE))
+    return _page(
+        request,
+        "clusters.html",
+        who,
+        rows=rows,
+        total=total,
+        page=min(page, pages),
+        pages=pages,
+        sort=sort,
+        sorts=SORTS,
+        label_source=source or "",
+        sources=SOURCES,
+        streams=streams,
+        stream=chosen or "",
+    )
+
+
+@router.get("/clusters/{center_id}")
+def cluster_page(request: Request, center_id: int) -> Response:
+    """One cluster: its center, its members, relabelling (a human correction)."""
+    who = _guard(request)
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    row = svc.repo.get_object(center_id)
+    if row is None:
+        return _page(
+            request,
+            "error.html",
+            who,
+            status_code=404,
+            title="No such cluster",
+            message=f"There is no object {center_id}.",
+        )
+    if row["role"] != 1:
+        # A satellite's id: show the cluster it belongs to, scrolled to it.
+        return RedirectResponse(f"/clusters/{row['center_id']}#object-{center_id}", status_code=303)
+    media = svc.repo.media_names(center_id)
+    # The center, then one satellite more than a page: is there a next page?
+    satellites = svc.repo.cluster_members(center_id, MEMBERS_PER_PAGE + 2)[1:]
+    has_more = len(satellites) > MEMBERS_PER_PAGE
+    satellites = satellites[:MEMBERS_PER_PAGE]
+    counts = svc.repo.cluster_counts(center_id)
+    sims = dict(svc.repo.satellites_by_similarity(center_id))
+    data = {
+        "center": center_id,
+        "has_more": has_more,
+        "after": satellites[-1]["id"] if satellites else 0,
+    }
+    return _page(
+        request,
+        "cluster.html",
+        who,
+        center=row,
+        views=object_views(center_id, row["kind"], media),
+        satellites=satellites,
+        similarity={k: (1.0 / v if v else None) for k, v in sims.items()},
+        counts=counts,
+        size=sum(counts.values()),
+        history=svc.repo.answers_of(center_id),
+        data=data,
+    )
+
+
+@router.get("/dashboard")
+def dashboard_page(request: Request) -> Response:
+    """How the stream and the labelling go: rates, queue, label sources, quality."""
+    who = _guard(request)
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    return _page(request, "dashboard.html", who, stats=svc.repo.stats())
+
+
+@router.get("/admin")
+def admin_page(request: Request) -> Response:
+    """Supervisors' accounts and robots' API keys (admins only)."""
+    who = _guard(request, "admin")
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    return _page(request, "admin.html", who, users=svc.repo.list_users(), keys=svc.repo.list_keys())

@@ -1,0 +1,121 @@
+// The dashboard: tiles for now, plots over time (GET /metrics/timeline), refreshed live.
+
+import { api } from "./api.js";
+import { drawChart } from "./charts.js";
+import { live } from "./common.js";
+import { $, throttle } from "./dom.js";
+
+function pct(v) {
+  return v === null || v === undefined ? "–" : `${(v * 100).toFixed(1)}%`;
+}
+
+function recentRate(t) {
+  // Objects per minute over about the last 5 minutes (at least the newest bucket).
+  const b = t.buckets;
+  if (!b.length) return 0;
+  const k = Math.max(1, Math.round(300 / t.bucket_s));
+  const tail = b.slice(-k);
+  const objects = tail.reduce((a, x) => a + x.objects, 0);
+  const last = tail[tail.length - 1];
+  const lastDur = last.objects_per_min > 0 ? (last.objects * 60) / last.objects_per_min : t.bucket_s;
+  const seconds = (tail.length - 1) * t.bucket_s + lastDur;
+  return seconds > 0 ? (objects * 60) / seconds : 0;
+}
+
+function render(t, stats) {
+  const now = t.now;
+  $("#t-objects").textContent = String(stats.objects);
+  $("#t-rate").textContent = `${recentRate(t).toFixed(1)} per minute lately`;
+  $("#t-clusters").textContent = String(stats.clusters);
+  $("#t-asked").textContent = String(stats.queries.asked);
+  $("#t-answered").textContent = `${stats.queries.answered} answered`;
+  $("#t-pending").textContent = String(stats.queries.pending);
+  $("#t-withdrawn").textContent = `${stats.queries.withdrawn} withdrawn`;
+  const lab = stats.labels;
+  const total = lab.human + lab.propagated + lab.pending || 1;
+  $("#t-human").textContent = `${lab.human} (${Math.round((100 * lab.human) / total)}%)`;
+  $("#t-propagated").textContent = `${lab.propagated} (${Math.round((100 * lab.propagated) / total)}%)`;
+  $("#t-pendinglab").textContent = `${lab.pending} (${Math.round((100 * lab.pending) / total)}%)`;
+
+  const times = t.buckets.map((b) => new Date(b.start));
+  const last = t.buckets[t.buckets.length - 1];
+  const bucketText = t.bucket_s >= 60 ? `${t.bucket_s / 60} min` : `${t.bucket_s} s`;
+  drawChart($("#chart-objects"), {
+    times,
+    bucketS: t.bucket_s,
+    kind: "bars",
+    series: [{ name: "objects per minute", values: t.buckets.map((b) => b.objects_per_min), n: 1 }],
+    summary: `Objects per minute, buckets of ${bucketText}; latest ${last ? last.objects_per_min.toFixed(1) : 0}`,
+  });
+  drawChart($("#chart-queries"), {
+    times,
+    bucketS: t.bucket_s,
+    kind: "line",
+    series: [
+      { name: `asked per ${bucketText}`, values: t.buckets.map((b) => b.asked), n: 1 },
+      { name: `answered per ${bucketText}`, values: t.buckets.map((b) => b.answered), n: 2 },
+      { name: "pending", values: t.buckets.map((b) => b.pending), n: 3, dashed: true },
+    ],
+    summary: `Label queries: ${stats.queries.asked} asked, ${stats.queries.answered} answered, ${stats.queries.pending} pending`,
+  });
+  drawChart($("#chart-labels"), {
+    times,
+    bucketS: t.bucket_s,
+    kind: "stacked",
+    percent: true,
+    yMax: 1,
+    series: ["human", "propagated", "pending"].map((k, i) => ({
+      name: k,
+      n: i + 1,
+      values: t.buckets.map((b) => {
+        const sum = b.labels.human + b.labels.propagated + b.labels.pending;
+        return sum ? b.labels[k] / sum : 0;
+      }),
+    })),
+    summary: `Share of objects by label source now: ${Math.round((100 * lab.human) / total)}% human, ${Math.round((100 * lab.propagated) / total)}% propagated, ${Math.round((100 * lab.pending) / total)}% pending`,
+  });
+  drawChart($("#chart-clusters"), {
+    times,
+    bucketS: t.bucket_s,
+    kind: "line",
+    series: [{ name: "clusters", values: t.buckets.map((b) => b.clusters), n: 1 }],
+    summary: `Clusters over time; now ${now.clusters}`,
+  });
+
+  const quality = t.has_ground_truth;
+  $("#tile-quality").hidden = !quality;
+  $("#chart-quality").hidden = !quality;
+  if (quality) {
+    $("#t-accuracy").textContent = pct(now.accuracy);
+    $("#t-vmeasure").textContent = `V-measure ${now.v_measure === null ? "–" : now.v_measure.toFixed(3)} · ${now.ground_truth} with truth`;
+    drawChart($("#chart-quality"), {
+      times,
+      bucketS: t.bucket_s,
+      kind: "line",
+      yMax: 1,
+      percent: true,
+      series: [
+        { name: "accuracy (pending counts wrong)", values: t.buckets.map((b) => b.accuracy), n: 1 },
+        { name: "accuracy of labelled", values: t.buckets.map((b) => b.accuracy_labelled), n: 2, dashed: true },
+        { name: "V-measure", values: t.buckets.map((b) => b.v_measure), n: 5 },
+      ],
+      summary: `Accuracy now ${pct(now.accuracy)}, of labelled objects ${pct(now.accuracy_labelled)}, V-measure ${now.v_measure === null ? "unknown" : now.v_measure.toFixed(3)}`,
+    });
+  }
+  const when = new Date();
+  $("#updated").textContent = `Updated ${when.toLocaleTimeString()} · buckets of ${bucketText}`;
+}
+
+async function refresh() {
+  try {
+    const [t, stats] = await Promise.all([api.get("/api/v1/metrics/timeline"), api.get("/api/v1/stats")]);
+    render(t, stats);
+  } catch (err) {
+    $("#updated").textContent = `Could not update: ${err.message || err}`;
+  }
+}
+
+const soon = throttle(refresh, 2000);
+live.on("event", soon);
+setInterval(refresh, 30000);
+refresh();

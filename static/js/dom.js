@@ -1,0 +1,88 @@
+// Small DOM helpers. Text always goes in through textContent: a label is never parsed as HTML.
+
+export function $(sel, root = document) {
+  return root.querySelector(sel);
+}
+
+export function $$(sel, root = document) {
+  return Array.from(root.querySelectorAll(sel));
+}
+
+/** el("li", {class: "x", dataset: {id: 3}}, "text", child) */
+export function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === "class") node.className = v;
+    else if (k === "dataset") Object.assign(node.dataset, v);
+    else if (k === "text") node.textContent = v;
+    else if (k.startsWith("on") && typeof v === "function") node.addEventListener(k.slice(2), v);
+    else node.setAttribute(k, v === true ? "" : String(v));
+  }
+  for (const c of children.flat()) {
+    if (c === undefined || c === null || c === false) continue;
+    node.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return node;
+}
+
+export function clear(node) {
+  while (node.firstChild) node.removeChild(node.firstChild);
+  return node;
+}
+
+export function toast(message, kind = "info", ms = 4000) {
+  const box = document.getElementById("toasts");
+  if (!box) return;
+  const t = el("div", { class: `toast toast-${kind}` }, message);
+  box.append(t);
+  setTimeout(() => t.remove(), ms);
+}
+
+/** Say something to screen readers without moving focus. */
+export function announce(message) {
+  const node = document.getElementById("live-announce");
+  if (node) node.textContent = message;
+}
+
+export function debounce(fn, ms) {
+  let timer = null;
+  return (...args) => {
+    clearTimeout(timer);
+    timer = setTimeout(() => fn(...args), ms);
+  };
+}
+
+/** At most one call per `ms`; the last call in a burst always runs. */
+export function throttle(fn, ms) {
+  let last = 0;
+  let timer = null;
+  return (...args) => {
+    const wait = last + ms - Date.now();
+    clearTimeout(timer);
+    if (wait <= 0) {
+      last = Date.now();
+      fn(...args);
+    } else {
+      timer = setTimeout(() => {
+        last = Date.now();
+        fn(...args);
+      }, wait);
+    }
+  };
+}
+
+export function sourceBadge(source) {
+  return el("span", { class: `badge src-${source}` }, source);
+}
+
+/** A label as text, or a muted "no label yet". */
+export function labelText(label) {
+  return label === null || label === undefined
+    ? el("span", { class: "muted" }, "no label yet")
+    : el("span", { class: "label-text" }, label);
+}
+
+export function plural(n, one, many = `${one}s`) {
+  return `${n} ${n === 1 ? one : many}`;
+}

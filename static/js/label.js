@@ -1,0 +1,754 @@
+// The labelling page: one query at a time, the next one already loaded.
+//
+// Flow: lease the most valuable free query (POST /queries/next), show its card
+// (GET /queries/{id}/card), and prefetch the runner-up (its card and pictures) so
+// that after an answer it appears at once. The answer is sent in the background;
+// the lease then follows to whatever is shown. Live events drop queries that
+// someone else answered or the clusterer withdrew.
+//
+// Keys (outside the text field): Enter answers with the field's label (the
+// suggestion), 1–9 answer with a frequent label, / enters the field, s skips,
+// u undoes the last answer. In the field: Enter answers, ↓/↑ pick, Tab completes,
+// Esc leaves. Held keys do not repeat answers.
+
+import { api, describe } from "./api.js";
+import { live } from "./common.js";
+import { $, announce, clear, debounce, el, plural } from "./dom.js";
+
+const boot = JSON.parse($("#boot").textContent);
+const stream = boot.stream || undefined;
+const SAMPLE = 12;
+const PRELOAD_WAIT_MS = 1500;
+
+const ui = {
+  stage: $("#stage"),
+  meta: $("#query-meta"),
+  views: $("#views"),
+  empty: $("#empty"),
+  emptyTitle: $("#empty-title"),
+  emptyText: $("#empty-text"),
+  revisit: $("#revisit-btn"),
+  sats: $("#satellites"),
+  satTitle: $("#sat-title"),
+  satNote: $("#sat-note"),
+  strip: $("#strip"),
+  form: $("#answer-form"),
+  input: $("#label-input"),
+  options: $("#label-options"),
+  note: $("#suggestion-note"),
+  answerBtn: $("#answer-btn"),
+  skipBtn: $("#skip-btn"),
+  undoBtn: $("#undo-btn"),
+  outcome: $("#outcome"),
+  notice: $("#notice"),
+  shortcuts: $("#shortcuts"),
+  shortcutsEmpty: $("#shortcuts-empty"),
+  pending: $("#pending-count"),
+  session: $("#session-count"),
+};
+
+const S = {
+  current: null, // the card shown
+  next: null, // the prefetched card
+  cards: new Map(), // query id → Promise<card>
+  skipped: [], // query ids skipped on this page
+  inflight: new Map(), // query id → Promise of its answer
+  undo: [], // {queryId, objectId, label, done}
+  mine: new Set(), // query ids answered from this page
+  gone: new Set(), // query ids answered or withdrawn (by anyone)
+  labels: boot.labels || [], // [{label, count}] most frequent first
+  slots: [], // labels on keys 1–9, stable while they stay frequent
+  pristine: true, // the field still holds what we put there
+  leaseSeq: 0,
+  leasing: false, // a lease request is in flight
+  emptyAt: 0, // when the server last said no query is free
+  answered: 0,
+  noticeTimer: null,
+};
+
+// ------------------------------------------------------------------ loading
+function preload(urls) {
+  const waits = urls.map((u) => {
+    const img = new Image();
+    img.decoding = "async";
+    img.src = u;
+    return img.decode().catch(() => undefined);
+  });
+  const timeout = new Promise((resolve) => setTimeout(resolve, PRELOAD_WAIT_MS));
+  return Promise.race([Promise.all(waits), timeout]);
+}
+
+function loadCard(queryId, { fresh = false } = {}) {
+  if (fresh) S.cards.delete(queryId);
+  let p = S.cards.get(queryId);
+  if (!p) {
+    p = api.get(`/api/v1/queries/${queryId}/card`, { sample: SAMPLE }).then(async (card) => {
+      await preload([
+        ...card.center.views.map((v) => v.url),
+        ...card.members.sample.map((m) => m.preview),
+      ]);
+      return card;
+    });
+    p.catch(() => S.cards.delete(queryId));
+    S.cards.set(queryId, p);
+    // Keep the cache small: only what is shown, prefetched or just undone matters.
+    if (S.cards.size > 12) S.cards.delete(S.cards.keys().next().value);
+  }
+  return p;
+}
+
+function usable(q) {
+  return (
+    !S.gone.has(q.id) &&
+    !S.skipped.includes(q.id) &&
+    !S.inflight.has(q.id) &&
+    (!q.leased_by || q.leased_by === boot.user)
+  );
+}
+
+const prefetch = debounce(async () => {
+  let list;
+  try {
+    list = await api.get("/api/v1/queries", { status: "pending", limit: 25, stream });
+  } catch {
+    return;
+  }
+  setPending(list.count);
+  const cur = S.current ? S.current.query.id : null;
+  const cand = list.data.find((q) => q.id !== cur && usable(q));
+  if (!S.current) {
+    // Idle: lease what just became free, but not in a tight loop if the server disagrees.
+    const wait = S.emptyAt + 2000 - Date.now();
+    if (cand && !S.leasing && wait <= 0) lease();
+    else if (cand && wait > 0) setTimeout(prefetch, wait);
+    return;
+  }
+  if (!cand) {
+    S.next = null;
+    return;
+  }
+  if (S.next && S.next.query.id === cand.id) return;
+  try {
+    const card = await loadCard(cand.id);
+    if (!S.gone.has(cand.id) && (!S.current || S.current.query.id !== cand.id)) S.next = card;
+  } catch {
+    /* it vanished meanwhile: the next prefetch finds another */
+  }
+}, 120);
+
+/** Take the lease of the best free query and make sure something sensible is shown. */
+async function lease() {
+  const seq = ++S.leaseSeq;
+  S.leasing = true;
+  // Claim after our answers have landed, so the queue (and suggestions) include them.
+  await Promise.allSettled([...S.inflight.values()]);
+  if (seq !== S.leaseSeq) return;
+  let q;
+  try {
+    q = await api.post("/api/v1/queries/next", undefined, {
+      stream,
+      skip: [...S.skipped, ...S.inflight.keys()],
+    });
+  } catch (err) {
+    S.leasing = false;
+    showNotice(`Could not get the next query: ${describe(err)}`);
+    if (!S.current) showEmpty();
+    return;
+  } finally {
+    if (seq === S.leaseSeq) S.leasing = false;
+  }
+  if (seq !== S.leaseSeq) return;
+  if (!q || S.gone.has(q.id)) {
+    S.emptyAt = Date.now();
+    if (!S.current) showEmpty();
+    prefetch();
+    return;
+  }
+  if (S.current && S.current.query.id === q.id) {
+    refreshQuery(q);
+  } else if (!S.current || (S.pristine && document.activeElement !== ui.input)) {
+    try {
+      const card = await loadCard(q.id);
+      if (seq === S.leaseSeq && !S.gone.has(q.id)) {
+        if (S.current) S.next = S.current;
+        // The claim is newer than a card loaded earlier (the suggestion may have changed).
+        show({ ...card, query: q });
+      }
+    } catch (err) {
+      showNotice(`Could not load query ${q.id}: ${describe(err)}`);
+    }
+  } else {
+    // The supervisor is already working on the query shown: give this lease back.
+    api.del(`/api/v1/queries/${q.id}/lease`).catch(() => undefined);
+  }
+  prefetch();
+}
+
+// ----------------------------------------------------------------- showing
+const CAPTIONS = {
+  rgb: "RGB",
+  depth: "Depth · near bright, far dark",
+  top: "Top · looking down",
+  side: "Side · from its right",
+  front: "Front · from ahead",
+  features: "Feature vector (no picture sent)",
+};
+
+function renderViews(card) {
+  const c = card.center;
+  clear(ui.views);
+  ui.views.dataset.count = String(c.views.length);
+  ui.views.dataset.kind = c.kind;
+  for (const v of c.views) {
+    ui.views.append(
+      el(
+        "figure",
+        { class: `view view-${v.name}` },
+        el("img", { src: v.url, alt: v.alt, width: 240, height: 240, decoding: "async" }),
+        el("figcaption", {}, CAPTIONS[v.name] || v.name),
+      ),
+    );
+  }
+  if (c.extent) {
+    const [x, y, z] = c.extent.map((d) => d.toFixed(2));
+    ui.views.append(el("p", { class: "extent" }, `Size (x × y × z): ${x} × ${y} × ${z}`));
+  }
+}
+
+function renderMembers(card) {
+  const q = card.query;
+  const m = card.members;
+  ui.sats.hidden = false;
+  ui.satTitle.textContent = `This answer labels ${plural(q.cluster_size, "object")}`;
+  const own = m.by_source.human;
+  let note =
+    m.satellites === 0
+      ? "The center alone: no satellites yet."
+      : `The center and ${plural(m.satellites, "satellite")}`;
+  if (own > 0 && m.satellites > 0) note += `; ${own} already carry a human label and keep it`;
+  ui.satNote.textContent = `${note}.`;
+  clear(ui.strip);
+  m.sample.forEach((s, i) => {
+    const rank =
+      m.sample.length > 1 && i === 0
+        ? "closest"
+        : m.sample.length > 1 && i === m.sample.length - 1
+          ? "farthest"
+          : null;
+    ui.strip.append(
+      el(
+        "li",
+        { class: "sat", dataset: { id: s.id } },
+        el("img", {
+          src: s.preview,
+          alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}`,
+          width: 64,
+          height: 64,
+          decoding: "async",
+        }),
+        el(
+          "span",
+          { class: "sat-caption" },
+          s.label_source === "pending" ? rank || "" : s.label,
+        ),
+      ),
+    );
+  });
+  const more = m.satellites - m.sample.length;
+  if (more > 0) {
+    ui.strip.append(
+      el(
+        "li",
+        { class: "sat more" },
+        el(
+          "a",
+          { href: `/clusters/${card.center.cluster}`, "aria-label": `${more} more satellites` },
+          `+${more}`,
+        ),
+      ),
+    );
+  }
+}
+
+function renderMeta(card) {
+  const q = card.query;
+  const c = card.center;
+  const bits = [`Query #${q.id}`, `object #${c.id}`, `stream ${c.stream}`];
+  if (c.source_ref) bits.push(`robot ref ${c.source_ref}`);
+  ui.meta.textContent = bits.join(" · ");
+}
+
+function setInput(value) {
+  ui.input.value = value;
+  S.pristine = true;
+  closeOptions();
+}
+
+function renderSuggestion(q) {
+  const s = q.suggested;
+  clear(ui.note);
+  if (s) {
+    ui.note.append(
+      "Suggested ",
+      el("strong", { class: "label-text" }, s.label),
+      ` — the label of the most similar answered object (#${s.from_object}). Enter accepts it; / to type over.`,
+    );
+  } else if (S.slots.some(Boolean)) {
+    ui.note.textContent = "No suggestion. Press 1–9 for a frequent label, or / to type one.";
+  } else {
+    ui.note.textContent = "Nobody has answered yet: press / and type what this is.";
+  }
+}
+
+function show(card) {
+  S.current = card;
+  ui.empty.hidden = true;
+  ui.views.hidden = false;
+  ui.stage.setAttribute("aria-busy", "false");
+  ui.stage.dataset.queryId = String(card.query.id);
+  renderMeta(card);
+  renderViews(card);
+  renderMembers(card);
+  setInput(card.query.suggested ? card.query.suggested.label : "");
+  renderSuggestion(card.query);
+  setButtons();
+  if (document.activeElement !== ui.input) ui.stage.focus({ preventScroll: true });
+  announce(`Query ${card.query.id}: ${plural(card.query.cluster_size, "object")} to label`);
+}
+
+function showLoading() {
+  S.current = null;
+  ui.stage.setAttribute("aria-busy", "true");
+  delete ui.stage.dataset.queryId;
+  ui.meta.textContent = "Loading the next query…";
+  setButtons();
+}
+
+function showEmpty() {
+  S.current = null;
+  ui.stage.setAttribute("aria-busy", "false");
+  delete ui.stage.dataset.queryId;
+  ui.meta.textContent = "";
+  clear(ui.views);
+  ui.views.hidden = true;
+  ui.sats.hidden = true;
+  ui.empty.hidden = false;
+  const skipped = S.skipped.length;
+  ui.emptyTitle.textContent = skipped ? "No other pending queries" : "No pending queries";
+  ui.emptyText.textContent = skipped
+    ? `You skipped ${plural(skipped, "query", "queries")}. New queries appear here by themselves.`
+    : "New queries appear here by themselves as robots send objects.";
+  ui.revisit.hidden = skipped === 0;
+  setInput("");
+  ui.note.textContent = "";
+  setButtons();
+}
+
+function refreshQuery(q) {
+  if (!S.current || S.current.query.id !== q.id) return;
+  const before = S.current.query.suggested ? S.current.query.suggested.label : null;
+  S.current.query = q;
+  const now = q.suggested ? q.suggested.label : null;
+  if (now !== before && S.pristine && document.activeElement !== ui.input) {
+    setInput(now || "");
+    renderSuggestion(q);
+  }
+  ui.satTitle.textContent = `This answer labels ${plural(q.cluster_size, "object")}`;
+}
+
+function setButtons() {
+  const has = Boolean(S.current);
+  ui.answerBtn.disabled = !has;
+  ui.skipBtn.disabled = !has;
+  ui.undoBtn.disabled = S.undo.length === 0;
+}
+
+function setPending(n) {
+  ui.pending.textContent = String(n);
+}
+
+function showNotice(text) {
+  ui.notice.textContent = text;
+  ui.notice.hidden = false;
+  clearTimeout(S.noticeTimer);
+  S.noticeTimer = setTimeout(() => {
+    ui.notice.hidden = true;
+  }, 8000);
+}
+
+function say(...parts) {
+  clear(ui.outcome);
+  ui.outcome.append(...parts);
+}
+
+// ------------------------------------------------------------------ acting
+function advance() {
+  const n = S.next;
+  S.next = null;
+  if (n && usable(n.query)) show(n);
+  else showLoading();
+  lease();
+}
+
+function answer(raw) {
+  const label = (raw || "").trim();
+  if (!S.current) return;
+  if (!label) {
+    focusInput();
+    return;
+  }
+  const card = S.current;
+  const qid = card.query.id;
+  S.mine.add(qid);
+  S.gone.add(qid);
+  bumpLabel(label, 1);
+  const entry = { queryId: qid, objectId: card.center.id, label, done: null };
+  entry.done = api.post(`/api/v1/queries/${qid}/answer`, { label }).then(
+    (res) => {
+      S.inflight.delete(qid);
+      S.answered += 1;
+      ui.session.textContent = String(S.answered);
+      const sats = Math.max(0, res.changed - 1);
+      say(
+        `Labelled 1 + ${plural(sats, "satellite")} as `,
+        el("strong", { class: "label-text" }, label),
+        ". ",
+        el("kbd", {}, "u"),
+        " undoes it.",
+      );
+      return res;
+    },
+    (err) => {
+      S.inflight.delete(qid);
+      S.mine.delete(qid);
+      S.undo = S.undo.filter((e) => e !== entry);
+      bumpLabel(label, -1);
+      setButtons();
+      showNotice(`Query #${qid} was not answered: ${describe(err)}`);
+      throw err;
+    },
+  );
+  entry.done.catch(() => undefined);
+  S.inflight.set(qid, entry.done);
+  S.undo.push(entry);
+  say("Saving ", el("strong", { class: "label-text" }, label), "…");
+  advance();
+}
+
+function skip() {
+  if (!S.current) return;
+  const qid = S.current.query.id;
+  S.skipped.push(qid);
+  say(`Skipped query #${qid}.`);
+  advance();
+}
+
+async function undo() {
+  const entry = S.undo.pop();
+  setButtons();
+  if (!entry) {
+    say("Nothing to undo.");
+    return;
+  }
+  try {
+    await entry.done;
+  } catch {
+    return; // it never happened
+  }
+  let res;
+  try {
+    res = await api.del(`/api/v1/objects/${entry.objectId}/label`);
+  } catch (err) {
+    showNotice(`Could not undo: ${describe(err)}`);
+    return;
+  }
+  S.gone.delete(entry.queryId);
+  S.mine.delete(entry.queryId);
+  S.answered = Math.max(0, S.answered - 1);
+  ui.session.textContent = String(S.answered);
+  bumpLabel(entry.label, -1);
+  say(
+    "Undid ",
+    el("strong", { class: "label-text" }, entry.label),
+    `: ${plural(res.changed, "label")} withdrawn; query #${entry.queryId} is back.`,
+  );
+  try {
+    const card = await loadCard(entry.queryId, { fresh: true });
+    if (S.current && S.current.query.id !== entry.queryId) S.next = S.current;
+    show(card);
+  } catch (err) {
+    showNotice(`Could not reload query ${entry.queryId}: ${describe(err)}`);
+  }
+}
+
+// ------------------------------------------------------------------ labels
+function bumpLabel(label, by) {
+  const found = S.labels.find((x) => x.label === label);
+  if (found) found.count += by;
+  else if (by > 0) S.labels.push({ label, count: by });
+  S.labels = S.labels.filter((x) => x.count > 0);
+  S.labels.sort((a, b) => b.count - a.count || (a.label < b.label ? -1 : 1));
+  renderShortcuts();
+}
+
+function renderShortcuts() {
+  const top = S.labels.slice(0, 9).map((x) => x.label);
+  const keep = [];
+  for (let i = 0; i < 9; i += 1) keep.push(S.slots[i] && top.includes(S.slots[i]) ? S.slots[i] : null);
+  const missing = top.filter((l) => !keep.includes(l));
+  for (let i = 0; i < 9 && missing.length; i += 1) if (!keep[i]) keep[i] = missing.shift();
+  S.slots = keep;
+  clear(ui.shortcuts);
+  const counts = new Map(S.labels.map((x) => [x.label, x.count]));
+  keep.forEach((label, i) => {
+    if (!label) return;
+    ui.shortcuts.append(
+      el(
+        "li",
+        {},
+        el(
+          "button",
+          {
+            type: "button",
+            class: "shortcut",
+            dataset: { slot: i + 1 },
+            "aria-label": `Answer ${label} (key ${i + 1})`,
+            onclick: () => answer(label),
+          },
+          el("kbd", {}, String(i + 1)),
+          el("span", { class: "label-text" }, label),
+          el("span", { class: "shortcut-count" }, String(counts.get(label) || 0)),
+        ),
+      ),
+    );
+  });
+  ui.shortcutsEmpty.hidden = keep.some(Boolean);
+}
+
+const refreshLabels = debounce(async () => {
+  try {
+    const res = await api.get("/api/v1/labels", { stream });
+    S.labels = res.data;
+    renderShortcuts();
+  } catch {
+    /* keep the local counts */
+  }
+}, 600);
+
+// ------------------------------------------------------------ type-ahead
+let active = -1;
+
+function matches() {
+  const text = ui.input.value.trim().toLowerCase();
+  const all = S.labels.map((x) => x.label);
+  if (!text) return all.slice(0, 8);
+  const starts = all.filter((l) => l.toLowerCase().startsWith(text));
+  const inside = all.filter((l) => !l.toLowerCase().startsWith(text) && l.toLowerCase().includes(text));
+  return [...starts, ...inside].slice(0, 8);
+}
+
+function renderOptions() {
+  const list = matches();
+  clear(ui.options);
+  active = Math.min(active, list.length - 1);
+  list.forEach((label, i) => {
+    ui.options.append(
+      el(
+        "li",
+        {
+          id: `label-option-${i}`,
+          role: "option",
+          class: "option",
+          "aria-selected": i === active ? "true" : "false",
+          dataset: { label },
+          onmousedown: (ev) => {
+            ev.preventDefault(); // keep the focus in the field
+            ui.input.value = label;
+            S.pristine = false;
+            closeOptions();
+          },
+        },
+        label,
+      ),
+    );
+  });
+  const open = list.length > 0 && document.activeElement === ui.input;
+  ui.options.hidden = !open;
+  ui.input.setAttribute("aria-expanded", open ? "true" : "false");
+  if (active >= 0 && open) ui.input.setAttribute("aria-activedescendant", `label-option-${active}`);
+  else ui.input.removeAttribute("aria-activedescendant");
+}
+
+function closeOptions() {
+  active = -1;
+  ui.options.hidden = true;
+  ui.input.setAttribute("aria-expanded", "false");
+  ui.input.removeAttribute("aria-activedescendant");
+}
+
+function focusInput() {
+  ui.input.focus();
+  ui.input.select();
+  renderOptions();
+}
+
+ui.input.addEventListener("input", () => {
+  S.pristine = false;
+  active = -1;
+  renderOptions();
+});
+ui.input.addEventListener("focus", () => renderOptions());
+ui.input.addEventListener("blur", () => closeOptions());
+ui.input.addEventListener("keydown", (ev) => {
+  const list = matches();
+  if (ev.key === "ArrowDown" || ev.key === "ArrowUp") {
+    ev.preventDefault();
+    if (!list.length) return;
+    const step = ev.key === "ArrowDown" ? 1 : -1;
+    active = (active + step + list.length + 1) % (list.length + 1);
+    if (active === list.length) active = -1;
+    renderOptions();
+  } else if (ev.key === "Enter") {
+    ev.preventDefault();
+    if (ev.repeat || ev.isComposing) return;
+    const chosen = active >= 0 && list[active] ? list[active] : ui.input.value;
+    closeOptions();
+    ui.stage.focus({ preventScroll: true });
+    answer(chosen);
+  } else if (ev.key === "Escape") {
+    ev.preventDefault();
+    if (!ui.options.hidden) closeOptions();
+    else ui.stage.focus({ preventScroll: true });
+  } else if (ev.key === "Tab" && !ev.shiftKey) {
+    const pick = active >= 0 ? list[active] : list[0];
+    if (pick && pick !== ui.input.value && ui.input.value.trim()) {
+      ev.preventDefault();
+      ui.input.value = pick;
+      S.pristine = false;
+      renderOptions();
+    }
+  }
+});
+
+ui.form.addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  answer(ui.input.value);
+});
+ui.skipBtn.addEventListener("click", () => skip());
+ui.undoBtn.addEventListener("click", () => undo());
+ui.revisit.addEventListener("click", () => revisit());
+
+function revisit() {
+  S.skipped = [];
+  ui.revisit.hidden = true;
+  lease();
+}
+
+// --------------------------------------------------------------- keyboard
+document.addEventListener("keydown", (ev) => {
+  if (ev.defaultPrevented || ev.ctrlKey || ev.metaKey || ev.altKey || ev.isComposing) return;
+  const t = ev.target;
+  if (t instanceof Element && t.closest("input, textarea, select, [contenteditable]")) return;
+  const onControl = t instanceof Element && t.closest("button, a, summary");
+  const key = ev.key;
+  if (key === "Enter") {
+    if (onControl) return; // the focused button or link acts
+    ev.preventDefault();
+    if (!ev.repeat) answer(ui.input.value);
+  } else if (key === "/") {
+    ev.preventDefault();
+    focusInput();
+  } else if (key === "s" || key === "S") {
+    ev.preventDefault();
+    if (!ev.repeat) skip();
+  } else if (key === "u" || key === "U") {
+    ev.preventDefault();
+    if (!ev.repeat) undo();
+  } else if ((key === "r" || key === "R") && !ui.revisit.hidden) {
+    ev.preventDefault();
+    revisit();
+  } else if (/^[1-9]$/.test(key)) {
+    ev.preventDefault();
+    const label = S.slots[Number(key) - 1];
+    if (!ev.repeat && label) answer(label);
+  }
+});
+
+// Which keys act now: the page's shortcuts, or typing in the field.
+const HINTS = {
+  keys: "Keys: Enter answers · 1–9 frequent labels · / to type · s skips · u undoes",
+  typing: "Typing: Enter answers · ↓ ↑ choose · Tab completes · Esc leaves the field",
+};
+function setMode() {
+  const mode = document.activeElement === ui.input ? "typing" : "keys";
+  document.body.dataset.mode = mode;
+  $("#input-hint").textContent = HINTS[mode];
+}
+document.addEventListener("focusin", setMode);
+document.addEventListener("focusout", () => setTimeout(setMode, 0));
+setMode();
+
+// ------------------------------------------------------------------- live
+function gone(id, why) {
+  S.gone.add(id);
+  S.cards.delete(id);
+  if (S.next && S.next.query.id === id) S.next = null;
+  if (S.current && S.current.query.id === id && !S.mine.has(id)) {
+    showNotice(why);
+    advance();
+  }
+  prefetch();
+}
+
+live.on("query.answered", (e) => {
+  const d = e.data;
+  if (S.mine.has(d.query_id)) return;
+  gone(d.query_id, `Query #${d.query_id} was answered elsewhere (by another supervisor or window): ${d.label}.`);
+});
+live.on("query.withdrawn", (e) => {
+  const d = e.data;
+  gone(
+    d.query_id,
+    `Query #${d.query_id} was withdrawn: its center joined the cluster of object #${d.cluster}.`,
+  );
+});
+live.on("query.created", () => prefetch());
+live.on("query.reopened", (e) => {
+  S.gone.delete(e.data.id);
+  prefetch();
+});
+live.on("labels.changed", (e) => {
+  refreshLabels();
+  if (!S.current) return;
+  for (const c of e.data.changes || []) {
+    const li = ui.strip.querySelector(`li[data-id="${Number(c.object_id)}"] .sat-caption`);
+    if (li && c.source !== "pending") li.textContent = c.label;
+  }
+});
+live.on("cluster.changed", (e) => {
+  for (const s of e.data.queries || []) {
+    if (S.current && S.current.query.id === s.query_id) {
+      refreshQuery({ ...S.current.query, cluster_size: s.cluster_size });
+    }
+    if (S.next && S.next.query.id === s.query_id) S.next.query.cluster_size = s.cluster_size;
+  }
+  if ((e.data.queries || []).length) prefetch();
+});
+live.on("ready", () => prefetch());
+
+// Give the lease back when leaving, so another supervisor gets this query at once.
+window.addEventListener("pagehide", () => {
+  if (!S.current) return;
+  const token = (document.cookie.match(/(?:^|;\s*)oscl_csrf=([^;]*)/) || [])[1] || "";
+  fetch(`/api/v1/queries/${S.current.query.id}/lease`, {
+    method: "DELETE",
+    headers: { "X-CSRF-Token": decodeURIComponent(token) },
+    credentials: "same-origin",
+    keepalive: true,
+  }).catch(() => undefined);
+});
+
+// ------------------------------------------------------------------ start
+renderShortcuts();
+showLoading();
+lease();
