@@ -213,10 +213,13 @@ def label_page(request: Request, stream: str | None = None) -> Response:
         return who
     svc = get_services(request)
     streams = [s["name"] for s in svc.repo.streams()]
+    chosen = stream if stream in streams else None
+    _, pending = svc.repo.list_queries(status="pending", stream=chosen, limit=1, offset=0)
     boot = {
-        "stream": stream if stream in streams else None,
-        "labels": [{"label": lab, "count": n} for lab, n in svc.repo.known_labels(stream)],
+        "stream": chosen,
+        "labels": [{"label": lab, "count": n} for lab, n in svc.repo.known_labels(chosen)],
         "user": who.name,
+        "pending": pending,
     }
     return _page(request, "label.html", who, streams=streams, stream=boot["stream"], boot=boot)
 

@@ -173,8 +173,7 @@ def feature_map(vector: NDArray[np.floating], min_size: int = 128) -> bytes:
     """
     x = np.nan_to_num(np.asarray(vector, dtype=np.float64).ravel())
     n = max(len(x), 1)
-    cols = math.ceil(math.sqrt(n))
-    rows = math.ceil(n / cols)
+    cols = rows = math.ceil(math.sqrt(n))
     top = float(np.abs(x).max()) if len(x) else 0.0
     t = np.zeros(rows * cols)
     t[: len(x)] = np.abs(x) / top if top > 0 else 0.0

@@ -223,7 +223,7 @@ function renderMembers(card) {
   const own = m.by_source.human;
   let note =
     m.satellites === 0
-      ? "The center alone: no satellites yet."
+      ? "The center alone: no satellites yet"
       : `The center and ${plural(m.satellites, "satellite")}`;
   if (own > 0 && m.satellites > 0) note += `; ${own} already carry a human label and keep it`;
   ui.satNote.textContent = `${note}.`;
@@ -242,8 +242,8 @@ function renderMembers(card) {
         el("img", {
           src: s.preview,
           alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}`,
-          width: 64,
-          height: 64,
+          width: 72,
+          height: 72,
           decoding: "async",
         }),
         el(
@@ -750,5 +750,6 @@ window.addEventListener("pagehide", () => {
 
 // ------------------------------------------------------------------ start
 renderShortcuts();
+if (typeof boot.pending === "number") setPending(boot.pending);
 showLoading();
 lease();
