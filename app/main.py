@@ -164,7 +164,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     for module in (objects, queries, auth, admin, stats, events, views, pages):
         app.include_router(module.router)
-    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    # check_dir=False: a deployment without the UI's assets still serves the API.
+    app.mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static")
 
     app.add_middleware(SecurityHeaders)
 

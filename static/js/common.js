@@ -5,7 +5,11 @@ import { announce } from "./dom.js";
 
 const body = document.body;
 const lastId = Number.parseInt(body.dataset.lastEventId || "0", 10);
-export const live = new Live({ after: Number.isFinite(lastId) ? lastId : 0 });
+// A page about one stream listens to that stream only.
+export const live = new Live({
+  after: Number.isFinite(lastId) ? lastId : 0,
+  stream: body.dataset.stream || null,
+});
 
 const TEXT = {
   connecting: "Connecting…",

@@ -86,3 +86,40 @@ export function labelText(label) {
 export function plural(n, one, many = `${one}s`) {
   return `${n} ${n === 1 ? one : many}`;
 }
+
+/**
+ * Run an async `fn` soon, at most once per `ms`, never twice at once, and once more
+ * after the last request: a burst of live events costs a couple of calls, and a
+ * steady stream of them cannot starve it (as a debounce would).
+ */
+export function coalesce(fn, ms) {
+  let running = false;
+  let again = false;
+  let timer = null;
+  let last = 0;
+  const schedule = () => {
+    if (timer !== null) return;
+    timer = setTimeout(run, Math.max(0, last + ms - Date.now()));
+  };
+  async function run() {
+    timer = null;
+    if (running) {
+      again = true;
+      return;
+    }
+    running = true;
+    last = Date.now();
+    try {
+      await fn();
+    } catch {
+      /* the next call tries again */
+    } finally {
+      running = false;
+      if (again) {
+        again = false;
+        schedule();
+      }
+    }
+  }
+  return schedule;
+}

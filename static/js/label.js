@@ -13,7 +13,7 @@
 
 import { api, describe } from "./api.js";
 import { live } from "./common.js";
-import { $, announce, clear, debounce, el, plural } from "./dom.js";
+import { $, announce, clear, coalesce, el, plural } from "./dom.js";
 
 const boot = JSON.parse($("#boot").textContent);
 const stream = boot.stream || undefined;
@@ -106,7 +106,7 @@ function usable(q) {
   );
 }
 
-const prefetch = debounce(async () => {
+const prefetch = coalesce(async () => {
   let list;
   try {
     list = await api.get("/api/v1/queries", { status: "pending", limit: 25, stream });
@@ -134,7 +134,7 @@ const prefetch = debounce(async () => {
   } catch {
     /* it vanished meanwhile: the next prefetch finds another */
   }
-}, 120);
+}, 250);
 
 /** Take the lease of the best free query and make sure something sensible is shown. */
 async function lease() {
@@ -525,7 +525,7 @@ function renderShortcuts() {
   ui.shortcutsEmpty.hidden = keep.some(Boolean);
 }
 
-const refreshLabels = debounce(async () => {
+const refreshLabels = coalesce(async () => {
   try {
     const res = await api.get("/api/v1/labels", { stream });
     S.labels = res.data;
@@ -533,7 +533,7 @@ const refreshLabels = debounce(async () => {
   } catch {
     /* keep the local counts */
   }
-}, 600);
+}, 1500);
 
 // ------------------------------------------------------------ type-ahead
 let active = -1;

@@ -222,6 +222,7 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
 def test_the_live_connection_reconnects_after_the_last_event(
     server: Server, open_page: Any
 ) -> None:
+    assert server.media_done.wait(180)  # no other robot posts meanwhile
     server.post("rc", clustered(3, ["a", "b"], seed=4))
     w = open_page()
     page = w.page

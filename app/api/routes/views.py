@@ -28,7 +28,7 @@ from ...db.repository import aware
 from ...errors import NotFound
 from ...web import render
 from ...web.timeline import Timeline
-from ..deps import Services, SignedIn, Supervisor
+from ..deps import Services, ServiceState, SignedIn, Supervisor
 from ..schemas import ObjectPublic, QueryPublic
 from .objects import object_public
 from .queries import query_public
@@ -178,7 +178,7 @@ def object_views(object_id: int, kind: str, media: list[str]) -> list[View]:
     return views
 
 
-def _render(svc: Any, object_id: int, name: ViewName) -> bytes:
+def _render(svc: ServiceState, object_id: int, name: ViewName) -> bytes:
     repo = svc.repo
     row = repo.get_object(object_id)
     if row is None:
