@@ -20,6 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .api.deps import ServiceState
+from .api.docs import install_docs
 from .api.errors import install_error_handlers
 from .api.routes import admin, auth, events, objects, queries, stats, views
 from .db.engine import Checkpointer, make_engine, migrate
@@ -160,7 +161,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Label a live stream of 3D objects by asking only about exemplars",
         lifespan=lifespan,
+        docs_url=None,  # served by install_docs with local assets
+        redoc_url=None,
     )
+    install_docs(app)
     install_error_handlers(app)
     for module in (objects, queries, auth, admin, stats, events, views, pages):
         app.include_router(module.router)
