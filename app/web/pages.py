@@ -274,7 +274,8 @@ def cluster_page(request: Request, center_id: int) -> Response:
     if isinstance(who, Response):
         return who
     svc = get_services(request)
-    row = svc.repo.get_object(center_id)
+    # Ids are 64-bit in both stores; a larger number names nothing (and cannot be bound).
+    row = svc.repo.get_object(center_id) if -(2**63) <= center_id < 2**63 else None
     if row is None:
         return _page(
             request,

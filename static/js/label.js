@@ -19,6 +19,8 @@ const boot = JSON.parse($("#boot").textContent);
 const stream = boot.stream || undefined;
 const SAMPLE = 12;
 const PRELOAD_WAIT_MS = 1500;
+const SUGGESTION_GRACE_MS = 600;
+const SWAP_LOCK_MS = 500;
 
 const ui = {
   stage: $("#stage"),
@@ -50,6 +52,8 @@ const ui = {
 const S = {
   current: null, // the card shown
   next: null, // the prefetched card
+  nextAhead: [], // query ids that ranked above it when it was chosen
+  currentAhead: [], // the same for the card on screen
   cards: new Map(), // query id → Promise<card>
   skipped: [], // query ids skipped on this page
   inflight: new Map(), // query id → Promise of its answer
@@ -59,6 +63,8 @@ const S = {
   labels: boot.labels || [], // [{label, count}] most frequent first
   slots: [], // labels on keys 1–9, stable while they stay frequent
   pristine: true, // the field still holds what we put there
+  shownAt: 0, // when the current card appeared
+  lockedUntil: 0, // keys are ignored until then (the card was just swapped)
   leaseSeq: 0,
   leasing: false, // a lease request is in flight
   emptyAt: 0, // when the server last said no query is free
@@ -107,6 +113,7 @@ function usable(q) {
 }
 
 const prefetch = coalesce(async () => {
+  const cur = S.current ? S.current.query.id : null;
   let list;
   try {
     list = await api.get("/api/v1/queries", { status: "pending", limit: 25, stream });
@@ -114,8 +121,14 @@ const prefetch = coalesce(async () => {
     return;
   }
   setPending(list.count);
-  const cur = S.current ? S.current.query.id : null;
-  const cand = list.data.find((q) => q.id !== cur && usable(q));
+  if ((S.current ? S.current.query.id : null) !== cur) {
+    prefetch(); // the page moved on meanwhile: this runner-up may be the one shown now
+    return;
+  }
+  const at = list.data.findIndex((q) => q.id !== cur && usable(q));
+  const cand = at >= 0 ? list.data[at] : undefined;
+  // What ranks above it: skipped when leasing it, so that the claim lands on it if free.
+  const ahead = at >= 0 ? list.data.slice(0, at).map((q) => q.id) : [];
   if (!S.current) {
     // Idle: lease what just became free, but not in a tight loop if the server disagrees.
     const wait = S.emptyAt + 2000 - Date.now();
@@ -130,58 +143,98 @@ const prefetch = coalesce(async () => {
   if (S.next && S.next.query.id === cand.id) return;
   try {
     const card = await loadCard(cand.id);
-    if (!S.gone.has(cand.id) && (!S.current || S.current.query.id !== cand.id)) S.next = card;
+    if (!S.gone.has(cand.id) && S.current && S.current.query.id === cur) {
+      S.next = card;
+      S.nextAhead = ahead.filter((id) => id !== cur);
+    }
   } catch {
     /* it vanished meanwhile: the next prefetch finds another */
   }
 }, 250);
 
-/** Take the lease of the best free query and make sure something sensible is shown. */
+/**
+ * Take the lease of the best free query. Shows it only if nothing is shown: a card
+ * on screen is never swapped for another under the supervisor's eyes (a key press
+ * meant for one object would label the other).
+ */
 async function lease() {
   const seq = ++S.leaseSeq;
   S.leasing = true;
-  // Claim after our answers have landed, so the queue (and suggestions) include them.
-  await Promise.allSettled([...S.inflight.values()]);
-  if (seq !== S.leaseSeq) return;
-  let q;
   try {
-    q = await api.post("/api/v1/queries/next", undefined, {
-      stream,
-      skip: [...S.skipped, ...S.inflight.keys()],
-    });
-  } catch (err) {
-    S.leasing = false;
-    showNotice(`Could not get the next query: ${describe(err)}`);
-    if (!S.current) showEmpty();
-    return;
+    // Claim after our answers have landed, so the queue (and suggestions) include them.
+    await Promise.allSettled([...S.inflight.values()]);
+    if (seq !== S.leaseSeq) return;
+    let q;
+    try {
+      // There is no "lease this one": skipping what ranked above the card on screen
+      // makes the claim land on it while it is free.
+      const ahead = S.current ? S.currentAhead : [];
+      q = await api.post("/api/v1/queries/next", undefined, {
+        stream,
+        skip: [...new Set([...S.skipped, ...S.inflight.keys(), ...ahead])],
+      });
+    } catch (err) {
+      showNotice(`Could not get the next query: ${describe(err)}`);
+      if (!S.current) showEmpty();
+      return;
+    }
+    if (seq !== S.leaseSeq) return;
+    if (!q || S.gone.has(q.id)) {
+      S.emptyAt = Date.now();
+      if (!S.current) showEmpty();
+    } else if (S.current && S.current.query.id === q.id) {
+      refreshQuery(q);
+    } else if (!S.current) {
+      try {
+        const card = await loadCard(q.id);
+        if (seq === S.leaseSeq && !S.current && !S.gone.has(q.id)) {
+          // The claim is newer than a card loaded earlier (the suggestion may have changed).
+          show({ ...card, query: q });
+        }
+      } catch (err) {
+        showNotice(`Could not load query ${q.id}: ${describe(err)}`);
+      }
+    } else {
+      await otherClaimed(q, seq);
+    }
   } finally {
     if (seq === S.leaseSeq) S.leasing = false;
   }
-  if (seq !== S.leaseSeq) return;
-  if (!q || S.gone.has(q.id)) {
-    S.emptyAt = Date.now();
-    if (!S.current) showEmpty();
-    prefetch();
+  prefetch();
+}
+
+/**
+ * The claim gave another query than the one on screen (prefetched a moment ago).
+ * If someone else now holds the one on screen, answering it would be refused:
+ * swap to the claimed one, say so, and ignore keys for a moment so that a key
+ * already on its way does not land on the new object. Otherwise keep the screen
+ * and give the claimed lease back.
+ */
+async function otherClaimed(q, seq) {
+  const shown = S.current;
+  let state = null;
+  try {
+    state = await api.get(`/api/v1/queries/${shown.query.id}`);
+  } catch {
+    /* unknown: keep what is shown */
+  }
+  if (seq !== S.leaseSeq || S.current !== shown) return;
+  const taken =
+    state && (state.status !== "pending" || (state.leased_by && state.leased_by !== boot.user));
+  if (!taken) {
+    api.del(`/api/v1/queries/${q.id}/lease`).catch(() => undefined);
     return;
   }
-  if (S.current && S.current.query.id === q.id) {
-    refreshQuery(q);
-  } else if (!S.current || (S.pristine && document.activeElement !== ui.input)) {
-    try {
-      const card = await loadCard(q.id);
-      if (seq === S.leaseSeq && !S.gone.has(q.id)) {
-        if (S.current) S.next = S.current;
-        // The claim is newer than a card loaded earlier (the suggestion may have changed).
-        show({ ...card, query: q });
-      }
-    } catch (err) {
-      showNotice(`Could not load query ${q.id}: ${describe(err)}`);
-    }
-  } else {
-    // The supervisor is already working on the query shown: give this lease back.
-    api.del(`/api/v1/queries/${q.id}/lease`).catch(() => undefined);
+  try {
+    const card = await loadCard(q.id);
+    if (seq !== S.leaseSeq || S.current !== shown || S.gone.has(q.id)) return;
+    S.lockedUntil = Date.now() + SWAP_LOCK_MS;
+    show({ ...card, query: q });
+    const who = state.leased_by ? `${state.leased_by} is answering` : "Someone answered";
+    showNotice(`${who} query #${shown.query.id}; here is the next one.`);
+  } catch (err) {
+    showNotice(`Could not load query ${q.id}: ${describe(err)}`);
   }
-  prefetch();
 }
 
 // ----------------------------------------------------------------- showing
@@ -302,6 +355,8 @@ function renderSuggestion(q) {
 
 function show(card) {
   S.current = card;
+  S.currentAhead = [];
+  S.shownAt = Date.now();
   ui.empty.hidden = true;
   ui.views.hidden = false;
   ui.stage.setAttribute("aria-busy", "false");
@@ -349,7 +404,11 @@ function refreshQuery(q) {
   const before = S.current.query.suggested ? S.current.query.suggested.label : null;
   S.current.query = q;
   const now = q.suggested ? q.suggested.label : null;
-  if (now !== before && S.pristine && document.activeElement !== ui.input) {
+  // A fresher suggestion fills an empty field at any time, but replaces one shown only
+  // right after the card appeared (the lease follows within a round trip): never while
+  // the supervisor may be about to accept what they see.
+  const safe = !ui.input.value || Date.now() - S.shownAt < SUGGESTION_GRACE_MS;
+  if (now !== before && S.pristine && safe && document.activeElement !== ui.input) {
     setInput(now || "");
     renderSuggestion(q);
   }
@@ -384,15 +443,19 @@ function say(...parts) {
 // ------------------------------------------------------------------ acting
 function advance() {
   const n = S.next;
+  const ahead = S.nextAhead;
   S.next = null;
-  if (n && usable(n.query)) show(n);
-  else showLoading();
+  if (n && usable(n.query)) {
+    show(n);
+    S.currentAhead = ahead;
+  } else showLoading();
   lease();
 }
 
 function answer(raw) {
   const label = (raw || "").trim();
   if (!S.current) return;
+  if (Date.now() < S.lockedUntil) return; // the card just changed under the key
   if (!label) {
     focusInput();
     return;
@@ -436,7 +499,7 @@ function answer(raw) {
 }
 
 function skip() {
-  if (!S.current) return;
+  if (!S.current || Date.now() < S.lockedUntil) return;
   const qid = S.current.query.id;
   S.skipped.push(qid);
   say(`Skipped query #${qid}.`);
@@ -467,18 +530,22 @@ async function undo() {
   S.answered = Math.max(0, S.answered - 1);
   ui.session.textContent = String(S.answered);
   bumpLabel(entry.label, -1);
-  say(
+  const said = [
     "Undid ",
     el("strong", { class: "label-text" }, entry.label),
     `: ${plural(res.changed, "label")} withdrawn; query #${entry.queryId} is back.`,
-  );
+  ];
   try {
     const card = await loadCard(entry.queryId, { fresh: true });
-    if (S.current && S.current.query.id !== entry.queryId) S.next = S.current;
+    if (S.current && S.current.query.id !== entry.queryId) {
+      S.next = S.current;
+      S.nextAhead = S.currentAhead;
+    }
     show(card);
   } catch (err) {
     showNotice(`Could not reload query ${entry.queryId}: ${describe(err)}`);
   }
+  say(...said);
 }
 
 // ------------------------------------------------------------------ labels

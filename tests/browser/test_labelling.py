@@ -103,7 +103,7 @@ def _keyboard_flow(api: Any, w: Any) -> None:
     # u undoes the last answer: the query is back, on the page and in the queue.
     page.keyboard.press("u")
     page.wait_for_selector("#outcome:has-text('Undid')")
-    assert shown_query(page) == third
+    assert shown_query(page) == third  # shown before the outcome says so
     q3 = api.get(f"/api/v1/queries/{third}").json()
     assert q3["status"] == "pending"
     assert q3["answer"] is None
@@ -181,6 +181,7 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
     bob.keyboard.type("cup")
     bob.keyboard.press("Enter")
     bob.wait_for_selector("#outcome:has-text('Labelled 1 +')")
+    bob.wait_for_load_state("networkidle")  # bob holds the lease of his next query
     q = api.get(f"/api/v1/queries/{his}").json()
     assert (q["status"], q["answer"], q["answered_by"]) == ("answered", "cup", "bob")
 
@@ -188,13 +189,18 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
     alice.keyboard.press("/")
     alice.keyboard.type("plate")
     alice.keyboard.press("Enter")
-    following = wait_for_other_query(alice, mine)
+    wait_for_other_query(alice, mine)
+    alice.wait_for_load_state("networkidle")  # the lease has followed
+    following = shown_query(alice)
     assert following != his
     assert api.get(f"/api/v1/queries/{following}").json()["status"] == "pending"
 
     # The query on alice's screen, answered from her second window: it goes away.
+    server.post("live2", clustered(4, ["plate", "cup"], seed=31))
+    alice.goto("/?stream=live2")
+    following = shown_query(alice)
     second = open_page("alice").page
-    second.goto("/?stream=live")
+    second.goto("/?stream=live2")
     assert shown_query(second) == following  # her own lease
     second.keyboard.press("/")
     second.keyboard.type("pan")
@@ -207,12 +213,12 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
 
     # A new query arrives without a reload: the pending count follows the API.
     pending = "n => document.querySelector('#pending-count').textContent === String(n)"
-    before = api.get("/api/v1/queries", params={"stream": "live"}).json()["count"]
+    before = api.get("/api/v1/queries", params={"stream": "live2"}).json()["count"]
     alice.wait_for_function(pending, arg=before)
     count = before
     for obj in clustered(6, ["kettle"], seed=30):  # a new kind of object, until it is asked about
-        server.post("live", [obj])
-        count = api.get("/api/v1/queries", params={"stream": "live"}).json()["count"]
+        server.post("live2", [obj])
+        count = api.get("/api/v1/queries", params={"stream": "live2"}).json()["count"]
         if count != before:
             break
     assert count > before
