@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from starlette.requests import HTTPConnection
 
 from ..db.repository import Repository
@@ -19,8 +19,10 @@ from ..services.writer import Writer
 from ..settings import Settings
 
 __all__ = [
+    "INT64_MAX",
     "SESSION_COOKIE",
     "Admin",
+    "PathId",
     "Robot",
     "Services",
     "SignedIn",
@@ -33,6 +35,12 @@ SESSION_COOKIE = "oscl_session"
 CSRF_COOKIE = "oscl_csrf"
 CSRF_HEADER = "x-csrf-token"
 _SAFE = {"GET", "HEAD", "OPTIONS"}
+
+# Ids and cursors are 64-bit signed integers in both stores (SQLite INTEGER, PostgreSQL
+# BIGINT): a larger number names nothing, and SQLite's driver cannot even bind it (an
+# OverflowError, a 500), so it is refused at the door with a 422.
+INT64_MAX = 2**63 - 1
+PathId = Annotated[int, Path(ge=-INT64_MAX - 1, le=INT64_MAX)]
 
 
 @dataclass

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Response
 
 from ...db.repository import aware
 from ...errors import NotFound
-from ..deps import Admin, Services
+from ..deps import Admin, PathId, Services
 from ..schemas import KeyCreate, KeyCreated, KeyPublic, UserCreate, UserPublic
 
 __all__ = ["router"]
@@ -43,7 +43,7 @@ def add_user(body: UserCreate, svc: Services, who: Admin) -> UserPublic:
 
 
 @router.post("/users/{user_id}/disable", status_code=204)
-def disable_user(user_id: int, svc: Services, who: Admin) -> Response:
+def disable_user(user_id: PathId, svc: Services, who: Admin) -> Response:
     """Disable an account and sign out all its tokens and sessions."""
     if not svc.repo.set_user_disabled(user_id, True):
         raise NotFound(f"no user {user_id}")
@@ -75,7 +75,7 @@ def add_key(body: KeyCreate, svc: Services, who: Admin) -> KeyCreated:
 
 
 @router.delete("/keys/{key_id}", status_code=204)
-def revoke_key(key_id: int, svc: Services, who: Admin) -> Response:
+def revoke_key(key_id: PathId, svc: Services, who: Admin) -> Response:
     if not svc.repo.revoke_key(key_id):
         raise NotFound(f"no active key {key_id}")
     return Response(status_code=204)

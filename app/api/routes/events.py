@@ -18,7 +18,7 @@ from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
 from ...errors import ServiceError
-from ..deps import authenticate, get_services
+from ..deps import INT64_MAX, authenticate, get_services
 
 __all__ = ["router"]
 
@@ -44,7 +44,9 @@ async def _send(ws: WebSocket, event: dict[str, Any]) -> None:
 @router.websocket("/api/v1/events")
 async def events(
     ws: WebSocket,
-    after: int | None = Query(None, ge=0, description="replay logged events after this id"),
+    after: int | None = Query(
+        None, ge=0, le=INT64_MAX, description="replay logged events after this id"
+    ),
     stream: str | None = Query(None, description="only this stream's events"),
 ) -> None:
     svc = get_services(ws)

@@ -25,7 +25,7 @@ from oscl_core.readers import read_rgbd_arrays
 from ...db.repository import aware
 from ...errors import NotFound, PayloadTooLarge, ServiceError, Unavailable
 from ...services.writer import NewObject
-from ..deps import Robot, Services, ServiceState, SignedIn, Supervisor
+from ..deps import INT64_MAX, PathId, Robot, Services, ServiceState, SignedIn, Supervisor
 from ..schemas import (
     LabelCreate,
     LabelPublic,
@@ -117,7 +117,10 @@ def _decode(body: ObjectCreate, svc: ServiceState, index: int | None) -> _Decode
     if body.points is not None:
         if len(body.points) > s.max_points:
             raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {s.max_points}")
-        pts = np.asarray(body.points, dtype=np.float32)
+        with np.errstate(over="ignore"):  # beyond float32 → inf, refused just below
+            pts = np.asarray(body.points, dtype=np.float32)
+        if not np.isfinite(pts).all():
+            raise InvalidInputError(f"{at}'points' hold a value beyond float32's range (±3.4e38)")
         buf = io.BytesIO()
         np.save(buf, pts, allow_pickle=False)
         obj = meta(
@@ -208,7 +211,7 @@ def list_objects(
     svc: Services,
     who: SignedIn,
     stream: str | None = None,
-    after: int = Query(0, ge=0, description="return objects with a larger id"),
+    after: int = Query(0, ge=0, le=INT64_MAX, description="return objects with a larger id"),
     limit: int = Query(100, ge=1, le=1000),
     label_source: str | None = Query(None, pattern="^(human|propagated|pending)$"),
 ) -> ObjectsPublic:
@@ -224,7 +227,7 @@ def _existing(svc: ServiceState, object_id: int) -> dict[str, Any]:
 
 
 @router.get("/{object_id}")
-def get_object(object_id: int, svc: Services, who: SignedIn) -> ObjectPublic:
+def get_object(object_id: PathId, svc: Services, who: SignedIn) -> ObjectPublic:
     """One object, its current label (and a guess while it is pending) and its cluster."""
     row = _existing(svc, object_id)
     return object_public(row, svc.repo.media_names(object_id))
@@ -232,10 +235,10 @@ def get_object(object_id: int, svc: Services, who: SignedIn) -> ObjectPublic:
 
 @router.get("/{object_id}/cluster")
 def get_cluster(
-    object_id: int,
+    object_id: PathId,
     svc: Services,
     who: SignedIn,
-    after: int = Query(0, ge=0),
+    after: int = Query(0, ge=0, le=INT64_MAX),
     limit: int = Query(100, ge=1, le=1000),
 ) -> ObjectsPublic:
     """The members of the object's cluster (its center first if ``after`` is 0)."""
@@ -245,7 +248,7 @@ def get_cluster(
 
 
 @router.get("/{object_id}/media/{name}")
-def get_media(object_id: int, name: str, svc: Services, who: SignedIn) -> Response:
+def get_media(object_id: PathId, name: str, svc: Services, who: SignedIn) -> Response:
     """What the robot sent: ``rgb``, ``depth``, ``mask`` (PNG) or ``points`` (.npy)."""
     found = svc.repo.get_media(object_id, name)
     if found is None:
@@ -254,14 +257,16 @@ def get_media(object_id: int, name: str, svc: Services, who: SignedIn) -> Respon
 
 
 @router.post("/{object_id}/label")
-async def relabel(object_id: int, body: LabelCreate, svc: Services, who: Supervisor) -> LabelPublic:
+async def relabel(
+    object_id: PathId, body: LabelCreate, svc: Services, who: Supervisor
+) -> LabelPublic:
     """A human label for any object (a correction); its satellites follow if it is a center."""
     result = await asyncio.wrap_future(svc.writer.set_label(object_id, body.label, who.id))
     return LabelPublic(**result)
 
 
 @router.delete("/{object_id}/label")
-async def undo_label(object_id: int, svc: Services, who: Supervisor) -> LabelPublic:
+async def undo_label(object_id: PathId, svc: Services, who: Supervisor) -> LabelPublic:
     """Withdraw the human label (undo); a center's question goes back to the queue."""
     result = await asyncio.wrap_future(svc.writer.set_label(object_id, None, who.id))
     return LabelPublic(**result)

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Response
 
 from ...db.repository import aware, utcnow
 from ...errors import NotFound
-from ..deps import Services, Supervisor
+from ..deps import INT64_MAX, PathId, Services, Supervisor
 from ..schemas import AnswerCreate, AnswerPublic, QueriesPublic, QueryPublic
 
 __all__ = ["query_public", "router"]
@@ -60,7 +60,7 @@ def list_queries(
     status: Literal["pending", "answered", "withdrawn"] | None = "pending",
     stream: str | None = None,
     limit: int = Query(50, ge=1, le=1000),
-    offset: int = Query(0, ge=0),
+    offset: int = Query(0, ge=0, le=INT64_MAX),
 ) -> QueriesPublic:
     """Queries, most valuable first: the largest cluster of unlabelled objects, then the oldest."""
     rows, total = svc.repo.list_queries(status=status, stream=stream, limit=limit, offset=offset)
@@ -68,7 +68,7 @@ def list_queries(
 
 
 @router.get("/{query_id}")
-def get_query(query_id: int, svc: Services, who: Supervisor) -> QueryPublic:
+def get_query(query_id: PathId, svc: Services, who: Supervisor) -> QueryPublic:
     return _query(svc, query_id)
 
 
@@ -87,7 +87,7 @@ async def next_query(
 
 
 @router.delete("/{query_id}/lease")
-async def release_query(query_id: int, svc: Services, who: Supervisor) -> QueryPublic:
+async def release_query(query_id: PathId, svc: Services, who: Supervisor) -> QueryPublic:
     """Give a leased query back to the queue."""
     await asyncio.wrap_future(svc.writer.release(query_id, who.id))
     return _query(svc, query_id)
@@ -95,7 +95,7 @@ async def release_query(query_id: int, svc: Services, who: Supervisor) -> QueryP
 
 @router.post("/{query_id}/answer")
 async def answer_query(
-    query_id: int, body: AnswerCreate, svc: Services, who: Supervisor
+    query_id: PathId, body: AnswerCreate, svc: Services, who: Supervisor
 ) -> AnswerPublic:
     """Label the query's center; the label propagates to its satellites at once."""
     result = await asyncio.wrap_future(svc.writer.answer(query_id, body.label, who.id))

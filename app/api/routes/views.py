@@ -28,7 +28,7 @@ from ...db.repository import aware
 from ...errors import NotFound
 from ...web import render
 from ...web.timeline import Timeline
-from ..deps import Services, ServiceState, SignedIn, Supervisor
+from ..deps import INT64_MAX, PathId, Services, ServiceState, SignedIn, Supervisor
 from ..schemas import ObjectPublic, QueryPublic
 from .objects import object_public
 from .queries import query_public
@@ -237,7 +237,7 @@ def _cluster_public(row: dict[str, Any]) -> ClusterPublic:
     responses={200: {"content": {"image/png": {}}}},
 )
 def object_view(
-    object_id: int, name: ViewName, request: Request, svc: Services, who: SignedIn
+    object_id: PathId, name: ViewName, request: Request, svc: Services, who: SignedIn
 ) -> Response:
     """A picture of an object rendered on the server (PNG)."""
     cache: _Pictures = _app_state(request, "oscl_pictures", lambda: _Pictures(_CACHE_BYTES))
@@ -250,7 +250,7 @@ def object_view(
 
 @router.get("/queries/{query_id}/card")
 def query_card(
-    query_id: int,
+    query_id: PathId,
     svc: Services,
     who: Supervisor,
     sample: Annotated[int, Query(ge=0, le=60, description="satellites to include")] = 12,
@@ -319,7 +319,7 @@ def list_clusters(
     ] = None,
     stream: str | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
 ) -> ClustersPublic:
     """Clusters (their centers) with member counts by label source; ``count`` is the total."""
     rows, total = svc.repo.list_clusters(
@@ -330,7 +330,9 @@ def list_clusters(
 
 @router.get("/clusters/{center_id}")
 def get_cluster(
-    center_id: Annotated[int, Path(description="object id of the center")],
+    center_id: Annotated[
+        int, Path(description="object id of the center", ge=-INT64_MAX - 1, le=INT64_MAX)
+    ],
     svc: Services,
     who: SignedIn,
 ) -> ClusterPublic:
