@@ -93,6 +93,27 @@ def prepare_rgbd(
     }
 
 
+MAX_ASPECT = 8
+
+
+def _pad_aspect(image: NDArray[np.float64], fill: float) -> NDArray[np.float64]:
+    """Pad the short side with background until the long side is ≤ MAX_ASPECT × the short.
+
+    The HMP size rule scales a thin image up until its short side is 50 px, so a
+    range image of 1800 × 3 px (a few points in a ring) would become 30,000 × 50 px
+    and cost a worker seconds and a gigabyte. Real crops stay far below the bound
+    (KITTI drive 0001: at most 4:1), where nothing changes.
+    """
+    H, W = image.shape[:2]
+    if max(H, W) <= MAX_ASPECT * min(H, W):
+        return image
+    want = -(-max(H, W) // MAX_ASPECT)  # ceil
+    pad_h, pad_w = max(want - H, 0), max(want - W, 0)
+    pads = [(pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2)]
+    pads += [(0, 0)] * (image.ndim - 2)
+    return np.pad(image, pads, constant_values=fill)
+
+
 def prepare_lidar(
     points: NDArray[Any],
     config: HMPConfig | None = None,
@@ -114,6 +135,8 @@ def prepare_lidar(
     normals = _fill_nearest(normals, valid, 2.0)
     filled = _fill_nearest(valid.astype(np.float64), valid, 2.0) > 0
     depth[~filled] = 1.0
+    depth = _pad_aspect(depth, 1.0)
+    normals = _pad_aspect(normals, 0.0)
     # The bicubic upscaling overshoots next to the background step; keep depth in [0, 1].
     resized = np.clip(geometry.resize_for_hmp(depth, cfg.max_side, cfg.min_side), 0.0, 1.0)
     return {

@@ -13,7 +13,13 @@ from oscl_core.dictionaries import (
     synthetic_scenes,
 )
 from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, NonFiniteInputError
-from oscl_core.features import FeatureExtractor, opencv_gray, prepare_lidar, prepare_rgbd
+from oscl_core.features import (
+    MAX_ASPECT,
+    FeatureExtractor,
+    opencv_gray,
+    prepare_lidar,
+    prepare_rgbd,
+)
 from oscl_core.hmp import ChannelDictionary, HMPDictionaries
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
@@ -135,3 +141,15 @@ def test_learned_dictionaries_are_unit_norm_zero_mean_and_seeded() -> None:
         np.testing.assert_array_equal(d.second, b[c].second)
     with pytest.raises(InvalidInputError):
         learn_hmp_dictionaries(lambda: iter([]), sizes)
+
+
+def test_a_thin_range_image_is_padded_not_blown_up() -> None:
+    # Four points on a ring at one height: an 1800 × 3 px range image, which the HMP size
+    # rule alone would scale to 30,000 × 50 px. Padding bounds the aspect ratio first.
+    th = np.linspace(0, 2 * np.pi, 4, endpoint=False)
+    pts = np.c_[10 * np.cos(th), 10 * np.sin(th), np.zeros(4)]
+    images = prepare_lidar(pts)
+    h, w = images["depth"].shape
+    assert min(h, w) == 50
+    assert max(h, w) <= 50 * (MAX_ASPECT + 1)  # rounding of the two resize steps
+    assert images["normal"].shape[:2] == (h, w)
