@@ -169,6 +169,12 @@ def test_bad_crops_are_refused(world: World, overrides: dict[str, Any], needle: 
     world.refused(_post(world, _crop_body(**overrides)), 422, needle)
 
 
+def test_a_crop_of_extreme_aspect_ratio_is_refused(world: World) -> None:
+    rgb, depth = rgbd_crop(size=(4, 400))
+    body = _crop_body(rgb=b64(rgb), depth=b64(depth))
+    world.refused(_post(world, body), 422, "aspect ratio")
+
+
 def test_an_image_over_the_pixel_limit_is_refused(make_service: ServiceFactory) -> None:
     w = _seed(make_service(max_image_pixels=1000))
     before = w.snapshot()

@@ -38,6 +38,7 @@ from ..schemas import (
 __all__ = ["object_public", "router"]
 
 router = APIRouter(prefix="/api/v1/objects", tags=["objects"])
+MAX_CROP_ASPECT = 10
 
 _ONE = {"content": {"application/json": {"schema": ObjectCreate.model_json_schema()}}}
 _MANY = {
@@ -137,6 +138,13 @@ def _decode(body: ObjectCreate, svc: ServiceState, index: int | None) -> _Decode
         crop = read_rgbd_arrays(rgb, depth, mask, max_pixels=s.max_image_pixels, loc=body.loc)
     except InvalidInputError as exc:
         raise InvalidInputError(f"{at}{exc}") from exc
+    h, w = crop.depth.shape
+    if max(h, w) > MAX_CROP_ASPECT * min(h, w):
+        # The HMP size rule scales the short side up to 50 px: a 4000 × 10 crop would
+        # become 20,000 × 50 px per channel, seconds of a worker for no real object.
+        raise InvalidInputError(
+            f"{at}the crop is {w} × {h} px; an aspect ratio above {MAX_CROP_ASPECT}:1 is refused"
+        )
     media = [("rgb", "image/png", rgb), ("depth", "image/png", depth)]
     if mask is not None:
         media.append(("mask", "image/png", mask))
