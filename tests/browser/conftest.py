@@ -153,18 +153,19 @@ def _cli(data_dir: Path, env: dict[str, str], *args: str, stdin: str | None = No
     return done.stdout
 
 
-@pytest.fixture(scope="session")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    data_dir = tmp_path_factory.mktemp("oscl-browser")
+def start_server(
+    data_dir: Path, settings: dict[str, str], users: tuple[tuple[str, str], ...]
+) -> Server:
+    """Accounts and a robot key by the command line, then ``oscl serve`` until /healthz."""
     base = {k: v for k, v in os.environ.items() if not k.startswith("OSCL_")}
     env = {
         **base,
-        "OSCL_OMEGA": "3",
         "OSCL_LOG_FORMAT": "text",
         "OSCL_LOG_LEVEL": "WARNING",
         "OSCL_FEATURE_WORKERS": "1",
+        **settings,
     }
-    for name, role in (("alice", "supervisor"), ("bob", "supervisor"), ("root", "admin")):
+    for name, role in users:
         _cli(
             data_dir, env, "users", "add", name, "--role", role, "--password-stdin", stdin=PASSWORD
         )
@@ -189,11 +190,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         stdout=log,
         stderr=subprocess.STDOUT,
     )
+    log.close()  # the child has its own descriptor
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + START_TIMEOUT_S
     while True:
         if proc.poll() is not None:
-            log.close()
             raise RuntimeError(f"server exited: {(data_dir / 'server.log').read_text()[-2000:]}")
         try:
             if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
@@ -202,9 +203,25 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
             pass
         if time.monotonic() > deadline:
             proc.kill()
+            proc.wait()
             raise RuntimeError("server did not answer /healthz in time")
         time.sleep(0.2)
-    srv = Server(url, key, proc, data_dir)
+    return Server(url, key, proc, data_dir)
+
+
+def stop_server(srv: Server) -> None:
+    srv.proc.terminate()
+    try:
+        srv.proc.wait(30)
+    except subprocess.TimeoutExpired:
+        srv.proc.kill()
+        srv.proc.wait()
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    users = (("alice", "supervisor"), ("bob", "supervisor"), ("root", "admin"))
+    srv = start_server(tmp_path_factory.mktemp("oscl-browser"), {"OSCL_OMEGA": "3"}, users)
 
     def post_media() -> None:
         # Features of crops are computed by a worker process; the first one is slow.
@@ -221,12 +238,22 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         yield srv
     finally:
         srv.media_done.wait(120)
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+        stop_server(srv)
+
+
+@pytest.fixture(scope="module")
+def eager_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A server whose clusters dissolve at once: ω = 2 from the second object on (τ large)."""
+    srv = start_server(
+        tmp_path_factory.mktemp("oscl-eager"),
+        {"OSCL_OMEGA": "2", "OSCL_TAU": "10"},
+        (("alice", "supervisor"),),
+    )
+    srv.media_done.set()
+    try:
+        yield srv
+    finally:
+        stop_server(srv)
 
 
 # --------------------------------------------------------------- the browser
@@ -254,13 +281,21 @@ class Watched:
 
 
 @pytest.fixture
-def open_page(browser: Any, server: Server) -> Iterator[Callable[..., Watched]]:
-    """``open_page(user=None, viewport=DESKTOP)`` → a :class:`Watched` page, signed in if asked."""
+def open_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[Callable[..., Watched]]:
+    """``open_page(user=None, viewport=DESKTOP, on=server)`` → a :class:`Watched` page.
+
+    Signed in as ``user`` if given; ``on`` is the server (the session's by default).
+    """
     contexts: list[Any] = []
     watched: list[Watched] = []
 
-    def make(user: str | None = None, viewport: dict[str, int] | None = None) -> Watched:
-        ctx = browser.new_context(viewport=viewport or DESKTOP, base_url=server.url)
+    def make(
+        user: str | None = None,
+        viewport: dict[str, int] | None = None,
+        on: Server | None = None,
+    ) -> Watched:
+        srv = on or request.getfixturevalue("server")
+        ctx = browser.new_context(viewport=viewport or DESKTOP, base_url=srv.url)
         ctx.set_default_timeout(15_000)
         contexts.append(ctx)
         page = ctx.new_page()

@@ -17,6 +17,13 @@ def shown_query(page: Any) -> int:
     return int(page.get_attribute("#stage", "data-query-id"))
 
 
+def wait_answered(page: Any, n: int) -> None:
+    """Until the page counts ``n`` answers saved (the display moves on before that)."""
+    page.wait_for_function(
+        "n => document.querySelector('#session-count').textContent === String(n)", arg=n
+    )
+
+
 def wait_for_other_query(page: Any, old: int) -> int:
     page.wait_for_function(
         "old => { const v = document.querySelector('#stage').dataset.queryId;"
@@ -92,12 +99,14 @@ def _keyboard_flow(api: Any, w: Any) -> None:
     page.wait_for_function("() => document.querySelector('#label-input').value === 'mug'")
     page.keyboard.press("Enter")
     third = wait_for_other_query(page, second)
+    wait_answered(page, 2)
     assert api.get(f"/api/v1/queries/{second}").json()["answer"] == "mug"
 
     # Key 1 is the most frequent label.
     assert page.inner_text("#shortcuts li:first-child .label-text") == "mug"
     page.keyboard.press("1")
     fourth = wait_for_other_query(page, third)
+    wait_answered(page, 3)
     assert api.get(f"/api/v1/queries/{third}").json()["answer"] == "mug"
 
     # u undoes the last answer: the query is back, on the page and in the queue.
@@ -115,6 +124,7 @@ def _keyboard_flow(api: Any, w: Any) -> None:
     page.keyboard.press("Enter")
     after_bowl = wait_for_other_query(page, third)
     page.wait_for_selector("#outcome:has-text('as bowl')")
+    wait_answered(page, 3)
     assert api.get(f"/api/v1/queries/{third}").json()["answer"] == "bowl"
     assert after_bowl == fourth, "the query shown before the undo comes back next"
 
@@ -223,6 +233,24 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
             break
     assert count > before
     alice.wait_for_function(pending, arg=count)
+
+
+def test_a_withdrawn_query_leaves_the_screen(eager_server: Server, open_page: Any) -> None:
+    """A center the clusterer dissolves takes its query with it; the page moves on."""
+    srv = eager_server
+    [a] = srv.post("wd", [{"features": [0.0] * 16}])
+    page = open_page("alice", on=srv).page
+    page.goto("/?stream=wd")
+    page.wait_for_selector("#live-state[data-state=live]")
+    assert shown_query(page) == a["query_id"]
+    # Three of another kind: the third makes them a cluster and leaves A without
+    # satellites, so Recluster dissolves A into it (Eq. 8).
+    b = srv.post("wd", [{"features": [10.0] * 16}] * 3)
+    with srv.user("alice") as api:
+        assert api.get(f"/api/v1/queries/{a['query_id']}").json()["status"] == "withdrawn"
+    page.wait_for_selector("#notice:has-text('withdrawn')")
+    assert f"object #{b[2]['id']}" in page.inner_text("#notice")
+    assert wait_for_other_query(page, a["query_id"]) == b[2]["query_id"]
 
 
 def test_the_live_connection_reconnects_after_the_last_event(
