@@ -21,6 +21,7 @@ const SAMPLE = 12;
 const PRELOAD_WAIT_MS = 1500;
 const SUGGESTION_GRACE_MS = 600;
 const SWAP_LOCK_MS = 500;
+const MAX_SKIPS = 200;
 
 const ui = {
   stage: $("#stage"),
@@ -171,7 +172,8 @@ async function lease() {
       const ahead = S.current ? S.currentAhead : [];
       q = await api.post("/api/v1/queries/next", undefined, {
         stream,
-        skip: [...new Set([...S.skipped, ...S.inflight.keys(), ...ahead])],
+        // The most recent skips only: the URL stays short after hours of skipping.
+        skip: [...new Set([...S.skipped.slice(-MAX_SKIPS), ...S.inflight.keys(), ...ahead])],
       });
     } catch (err) {
       showNotice(`Could not get the next query: ${describe(err)}`);
@@ -411,6 +413,8 @@ function refreshQuery(q) {
   if (now !== before && S.pristine && safe && document.activeElement !== ui.input) {
     setInput(now || "");
     renderSuggestion(q);
+  } else if (now !== before && now) {
+    ui.note.append(" Now suggested: ", el("strong", { class: "label-text" }, now), ".");
   }
   ui.satTitle.textContent = `This answer labels ${plural(q.cluster_size, "object")}`;
 }
