@@ -6,6 +6,8 @@ COPY pyproject.toml README.md alembic.ini ./
 COPY oscl_core oscl_core
 COPY app app
 COPY migrations migrations
+COPY templates templates
+COPY static static
 # Editable, so that the Alembic scripts in ./migrations sit next to the package.
 RUN pip install --no-cache-dir -e '.[postgres]' \
  && python -c "import oscl_core; oscl_core.warm_up()" \

@@ -140,6 +140,8 @@ def point_view(points: NDArray[np.float32], view: View, size: int = 240) -> byte
     if len(points) == 0:
         return _png(img)
     (h_ax, h_sign), (v_ax, v_sign), (d_ax, d_sign) = _AXES[view]
+    # float64: a cloud spanning ±3e38 (valid float32) would overflow its extent in float32.
+    points = np.asarray(points, dtype=np.float64)
     lo, hi = points.min(axis=0), points.max(axis=0)
     mid = (lo + hi) / 2
     pad = 6

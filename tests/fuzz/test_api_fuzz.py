@@ -824,13 +824,6 @@ def test_point_clouds_through_the_real_workers(
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    raises=RuntimeWarning,
-    strict=True,
-    reason="app/web/render.point_view computes the extent in float32: a cloud spanning more "
-    "than float32's largest value (accepted at ingestion) overflows, a RuntimeWarning and a "
-    "blank picture (not a 500 in production; an error under filterwarnings=error)",
-)
 def test_a_cloud_spanning_float32s_range_renders(limits_service: FuzzService) -> None:
     svc = limits_service
     r = _post_points(svc, [[3.0e38, 3.0e38, 3.0e38], [-3.0e38, 1.0, 1.0]])
