@@ -33,7 +33,7 @@ from .readers import (
     read_velodyne_bin,
 )
 
-__all__ = ["DatasetFolder", "compute_features", "open_folder"]
+__all__ = ["DatasetFolder", "compute_features", "init_worker", "open_folder", "worker_extractor"]
 
 
 @dataclass(frozen=True)
@@ -75,8 +75,11 @@ def open_folder(path: str | Path) -> DatasetFolder:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
-    # One thread per process: the parallelism is the processes themselves.
+def init_worker(dictionaries_path: str, resolution_deg: float) -> None:
+    """Initialise a feature worker process: one thread, one :class:`FeatureExtractor`.
+
+    One thread per process: the parallelism is the processes themselves.
+    """
     import numba
     from threadpoolctl import threadpool_limits
 
@@ -87,8 +90,14 @@ def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
     )
 
 
-def _feature(kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
+def worker_extractor() -> FeatureExtractor:
+    """The extractor of a process set up by :func:`init_worker`."""
     extractor: FeatureExtractor = _WORKER["extractor"]
+    return extractor
+
+
+def _feature(kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
+    extractor = worker_extractor()
     path, _label = item
     if kind == "rgbd":
         crop = read_rgbd_crop(path)
@@ -128,7 +137,7 @@ def compute_features(
             Path(tmp) / "X.npy", mode="w+", dtype=np.float32, shape=(n, dim)
         )
         if workers <= 1:
-            _init_worker(dict_path, resolution_deg)
+            init_worker(dict_path, resolution_deg)
             rows = map(fn, folder.items)
             for i, row in enumerate(rows):
                 X[i] = row
@@ -139,7 +148,7 @@ def compute_features(
             with ProcessPoolExecutor(
                 workers,
                 mp_context=ctx,
-                initializer=_init_worker,
+                initializer=init_worker,
                 initargs=(dict_path, resolution_deg),
             ) as pool:
                 for i, row in enumerate(pool.map(fn, folder.items, chunksize=4)):

@@ -18,37 +18,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from oscl_core.extraction import init_worker, worker_extractor
 from oscl_core.features import FeatureExtractor
-from oscl_core.hmp import HMPDictionaries
 
 from ..settings import Settings
 
 __all__ = ["FeatureService"]
 
-_WORKER: dict[str, Any] = {}
-
-
-def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
-    import numba
-    from threadpoolctl import threadpool_limits
-
-    numba.set_num_threads(1)
-    _WORKER["limits"] = threadpool_limits(1)
-    _WORKER["extractor"] = FeatureExtractor(
-        HMPDictionaries.load(dictionaries_path), resolution_deg=resolution_deg
-    )
-
 
 def _rgbd(
     rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None
 ) -> NDArray[np.float32]:
-    extractor: FeatureExtractor = _WORKER["extractor"]
-    return extractor.rgbd(rgb, depth, loc)
+    return worker_extractor().rgbd(rgb, depth, loc)
 
 
 def _lidar(points: NDArray[np.float32]) -> NDArray[np.float32]:
-    extractor: FeatureExtractor = _WORKER["extractor"]
-    return extractor.lidar(points)
+    return worker_extractor().lidar(points)
 
 
 class FeatureService:
@@ -86,7 +71,7 @@ class FeatureService:
                 self._pool = ProcessPoolExecutor(
                     self.settings.feature_workers,
                     mp_context=get_context("spawn"),
-                    initializer=_init_worker,
+                    initializer=init_worker,
                     initargs=(str(self._dictionaries_path()), self.settings.resolution_deg),
                 )
             return self._pool
