@@ -221,6 +221,10 @@ class Writer:
     def release(self, query_id: int, user_id: int) -> Future[Any]:
         return self.submit("release", query_id=query_id, user_id=user_id)
 
+    def lease(self, query_id: int, user_id: int) -> Future[Any]:
+        """Lease one given query to ``user_id`` (409 if it is not pending or held by another)."""
+        return self.submit("lease", query_id=query_id, user_id=user_id)
+
     # -------------------------------------------------------------- reading
     def stream_names(self) -> list[str]:
         return list(self._streams)
@@ -677,7 +681,7 @@ class Writer:
             ws,
             st,
             "query.answered",
-            {"query_id": q.id, "object_id": st.ids[q.center], "label": label},
+            {"query_id": q.id, "object_id": st.ids[q.center], "label": label, "user_id": user_id},
         )
         self._changed_labels(ws, st, changes, cause, q.id, user_id)
         self._suggest_from(ws, st, q.center, label)
@@ -781,6 +785,26 @@ class Writer:
         st, q = best[2], best[3]
         q.leased_by = user_id
         q.lease_expires = now + timedelta(seconds=self.settings.lease_s)
+        ws.update_query(q.id, leased_by=user_id, lease_expires_at=q.lease_expires)
+        return self._public_query(st, q)
+
+    def _do_lease(self, ws: WriteSet, query_id: int, user_id: int) -> dict[str, Any]:
+        st = self._query_stream.get(query_id)
+        if st is None:
+            raise NotFound(f"no query {query_id}")
+        q = st.queries[query_id]
+        if q.status != "pending":
+            raise Conflict(f"query {query_id} is {q.status}, not pending")
+        _check_lease(q, user_id)
+        # One lease per supervisor, as with claim: the previous one goes back to the queue.
+        for other in self._streams.values():
+            for qid in other.open_query.values():
+                held = other.queries[qid]
+                if held.leased_by == user_id and held is not q:
+                    held.leased_by, held.lease_expires = None, None
+                    ws.update_query(held.id, leased_by=None, lease_expires_at=None)
+        q.leased_by = user_id
+        q.lease_expires = utcnow() + timedelta(seconds=self.settings.lease_s)
         ws.update_query(q.id, leased_by=user_id, lease_expires_at=q.lease_expires)
         return self._public_query(st, q)
 

@@ -35,6 +35,7 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, set[str]]] = [
     ("get", "/api/v1/queries/1", None, {SUPERVISOR, ADMIN}),
     ("post", "/api/v1/queries/next", None, {SUPERVISOR, ADMIN}),
     ("delete", "/api/v1/queries/1/lease", None, {SUPERVISOR, ADMIN}),
+    ("post", "/api/v1/queries/1/lease", None, {SUPERVISOR, ADMIN}),
     ("post", "/api/v1/queries/1/answer", {"label": "mug"}, {SUPERVISOR, ADMIN}),
     ("get", "/api/v1/stats", None, SIGNED_IN),
     ("get", "/api/v1/labels", None, SIGNED_IN),
@@ -47,6 +48,7 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None, set[str]]] = [
         {ADMIN},
     ),
     ("post", "/api/v1/users/999/disable", None, {ADMIN}),
+    ("post", "/api/v1/users/999/enable", None, {ADMIN}),
     ("get", "/api/v1/keys", None, {ADMIN}),
     ("post", "/api/v1/keys", {"name": "arm"}, {ADMIN}),
     ("delete", "/api/v1/keys/999", None, {ADMIN}),
@@ -239,6 +241,11 @@ def test_a_disabled_account_is_signed_out(svc: Service, admin: dict[str, str]) -
     assert r.status_code == 401
     users = {u["name"]: u for u in svc.get(admin, "/api/v1/users")["data"]}
     assert users["sup1"]["disabled"] is True
+    # Enabled again: a new sign-in works, the old token stays signed out.
+    assert svc.client.post(f"/api/v1/users/{user_id}/enable", headers=admin).status_code == 204
+    assert svc.client.get("/api/v1/stats", headers=sup).status_code == 401
+    r = svc.client.post("/api/v1/auth/token", data={"username": "sup1", "password": PASSWORD})
+    assert r.status_code == 200
 
 
 class TestSessionCookie:

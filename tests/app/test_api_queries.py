@@ -94,6 +94,25 @@ def test_a_released_query_is_free_again(
     assert again["leased_by"] == "sup2"
 
 
+def test_a_given_query_can_be_leased_once(
+    svc: Service, robot: dict[str, str], sup: dict[str, str], sup2: dict[str, str]
+) -> None:
+    _clusters(svc, robot, "AAABB")
+    best, other = svc.queries(sup)[:2]
+    held = _next(svc, sup)
+    assert held is not None
+    assert held["id"] == best["id"]
+    # sup leases the second one by id: the first goes back to the queue (one lease each).
+    r = svc.client.post(f"/api/v1/queries/{other['id']}/lease", headers=sup)
+    assert r.status_code == 200
+    assert r.json()["leased_by"] == "sup1"
+    assert svc.get(sup, f"/api/v1/queries/{best['id']}")["leased_by"] is None
+    taken = svc.client.post(f"/api/v1/queries/{other['id']}/lease", headers=sup2)
+    assert taken.status_code == 409
+    assert "leased by another supervisor" in taken.json()["detail"]
+    assert svc.client.post("/api/v1/queries/999/lease", headers=sup).status_code == 404
+
+
 def test_releasing_someone_elses_lease_changes_nothing(
     svc: Service, robot: dict[str, str], sup: dict[str, str], sup2: dict[str, str]
 ) -> None:

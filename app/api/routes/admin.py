@@ -50,6 +50,14 @@ def disable_user(user_id: PathId, svc: Services, who: Admin) -> Response:
     return Response(status_code=204)
 
 
+@router.post("/users/{user_id}/enable", status_code=204)
+def enable_user(user_id: PathId, svc: Services, who: Admin) -> Response:
+    """Enable a disabled account again (its old tokens stay signed out)."""
+    if not svc.repo.set_user_disabled(user_id, False):
+        raise NotFound(f"no user {user_id}")
+    return Response(status_code=204)
+
+
 @router.get("/keys")
 def list_keys(svc: Services, who: Admin) -> dict[str, Any]:
     keys = [

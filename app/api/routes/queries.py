@@ -86,6 +86,13 @@ async def next_query(
     return _query(svc, q["id"])
 
 
+@router.post("/{query_id}/lease")
+async def lease_query(query_id: PathId, svc: Services, who: Supervisor) -> QueryPublic:
+    """Lease this query to the caller (409 if it is not pending or another supervisor holds it)."""
+    await asyncio.wrap_future(svc.writer.lease(query_id, who.id))
+    return _query(svc, query_id)
+
+
 @router.delete("/{query_id}/lease")
 async def release_query(query_id: PathId, svc: Services, who: Supervisor) -> QueryPublic:
     """Give a leased query back to the queue."""
