@@ -286,7 +286,9 @@ def test_websocket_pushes_every_committed_event_in_order(live: Live) -> None:
         [done] = [
             e for e in events if e["type"] == "query.answered" and e["data"]["query_id"] == a["id"]
         ]
-        assert done["data"] == {"query_id": a["id"], "object_id": a["center"], "label": a["label"]}
+        data = dict(done["data"])
+        assert isinstance(data.pop("user_id"), int)  # who answered
+        assert data == {"query_id": a["id"], "object_id": a["center"], "label": a["label"]}
     # What was pushed is what the log replays.
     logged, ready_last = server.replay(key, after=0)
     assert ready_last == last
