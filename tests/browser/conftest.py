@@ -18,7 +18,6 @@ import base64
 import io
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -32,6 +31,8 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+
+from tests.live import free_port, run_oscl
 
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "test-artifacts" / "screenshots"
@@ -51,12 +52,6 @@ DESKTOP = {"width": 1280, "height": 800}
 TABLET = {"width": 820, "height": 1180}
 START_TIMEOUT_S = 60.0
 DIM = 16
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # ------------------------------------------------------------------ the data
@@ -138,16 +133,7 @@ class Server:
 
 
 def _cli(data_dir: Path, env: dict[str, str], *args: str, stdin: str | None = None) -> str:
-    done = subprocess.run(
-        [sys.executable, "-m", "app.cli", *args, "--data-dir", str(data_dir)],
-        cwd=REPO,
-        env=env,
-        input=stdin,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    done = run_oscl(data_dir, env, *args, stdin=stdin)
     if done.returncode != 0:
         raise RuntimeError(f"oscl {' '.join(args)} failed: {done.stderr.strip()}")
     return done.stdout
@@ -170,7 +156,7 @@ def start_server(
             data_dir, env, "users", "add", name, "--role", role, "--password-stdin", stdin=PASSWORD
         )
     key = _cli(data_dir, env, "keys", "add", "robot").strip().splitlines()[-1].strip()
-    port = _free_port()
+    port = free_port()
     log = (data_dir / "server.log").open("wb")
     proc = subprocess.Popen(
         [

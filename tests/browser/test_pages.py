@@ -58,8 +58,7 @@ def test_relabel_a_cluster_and_one_of_its_objects(server: Server, open_page: Any
         assert {(m["label"], m["label_source"]) for m in members[1:]} <= {("cup", "propagated")}
         page.wait_for_function("() => document.querySelector('#count-human').textContent === '1'")
 
-        if n_sat == 0:
-            pytest.skip("the largest cluster has no satellite to correct")
+        assert n_sat > 0, "the fixture stream must give the largest cluster satellites"
         one = members[1]["id"]
         item = page.locator(f"#object-{one}")
         # The propagated label reached the satellites on the page too (live event).

@@ -19,7 +19,6 @@ import json
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -33,6 +32,8 @@ import httpx
 import pytest
 from websockets.sync.client import ClientConnection, connect
 
+from tests.live import free_port, run_oscl
+
 REPO = Path(__file__).resolve().parents[2]
 PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
 PG_SERVER_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/{db}"
@@ -40,12 +41,6 @@ START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 30.0
 HTTP_TIMEOUT_S = 60.0
 PASSWORD = "correct horse battery"
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # ------------------------------------------------------------------ backends
@@ -221,16 +216,7 @@ class LiveServer:
     # -------------------------------------------------------- command line
     def cli(self, *args: str, stdin: str | None = None) -> str:
         """Run ``python -m app.cli ARGS --data-dir D`` with the server's environment."""
-        done = subprocess.run(
-            [sys.executable, "-m", "app.cli", *args, "--data-dir", str(self.data_dir)],
-            cwd=REPO,
-            env=self.env,
-            input=stdin,
-            capture_output=True,
-            text=True,
-            timeout=120,
-            check=False,
-        )
+        done = run_oscl(self.data_dir, self.env, *args, stdin=stdin)
         if done.returncode != 0:
             raise ServerError(
                 f"oscl {' '.join(args)} exited with {done.returncode}:\n{done.stderr}"
