@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from . import exemplar as _exemplar
 from . import kernels as _kernels
+from ._store import RowStore
 from .events import Dissolved, InsertEvent, Move, Promoted, Role
 from .exceptions import (
     ConvergenceWarning,
@@ -53,6 +54,7 @@ __all__ = [
     "OsclWarning",
     "Promoted",
     "Role",
+    "RowStore",
     "StateError",
     "UnknownVertexError",
     "affinity_from_edges",

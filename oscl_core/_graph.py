@@ -279,15 +279,21 @@ class StreamGraph:
         }
 
     @classmethod
-    def from_state(cls, state: Mapping[str, NDArray[Any]]) -> Self:
-        """Rebuild a clusterer from :meth:`get_state` arrays, without re-inserting anything."""
+    def from_state(cls, state: Mapping[str, Any]) -> Self:
+        """Rebuild a clusterer from :meth:`get_state` arrays, without re-inserting anything.
+
+        ``state["X"]`` may also be a :class:`RowStore` of the clusterer's dtype: it is
+        adopted, not copied, so a caller that streams the vectors from a database into
+        a store never holds them twice (7 GB at the paper's scale).
+        """
         import json
 
+        given = state.get("X")
         try:
             name = str(state["class"])
             version = int(state["version"])
             params = json.loads(str(state["params"]))
-            X = np.asarray(state["X"])
+            X = given.view() if isinstance(given, RowStore) else np.asarray(state["X"])
             center = np.asarray(state["center"], dtype=np.int64)
             stored = np.asarray(state["stored"], dtype=np.float64)
             queried = np.asarray(state["queried"], dtype=np.bool_)
@@ -306,7 +312,9 @@ class StreamGraph:
         if n and np.isnan(stored[(center >= 0) & (center != np.arange(n))]).any():
             raise StateError("state holds a satellite without its stored similarity")
         obj = cls(**params)
-        if n:
+        if n and isinstance(given, RowStore) and given.dtype == obj._dtype:
+            obj._store = given
+        elif n:
             obj._store = RowStore(X.shape[1], obj._dtype, max(obj.capacity, n))
             obj._store.extend(X.astype(obj._dtype, copy=False))
         obj._center.load(center)

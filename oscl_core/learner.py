@@ -429,7 +429,7 @@ class Learner:
         return state
 
     @classmethod
-    def from_state(cls, state: Mapping[str, NDArray[Any]]) -> Learner:
+    def from_state(cls, state: Mapping[str, Any]) -> Learner:
         """Rebuild a learner from :meth:`get_state` (``np.load(..., allow_pickle=False)`` works).
 
         The graph and the answers come back exactly. Graph propagation's scores are

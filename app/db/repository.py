@@ -18,6 +18,8 @@ from numpy.typing import NDArray
 from sqlalchemy import Connection, Engine, Table, bindparam, case, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
+from oscl_core import RowStore
+
 from ..errors import Conflict
 from .models import Answer, ApiKey, Event, Feature, Media, Object, Query, Stream, Token, User
 
@@ -96,7 +98,7 @@ class GraphRows:
     center_ids: NDArray[np.int64]
     stored: NDArray[np.float64]
     queried: NDArray[np.bool_]
-    X: NDArray[Any]
+    X: RowStore  # adopted by ``from_state`` without a copy
     human: dict[int, str]  # object id → label
 
 
@@ -183,16 +185,17 @@ class Repository:
                 .where(o.c.stream_id == stream_id)
                 .order_by(o.c.vertex)
             ).all()
-            n = len(rows)
-            X = np.empty((n, dim or 0), dtype=dtype)
-            feats = conn.execution_options(yield_per=2000).execute(
+            # Rows go straight into the store the clusterer adopts: the vectors are
+            # held once, never as an array and then a copy of it.
+            X = RowStore(dim or 0, np.dtype(dtype), len(rows))
+            feats = conn.execution_options(yield_per=500).execute(
                 select(features_t.c.data)
                 .join(o, o.c.id == features_t.c.object_id)
                 .where(o.c.stream_id == stream_id)
                 .order_by(o.c.vertex)
             )
-            for i, (data,) in enumerate(feats):
-                X[i] = np.frombuffer(data, dtype=dtype)
+            for (data,) in feats:
+                X.append(np.frombuffer(data, dtype=dtype))
         return GraphRows(
             ids=np.array([r[0] for r in rows], dtype=np.int64),
             center_ids=np.array([r[1] for r in rows], dtype=np.int64),

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from oscl_core import ExemplarClusterer, Role
+from oscl_core import ExemplarClusterer, Role, RowStore
 
 # ω_t = ω from the first insertion on (τ_ω large), and q_t ≈ 0 (τ_q tiny: every center
 # is selected) or q_t = q (τ_q large), so that each rule can be set up by hand.
@@ -139,3 +139,24 @@ def test_params_survive_the_state_round_trip() -> None:
     assert params["selection"] == "fraction"
     assert params["prune"] is False
     assert type(oc).from_state(state).get_params() == oc.get_params()
+
+
+def test_from_state_adopts_a_row_store_without_copying_it() -> None:
+    rng = np.random.default_rng(3)
+    oc = ExemplarClusterer(dtype="float32", omega=3)
+    for x in rng.normal(size=(40, 6)):
+        oc.insert(x)
+    state = oc.get_state()
+    store = RowStore(6, np.dtype(np.float32), 40)
+    for x in state["X"]:
+        store.append(x)
+    loaded = ExemplarClusterer.from_state({**state, "X": store})
+    copied = ExemplarClusterer.from_state(state)
+    assert np.shares_memory(loaded.features(), store.view())
+    assert not np.shares_memory(copied.features(), state["X"])
+    nxt = rng.normal(size=(10, 6))
+    assert [loaded.insert(x) for x in nxt] == [copied.insert(x) for x in nxt]
+    # A store of another dtype is copied into one of the clusterer's.
+    wide = RowStore(6, np.dtype(np.float64), 40)
+    wide.extend(state["X"].astype(np.float64))
+    assert ExemplarClusterer.from_state({**state, "X": wide}).features().dtype == np.float32
