@@ -39,9 +39,17 @@ class _Strict(BaseModel):
 
 
 class ObjectCreate(_Strict):
-    """One segmented object: exactly one of ``features``, ``rgb`` + ``depth``, ``points``."""
+    """One segmented object: exactly one of ``features`` (or ``features_f32``), ``rgb`` +
+    ``depth``, ``points``."""
 
     features: list[FiniteFloat] | None = Field(None, min_length=1)
+    features_f32: Base64 | None = Field(
+        None,
+        description=(
+            "the feature vector as base64 of little-endian float32 values (4 bytes each): "
+            "exact, a third of the JSON size, no number parsing (42,000-dim HMP vectors)"
+        ),
+    )
     rgb: Base64 | None = Field(None, description="base64 8-bit RGB PNG crop")
     depth: Base64 | None = Field(None, description="base64 16-bit PNG crop, millimetres")
     mask: Base64 | None = Field(None, description="base64 PNG, non-zero on the object")
@@ -61,6 +69,7 @@ class ObjectCreate(_Strict):
             k
             for k, given in (
                 ("features", self.features is not None),
+                ("features_f32", self.features_f32 is not None),
                 ("rgb/depth", self.rgb is not None or self.depth is not None),
                 ("points", self.points is not None),
             )
@@ -68,7 +77,8 @@ class ObjectCreate(_Strict):
         ]
         if len(kinds) != 1:
             raise ValueError(
-                "send exactly one payload: 'features', 'rgb' + 'depth', or 'points' "
+                "send exactly one payload: 'features', 'features_f32', 'rgb' + 'depth', "
+                "or 'points' "
                 f"(got {', '.join(kinds) if kinds else 'none'})"
             )
         if kinds[0] == "rgb/depth" and (self.rgb is None or self.depth is None):
@@ -83,7 +93,7 @@ class ObjectCreate(_Strict):
 
     @property
     def kind(self) -> Literal["features", "rgbd", "points"]:
-        if self.features is not None:
+        if self.features is not None or self.features_f32 is not None:
             return "features"
         return "points" if self.points is not None else "rgbd"
 

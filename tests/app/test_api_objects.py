@@ -241,6 +241,59 @@ def test_streams_are_independent(svc: Service, robot: dict[str, str]) -> None:
     assert f"{DIM + 3}-dimensional" in r.json()["detail"]
 
 
+def f32(values: list[float]) -> str:
+    return b64(np.asarray(values, dtype="<f4").tobytes())
+
+
+def test_features_f32_is_the_same_vector_as_json_numbers(
+    svc: Service, robot: dict[str, str]
+) -> None:
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=(12, DIM)).astype(np.float32)
+    as_json = [svc.post(robot, [float(v) for v in x], stream="json") for x in X]
+    as_f32 = []
+    for x in X:
+        r = svc.client.post(
+            "/api/v1/objects",
+            json={"features_f32": f32(x.tolist()), "stream": "f32"},
+            headers=robot,
+        )
+        assert r.status_code == 201, r.text
+        as_f32.append(r.json())
+    fields = ("vertex", "role", "kind", "label_source")
+    assert [[o[k] for k in fields] for o in as_f32] == [[o[k] for k in fields] for o in as_json]
+    first = {"json": as_json[0]["id"], "f32": as_f32[0]["id"]}
+    assert [o["cluster"] - first["f32"] for o in as_f32] == [
+        o["cluster"] - first["json"] for o in as_json
+    ]
+    snap = {name: svc.state.writer.snapshot(name) for name in ("json", "f32")}
+    # The stored similarities are computed from the vectors: equal bits, equal vectors.
+    assert np.array_equal(snap["json"]["stored"], snap["f32"]["stored"], equal_nan=True)
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "says"),
+    [
+        ({"features_f32": "AAAA" * 3 + "AA=="}, 422, "whole number of float32s"),
+        ({"features_f32": "%%%%"}, 422, "not valid base64"),
+        ({"features_f32": f32([1.0] * (DIM - 1) + [float("nan")])}, 422, "not finite"),
+        ({"features_f32": f32([1.0] * (DIM - 1) + [float("inf")])}, 422, f"index {DIM - 1}"),
+        ({"features_f32": f32([1.0] * DIM), "features": [1.0] * DIM}, 422, "exactly one"),
+        ({"features_f32": f32([1.0] * 5)}, 422, f"{DIM}-dimensional"),
+        ({"features_f32": f32([1.0] * 200_001)}, 413, "the limit is"),
+    ],
+)
+def test_bad_features_f32_is_refused_and_changes_nothing(
+    svc: Service, robot: dict[str, str], body: dict[str, Any], status: int, says: str
+) -> None:
+    svc.post(robot, vec("A"))
+    before = svc.stats(robot)
+    r = svc.client.post("/api/v1/objects", json=body, headers=robot)
+    assert r.status_code == status, r.text
+    assert says in r.text
+    assert svc.stats(robot) == before
+
+
 def test_a_restart_reloads_the_graph(tmp_path: Path, fast_passwords: None) -> None:
     settings = make_settings(tmp_path)
     with TestClient(create_app(settings)) as client:

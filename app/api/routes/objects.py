@@ -96,6 +96,24 @@ def _b64(name: str, text: str, at: str = "") -> bytes:
         raise InvalidInputError(f"{at}'{name}' is not valid base64: {exc}") from exc
 
 
+def _f32_vector(text: str, max_dim: int, at: str) -> NDArray[np.float32]:
+    raw = _b64("features_f32", text, at)
+    if len(raw) % 4:
+        raise InvalidInputError(
+            f"{at}'features_f32' decodes to {len(raw)} bytes, not a whole number of float32s"
+        )
+    if len(raw) // 4 > max_dim:
+        raise PayloadTooLarge(f"{at}{len(raw) // 4} features; the limit is {max_dim}")
+    x = np.frombuffer(raw, dtype="<f4")
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        raise InvalidInputError(
+            f"{at}'features_f32' holds {bad.size} value(s) that are not finite "
+            f"(NaN or ±inf), the first at index {int(bad[0])}"
+        )
+    return x.astype(np.float32)  # native byte order, writable
+
+
 @dataclass
 class _Decoded:
     """A checked payload; ``job`` starts its feature extraction (None: a given vector)."""
@@ -115,6 +133,8 @@ def _decode(body: ObjectCreate, svc: ServiceState, index: int | None) -> _Decode
         if len(body.features) > s.max_dim:
             raise PayloadTooLarge(f"{at}{len(body.features)} features; the limit is {s.max_dim}")
         return _Decoded(meta(vector=np.asarray(body.features, dtype=np.float64)))
+    if body.features_f32 is not None:
+        return _Decoded(meta(vector=_f32_vector(body.features_f32, s.max_dim, at)))
     if body.points is not None:
         if len(body.points) > s.max_points:
             raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {s.max_points}")
