@@ -129,7 +129,7 @@ class ObjectPublic(BaseModel):
 
 class ObjectsPublic(BaseModel):
     data: list[ObjectPublic]
-    count: int
+    count: int = Field(description="objects in this page")
 
 
 class QueryPublic(BaseModel):
@@ -149,7 +149,8 @@ class QueryPublic(BaseModel):
 
 class QueriesPublic(BaseModel):
     data: list[QueryPublic]
-    count: int
+    count: int = Field(description="queries in this page")
+    total: int = Field(description="queries matching the filter, over all pages")
 
 
 class AnswerCreate(_Strict):

@@ -121,7 +121,7 @@ const prefetch = coalesce(async () => {
   } catch {
     return;
   }
-  setPending(list.count);
+  setPending(list.total);
   if ((S.current ? S.current.query.id : null) !== cur) {
     prefetch(); // the page moved on meanwhile: this runner-up may be the one shown now
     return;

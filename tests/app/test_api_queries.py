@@ -42,8 +42,9 @@ def test_queue_is_ordered_by_cluster_size_then_age(
     assert all(q["status"] == "pending" for q in queue)
     assert svc.get(sup, "/api/v1/queries")["count"] == 4
     assert svc.get(sup, "/api/v1/stats")["queries"]["pending"] == 4
-    page = svc.get(sup, "/api/v1/queries", limit=2, offset=1)["data"]
-    assert [q["object_id"] for q in page] == expected[1:3]
+    page = svc.get(sup, "/api/v1/queries", limit=2, offset=1)
+    assert [q["object_id"] for q in page["data"]] == expected[1:3]
+    assert (page["count"], page["total"]) == (2, 4)
 
 
 def test_next_leases_the_best_free_query_to_the_caller(

@@ -74,7 +74,7 @@ def _keyboard_flow(api: Any, w: Any) -> None:
     assert first == pending["data"][0]["id"], "the most valuable query comes first"
     page.wait_for_function(
         "n => document.querySelector('#pending-count').textContent === String(n)",
-        arg=pending["count"],
+        arg=pending["total"],
     )
     shot(page, "label-first-query")
 
@@ -223,12 +223,12 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
 
     # A new query arrives without a reload: the pending count follows the API.
     pending = "n => document.querySelector('#pending-count').textContent === String(n)"
-    before = api.get("/api/v1/queries", params={"stream": "live2"}).json()["count"]
+    before = api.get("/api/v1/queries", params={"stream": "live2"}).json()["total"]
     alice.wait_for_function(pending, arg=before)
     count = before
     for obj in clustered(6, ["kettle"], seed=30):  # a new kind of object, until it is asked about
         server.post("live2", [obj])
-        count = api.get("/api/v1/queries", params={"stream": "live2"}).json()["count"]
+        count = api.get("/api/v1/queries", params={"stream": "live2"}).json()["total"]
         if count != before:
             break
     assert count > before

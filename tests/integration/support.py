@@ -86,8 +86,9 @@ def all_queries(c: httpx.Client, status: str) -> list[dict[str, Any]]:
     while True:
         body = ok(c.get("/api/v1/queries", params={"status": status, "offset": len(out)}))
         out.extend(body["data"])
-        if len(out) >= body["count"] or not body["data"]:
-            assert len(out) == body["count"]
+        assert body["count"] == len(body["data"])
+        if len(out) >= body["total"] or not body["data"]:
+            assert len(out) == body["total"]
             return out
 
 

@@ -64,7 +64,7 @@ def list_queries(
 ) -> QueriesPublic:
     """Queries, most valuable first: the largest cluster of unlabelled objects, then the oldest."""
     rows, total = svc.repo.list_queries(status=status, stream=stream, limit=limit, offset=offset)
-    return QueriesPublic(data=[query_public(r) for r in rows], count=total)
+    return QueriesPublic(data=[query_public(r) for r in rows], count=len(rows), total=total)
 
 
 @router.get("/{query_id}")
