@@ -407,3 +407,72 @@ class TestWebSocket:
         ):
             pass  # pragma: no cover - the server closes before accepting
         assert info.value.code == 1008
+
+
+def test_revoked_expired_and_disabled_callers_are_refused_on_every_route(
+    make_service: ServiceFactory,
+) -> None:
+    """The route table again, for callers whose credentials no longer hold: each is
+    refused with 401 everywhere, for the same reason as on ``/auth/me``, and changes
+    nothing."""
+    svc = make_service(token_ttl_s=1.0)
+    admin = svc.user("boss", "admin")
+    key_id, key = svc.state.auth.add_key("arm")
+    assert svc.client.delete(f"/api/v1/keys/{key_id}", headers=admin).status_code == 204
+    gone_id = svc.add_user("gone")
+    gone = svc.login("gone")
+    assert svc.client.post(f"/api/v1/users/{gone_id}/disable", headers=admin).status_code == 204
+    expiring = {"expired supervisor": svc.user("old"), "expired admin": admin}
+    before = svc.stats(svc.robot())
+    time.sleep(1.2)
+    callers = {"revoked key": {"X-API-Key": key}, "disabled account": gone, **expiring}
+    reasons = {
+        "revoked key": "revoked",
+        "expired supervisor": "expired",
+        "expired admin": "expired",
+    }
+
+    wrong = []
+    for who, headers in callers.items():
+        probe = svc.client.get("/api/v1/auth/me", headers=headers)
+        assert probe.status_code == 401, who
+        assert reasons.get(who, "") in probe.json()["detail"], (who, probe.text)
+        for method, path, body, _ in [*ROUTES, *((m, p, None, set()) for m, p in SIGN_OUT)]:
+            r = _call(svc, method, path, body, headers)
+            if r.status_code != 401 or r.json() != probe.json():
+                wrong.append((who, method, path, r.status_code, r.text[:80]))
+    assert wrong == []
+    assert svc.stats(svc.robot()) == before
+
+
+def test_secrets_are_stored_only_as_hashes(svc: Service, admin: dict[str, str]) -> None:
+    """No password, key, token, session or CSRF token is anywhere in the database file."""
+    r = svc.client.post("/api/v1/keys", json={"name": "arm"}, headers=admin)
+    key = r.json()["key"]
+    svc.add_user("sup1", password="a password nobody guesses")
+    bearer = svc.login("sup1", "a password nobody guesses")["Authorization"].split()[1]
+    r = svc.client.post(
+        "/api/v1/auth/session", data={"username": "sup1", "password": "a password nobody guesses"}
+    )
+    session, csrf = r.cookies["oscl_session"], r.json()["csrf_token"]
+    assert (
+        svc.client.post(
+            "/api/v1/objects", json={"features": vec("A")}, headers={"X-API-Key": key}
+        ).status_code
+        == 201
+    )
+
+    files = sorted(svc.settings.data_dir.glob("oscl.db*"))
+    stored = b"".join(f.read_bytes() for f in files)
+    assert b"sup1" in stored  # the scan does see what was written
+    for name, secret in {
+        "password": "a password nobody guesses",
+        "robot key": key,
+        "bearer token": bearer,
+        "session": session,
+        "CSRF token": csrf,
+    }.items():
+        assert secret.encode() not in stored, f"the {name} is stored in clear"
+    user = svc.state.repo.user_by_name("sup1")
+    assert user is not None
+    assert user["password_hash"].startswith("$argon2id$")
