@@ -61,7 +61,14 @@ export class Live extends EventTarget {
     }
     if (e.type === "ready") {
       this.delay = MIN_DELAY_MS;
-      if (typeof e.last_event_id === "number") this.last = Math.max(this.last ?? 0, e.last_event_id);
+      if (e.reset) {
+        // The server's log is another one (reset or restored): what this page shows is
+        // from the old one, so start over.
+        window.location.reload();
+        return;
+      }
+      if (typeof e.last_event_id === "number")
+        this.last = Math.max(this.last ?? 0, e.last_event_id);
       this.setState("live");
       this.dispatchEvent(new CustomEvent("ready", { detail: e }));
       return;

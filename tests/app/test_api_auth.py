@@ -382,6 +382,23 @@ class TestWebSocket:
         assert [e["id"] for e in replayed] == sorted(e["id"] for e in replayed)
         assert msg["last_event_id"] == replayed[-1]["id"]
 
+    def test_an_after_beyond_the_log_is_a_reset(self, svc: Service, robot: dict[str, str]) -> None:
+        """A client from another log (the store was reset) starts over from ours."""
+        svc.post(robot, vec("A"))
+        newest = svc.state.repo.last_event_id()
+        url = "/api/v1/events?after={}"
+        with svc.client.websocket_connect(url.format(newest), headers=dict(robot)) as ws:
+            assert ws.receive_json() == {"type": "ready", "last_event_id": newest}
+        with svc.client.websocket_connect(url.format(newest + 50), headers=dict(robot)) as ws:
+            assert ws.receive_json() == {"type": "ready", "last_event_id": newest, "reset": True}
+            rec = svc.post(robot, vec("B"))  # a new center: its events come live, none skipped
+            live = ws.receive_json()
+        assert (live["id"], live["type"], live["data"]["id"]) == (
+            newest + 1,
+            "object.created",
+            rec["id"],
+        )
+
     def test_a_cookie_socket_must_come_from_our_own_pages(self, svc: Service) -> None:
         svc.add_user("sup1")
         r = svc.client.post("/api/v1/auth/session", data={"username": "sup1", "password": PASSWORD})

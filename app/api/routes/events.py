@@ -3,7 +3,9 @@
 A client that connects with ``?after=<id>`` first gets every logged event with a
 larger id, then a ``{"type": "ready", "last_event_id": N}`` message, then live
 events; ids only grow, so a client that keeps the last id it saw and reconnects
-with it misses nothing and sees nothing twice.
+with it misses nothing and sees nothing twice. An ``after`` beyond the newest logged
+event (the store was reset or restored) gets ``"reset": true`` in ``ready``, with our
+newest id: the client must reload its state rather than trust what it holds.
 """
 
 from __future__ import annotations
@@ -72,7 +74,15 @@ async def events(
                     last = rows[-1]["id"]
                 if len(rows) < REPLAY_PAGE:
                     break
-        await ws.send_json({"type": "ready", "last_event_id": last if last >= 0 else None})
+        ready: dict[str, Any] = {"type": "ready", "last_event_id": last if last >= 0 else None}
+        if after is not None and last == after and after > 0:
+            newest = await run_in_threadpool(svc.repo.last_event_id)
+            if after > newest:
+                # The client's id is from another log (the store was reset or restored
+                # from a backup): start it from ours, or it would skip our events ≤ after.
+                last = newest
+                ready.update(last_event_id=newest or None, reset=True)
+        await ws.send_json(ready)
         closed = asyncio.create_task(_until_closed(ws))
         overflow = asyncio.create_task(sub.overflowed.wait())
         try:
