@@ -3,15 +3,16 @@
 // Flow: lease the most valuable free query (POST /queries/next), show its card
 // (GET /queries/{id}/card), and prefetch the runner-up (its card and pictures) so
 // that after an answer it appears at once. The answer is sent in the background;
-// the lease then follows to whatever is shown. Live events drop queries that
-// someone else answered or the clusterer withdrew.
+// the lease then follows to whatever is shown (POST /queries/{id}/lease); if another
+// supervisor got it first, the page moves on to the best free one and says so. Live
+// events drop queries that someone else answered or the clusterer withdrew.
 //
 // Keys (outside the text field): Enter answers with the field's label (the
 // suggestion), 1–9 answer with a frequent label, / enters the field, s skips,
 // u undoes the last answer. In the field: Enter answers, ↓/↑ pick, Tab completes,
 // Esc leaves. Held keys do not repeat answers.
 
-import { api, describe } from "./api.js";
+import { ApiError, api, describe } from "./api.js";
 import { live } from "./common.js";
 import { $, announce, clear, coalesce, el, plural } from "./dom.js";
 
@@ -53,8 +54,6 @@ const ui = {
 const S = {
   current: null, // the card shown
   next: null, // the prefetched card
-  nextAhead: [], // query ids that ranked above it when it was chosen
-  currentAhead: [], // the same for the card on screen
   cards: new Map(), // query id → Promise<card>
   skipped: [], // query ids skipped on this page
   inflight: new Map(), // query id → Promise of its answer
@@ -126,10 +125,7 @@ const prefetch = coalesce(async () => {
     prefetch(); // the page moved on meanwhile: this runner-up may be the one shown now
     return;
   }
-  const at = list.data.findIndex((q) => q.id !== cur && usable(q));
-  const cand = at >= 0 ? list.data[at] : undefined;
-  // What ranks above it: skipped when leasing it, so that the claim lands on it if free.
-  const ahead = at >= 0 ? list.data.slice(0, at).map((q) => q.id) : [];
+  const cand = list.data.find((q) => q.id !== cur && usable(q));
   if (!S.current) {
     // Idle: lease what just became free, but not in a tight loop if the server disagrees.
     const wait = S.emptyAt + 2000 - Date.now();
@@ -144,19 +140,18 @@ const prefetch = coalesce(async () => {
   if (S.next && S.next.query.id === cand.id) return;
   try {
     const card = await loadCard(cand.id);
-    if (!S.gone.has(cand.id) && S.current && S.current.query.id === cur) {
-      S.next = card;
-      S.nextAhead = ahead.filter((id) => id !== cur);
-    }
+    if (!S.gone.has(cand.id) && S.current && S.current.query.id === cur) S.next = card;
   } catch {
     /* it vanished meanwhile: the next prefetch finds another */
   }
 }, 250);
 
 /**
- * Take the lease of the best free query. Shows it only if nothing is shown: a card
- * on screen is never swapped for another under the supervisor's eyes (a key press
- * meant for one object would label the other).
+ * Lease what is shown, or the best free query when nothing is. A card on screen is
+ * never swapped for another under the supervisor's eyes (a key press meant for one
+ * object would label the other), except when another supervisor holds it or it was
+ * answered or withdrawn meanwhile: then the page moves on, says so, and ignores keys
+ * for a moment so that a key already on its way does not land on the new object.
  */
 async function lease() {
   const seq = ++S.leaseSeq;
@@ -165,39 +160,44 @@ async function lease() {
     // Claim after our answers have landed, so the queue (and suggestions) include them.
     await Promise.allSettled([...S.inflight.values()]);
     if (seq !== S.leaseSeq) return;
+    const shown = S.current;
+    let taken = null;
+    if (shown) {
+      taken = await leaseShown(shown, seq);
+      if (seq !== S.leaseSeq || S.current !== shown) return;
+      if (taken === null) {
+        prefetch();
+        return;
+      }
+    }
     let q;
     try {
-      // There is no "lease this one": skipping what ranked above the card on screen
-      // makes the claim land on it while it is free.
-      const ahead = S.current ? S.currentAhead : [];
       q = await api.post("/api/v1/queries/next", undefined, {
         stream,
         // The most recent skips only: the URL stays short after hours of skipping.
-        skip: [...new Set([...S.skipped.slice(-MAX_SKIPS), ...S.inflight.keys(), ...ahead])],
+        skip: [...new Set([...S.skipped.slice(-MAX_SKIPS), ...S.inflight.keys()])],
       });
     } catch (err) {
       showNotice(`Could not get the next query: ${describe(err)}`);
       if (!S.current) showEmpty();
       return;
     }
-    if (seq !== S.leaseSeq) return;
+    if (seq !== S.leaseSeq || S.current !== shown) return;
     if (!q || S.gone.has(q.id)) {
       S.emptyAt = Date.now();
-      if (!S.current) showEmpty();
-    } else if (S.current && S.current.query.id === q.id) {
-      refreshQuery(q);
-    } else if (!S.current) {
-      try {
-        const card = await loadCard(q.id);
-        if (seq === S.leaseSeq && !S.current && !S.gone.has(q.id)) {
-          // The claim is newer than a card loaded earlier (the suggestion may have changed).
-          show({ ...card, query: q });
-        }
-      } catch (err) {
-        showNotice(`Could not load query ${q.id}: ${describe(err)}`);
-      }
-    } else {
-      await otherClaimed(q, seq);
+      if (shown) showNotice(`${taken}; no other query is free.`);
+      showEmpty();
+      return;
+    }
+    try {
+      const card = await loadCard(q.id);
+      if (seq !== S.leaseSeq || S.current !== shown || S.gone.has(q.id)) return;
+      if (shown) S.lockedUntil = Date.now() + SWAP_LOCK_MS;
+      // The claim is newer than a card loaded earlier (the suggestion may have changed).
+      show({ ...card, query: q });
+      if (shown) showNotice(`${taken}; here is the next one.`);
+    } catch (err) {
+      showNotice(`Could not load query ${q.id}: ${describe(err)}`);
     }
   } finally {
     if (seq === S.leaseSeq) S.leasing = false;
@@ -206,36 +206,19 @@ async function lease() {
 }
 
 /**
- * The claim gave another query than the one on screen (prefetched a moment ago).
- * If someone else now holds the one on screen, answering it would be refused:
- * swap to the claimed one, say so, and ignore keys for a moment so that a key
- * already on its way does not land on the new object. Otherwise keep the screen
- * and give the claimed lease back.
+ * Lease the query on screen. Returns null if it is ours now (or the server could not
+ * say: the answer will tell), else why it cannot be answered here.
  */
-async function otherClaimed(q, seq) {
-  const shown = S.current;
-  let state = null;
+async function leaseShown(shown, seq) {
+  const id = shown.query.id;
   try {
-    state = await api.get(`/api/v1/queries/${shown.query.id}`);
-  } catch {
-    /* unknown: keep what is shown */
-  }
-  if (seq !== S.leaseSeq || S.current !== shown) return;
-  const taken =
-    state && (state.status !== "pending" || (state.leased_by && state.leased_by !== boot.user));
-  if (!taken) {
-    api.del(`/api/v1/queries/${q.id}/lease`).catch(() => undefined);
-    return;
-  }
-  try {
-    const card = await loadCard(q.id);
-    if (seq !== S.leaseSeq || S.current !== shown || S.gone.has(q.id)) return;
-    S.lockedUntil = Date.now() + SWAP_LOCK_MS;
-    show({ ...card, query: q });
-    const who = state.leased_by ? `${state.leased_by} is answering` : "Someone answered";
-    showNotice(`${who} query #${shown.query.id}; here is the next one.`);
+    const q = await api.post(`/api/v1/queries/${id}/lease`);
+    if (seq === S.leaseSeq && S.current === shown) refreshQuery(q);
+    return null;
   } catch (err) {
-    showNotice(`Could not load query ${q.id}: ${describe(err)}`);
+    if (err instanceof ApiError && (err.status === 409 || err.status === 404)) return describe(err);
+    showNotice(`Could not lease query ${id}: ${describe(err)}`);
+    return null;
   }
 }
 
@@ -357,7 +340,6 @@ function renderSuggestion(q) {
 
 function show(card) {
   S.current = card;
-  S.currentAhead = [];
   S.shownAt = Date.now();
   ui.empty.hidden = true;
   ui.views.hidden = false;
@@ -447,12 +429,9 @@ function say(...parts) {
 // ------------------------------------------------------------------ acting
 function advance() {
   const n = S.next;
-  const ahead = S.nextAhead;
   S.next = null;
-  if (n && usable(n.query)) {
-    show(n);
-    S.currentAhead = ahead;
-  } else showLoading();
+  if (n && usable(n.query)) show(n);
+  else showLoading();
   lease();
 }
 
@@ -541,10 +520,7 @@ async function undo() {
   ];
   try {
     const card = await loadCard(entry.queryId, { fresh: true });
-    if (S.current && S.current.query.id !== entry.queryId) {
-      S.next = S.current;
-      S.nextAhead = S.currentAhead;
-    }
+    if (S.current && S.current.query.id !== entry.queryId) S.next = S.current;
     show(card);
   } catch (err) {
     showNotice(`Could not reload query ${entry.queryId}: ${describe(err)}`);

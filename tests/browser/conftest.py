@@ -266,6 +266,17 @@ class Watched:
     dialogs: list[str] = field(default_factory=list)
 
 
+def _console_error(m: Any) -> list[str]:
+    """A console error, but for the 409 of a refused lease: Chromium logs every failed
+    request, and a lease taken by another supervisor is an outcome the page handles."""
+    if m.type != "error":
+        return []
+    url = (m.location or {}).get("url", "")
+    if "status of 409" in m.text and url.endswith("/lease"):
+        return []
+    return [f"console: {m.text} ({url})"]
+
+
 @pytest.fixture
 def open_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[Callable[..., Watched]]:
     """``open_page(user=None, viewport=DESKTOP, on=server)`` → a :class:`Watched` page.
@@ -286,10 +297,7 @@ def open_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[Callable
         contexts.append(ctx)
         page = ctx.new_page()
         w = Watched(page)
-        page.on(
-            "console",
-            lambda m: w.errors.append(f"console: {m.text}") if m.type == "error" else None,
-        )
+        page.on("console", lambda m: w.errors.extend(_console_error(m)))
         page.on("pageerror", lambda e: w.errors.append(f"pageerror: {e}"))
 
         def on_dialog(d: Any) -> None:

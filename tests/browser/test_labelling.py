@@ -235,6 +235,37 @@ def _live_flow(server: Server, api: Any, open_page: Any) -> None:
     alice.wait_for_function(pending, arg=count)
 
 
+def test_a_prefetched_query_leased_by_another_is_never_answered_here(
+    server: Server, open_page: Any
+) -> None:
+    """Alice's runner-up is leased by bob before she gets to it: when she answers, the
+    page tries to lease the runner-up it shows, is refused, and moves on to a free one."""
+    server.post("race", clustered(4, ["plate", "cup", "pan", "kettle"], seed=41))
+    with server.user("bob") as api:
+        alice = open_page("alice").page
+        alice.goto("/?stream=race")
+        alice.wait_for_selector("#live-state[data-state=live]")
+        mine = shown_query(alice)
+        alice.wait_for_load_state("networkidle")  # the runner-up is prefetched
+        queue = api.get("/api/v1/queries", params={"stream": "race"}).json()["data"]
+        runner_up = next(q["id"] for q in queue if q["id"] != mine)
+        r = api.post(f"/api/v1/queries/{runner_up}/lease")
+        assert r.status_code == 200, r.text
+
+        alice.keyboard.press("/")
+        alice.keyboard.type("plate")
+        alice.keyboard.press("Enter")
+        alice.wait_for_selector("#notice:has-text('leased by another supervisor')")
+        alice.wait_for_selector("#notice:has-text('here is the next one')")
+        now = shown_query(alice)
+        assert now not in (mine, runner_up)
+        alice.wait_for_load_state("networkidle")
+        q = api.get(f"/api/v1/queries/{now}").json()
+        assert (q["status"], q["leased_by"]) == ("pending", "alice")
+        held = api.get(f"/api/v1/queries/{runner_up}").json()
+        assert (held["status"], held["leased_by"]) == ("pending", "bob")
+
+
 def test_a_withdrawn_query_leaves_the_screen(eager_server: Server, open_page: Any) -> None:
     """A center the clusterer dissolves takes its query with it; the page moves on."""
     srv = eager_server
