@@ -406,6 +406,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.dev:
         extra["dev"] = True
     settings = _service_settings(args, **extra)
+    # A store that cannot take writes (full, read-only, unreachable) stops the start-up
+    # here with one line naming the fault, not with a traceback from the lifespan.
+    from app.db.engine import check_store
+    from app.errors import Unavailable
+
+    try:
+        check_store(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
+    except Unavailable as exc:
+        print(f"oscl: error: cannot serve: {exc}", file=sys.stderr)
+        return 1
     app = create_app(settings)
     print(
         f"oscl serving on http://{args.host}:{args.port} (store: {settings.url})", file=sys.stderr

@@ -38,4 +38,11 @@ class PayloadTooLarge(ServiceError):
 
 
 class Unavailable(ServiceError):
-    """The store cannot take writes now (disk full, read-only, locked); retry later."""
+    """The store cannot take writes now (disk full, read-only, locked); retry later.
+
+    ``retry_after``: the seconds a client should wait (the ``Retry-After`` header).
+    """
+
+    def __init__(self, message: str, retry_after: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after

@@ -1,12 +1,21 @@
-"""The one place where errors become HTTP status codes (STYLE 8)."""
+"""The one place where errors become HTTP status codes (STYLE 8).
+
+A database error that escapes a route (the store unreachable, a sign-in on a
+read-only database) is a 503 naming the fault, logged once a minute per kind of
+fault rather than once per request; any other database error stays a 500 (a bug).
+"""
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from oscl_core.exceptions import (
     InvalidInputError,
@@ -16,6 +25,7 @@ from oscl_core.exceptions import (
     UnknownVertexError,
 )
 
+from ..db.faults import classify, sqlite_folder
 from ..errors import (
     AuthError,
     Conflict,
@@ -29,6 +39,7 @@ from ..errors import (
 __all__ = ["install_error_handlers", "status_of"]
 
 log = logging.getLogger("oscl.api")
+FAULT_LOG_INTERVAL_S = 60.0
 
 _STATUS: tuple[tuple[type[Exception], int], ...] = (
     (NotFound, 404),
@@ -60,7 +71,7 @@ def install_error_handlers(app: FastAPI) -> None:
         code = status_of(exc)
         headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
         if code == 503:
-            headers = {"Retry-After": "1"}
+            headers = {"Retry-After": str(getattr(exc, "retry_after", 1))}
         if code == 429:
             headers = {"Retry-After": str(getattr(exc, "retry_after", 60))}
         return JSONResponse({"detail": str(exc)}, status_code=code, headers=headers)
@@ -74,6 +85,34 @@ def install_error_handlers(app: FastAPI) -> None:
         ]
         return JSONResponse({"detail": errors}, status_code=422)
 
+    warned: dict[str, float] = {}
+    lock = threading.Lock()
+
+    async def store_fault(request: Request, exc: Exception) -> JSONResponse:
+        svc = getattr(request.app.state, "oscl", None)
+        fault = classify(exc, None if svc is None else sqlite_folder(svc.repo.engine))
+        if not fault.storage:
+            raise exc
+        now = time.monotonic()
+        with lock:
+            last = warned.get(fault.kind)
+            due = last is None or now - last >= FAULT_LOG_INTERVAL_S
+            if due:
+                warned[fault.kind] = now
+        if due:
+            log.warning(
+                "a request failed on the database: %s",
+                fault.words,
+                extra={"fault": fault.kind, "path": request.url.path},
+            )
+        return JSONResponse(
+            {"detail": fault.describe("the database is unavailable")},
+            status_code=503,
+            headers={"Retry-After": str(fault.retry_after)},
+        )
+
     app.add_exception_handler(RequestValidationError, invalid)
+    app.add_exception_handler(DBAPIError, store_fault)
+    app.add_exception_handler(PoolTimeout, store_fault)
     app.add_exception_handler(ServiceError, handle)
     app.add_exception_handler(OsclError, handle)

@@ -1,4 +1,5 @@
-"""Engine set-up (SQLite pragmas, PostgreSQL) and Alembic migrations run from code."""
+"""Engine set-up (SQLite pragmas, PostgreSQL), Alembic migrations run from code, the
+start-up check that the store takes writes, and the SQLite WAL checkpointer."""
 
 from __future__ import annotations
 
@@ -7,14 +8,21 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DBAPIError
 
-__all__ = ["MIGRATIONS", "Checkpointer", "make_engine", "migrate"]
+from ..errors import Unavailable
+from .faults import StoreHealth, classify, sqlite_folder
+
+__all__ = ["MIGRATIONS", "Checkpointer", "check_store", "make_engine", "migrate"]
 
 log = logging.getLogger("oscl.db")
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 BUSY_TIMEOUT_MS = 10_000
+# A PostgreSQL host that vanished fails a connection attempt in seconds, not after the
+# operating system's TCP timeout (minutes), during which the writer would stand still.
+PG_CONNECT_TIMEOUT_S = 10
 
 
 def make_engine(
@@ -28,7 +36,14 @@ def make_engine(
     """
     parsed = make_url(url)
     if parsed.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10)
+        # pre_ping: a connection the server cut (restart, pg_terminate_backend) is
+        # replaced at checkout instead of failing the statement it was taken for.
+        connect_args: dict[str, Any] = {}
+        if parsed.get_driver_name() in ("psycopg", "psycopg2"):
+            connect_args["connect_timeout"] = PG_CONNECT_TIMEOUT_S
+        return create_engine(
+            url, pool_pre_ping=True, pool_size=10, max_overflow=10, connect_args=connect_args
+        )
     if parsed.database and parsed.database != ":memory:":
         Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(
@@ -55,12 +70,17 @@ class Checkpointer:
 
     SQLite's automatic checkpoint runs inside whichever commit crosses 1,000 WAL
     pages, which put 20–60 ms stalls into the writer's acknowledgements. A PASSIVE
-    checkpoint here never blocks the writer or the readers.
+    checkpoint here never blocks the writer or the readers. A failed checkpoint (a
+    full disk cannot take the pages back into the database file) leaves the WAL as
+    it is and is tried again in the next round; the log gets one line when they
+    begin to fail and one when they work again.
     """
 
     def __init__(self, engine: Engine, interval_s: float = 1.0) -> None:
         self.engine = engine
         self.interval_s = interval_s
+        self.health = StoreHealth("WAL checkpoints", log)
+        self._folder = sqlite_folder(engine)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="oscl-checkpoint", daemon=True)
 
@@ -77,12 +97,18 @@ class Checkpointer:
         try:
             with self.engine.connect() as conn:
                 conn.exec_driver_sql(f"PRAGMA wal_checkpoint({mode})")
-        except Exception:  # a busy or read-only store: the next round tries again
+        except Exception as exc:  # a full or read-only store: the next round tries again
             log.debug("WAL checkpoint failed", exc_info=True)
+            self.health.failed(classify(exc, self._folder))
+        else:
+            self.health.succeeded()
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval_s):
-            self._checkpoint("PASSIVE")
+            try:
+                self._checkpoint("PASSIVE")
+            except Exception:  # never end the thread; a checkpoint is only an optimisation
+                log.exception("WAL checkpointer round failed")
 
 
 def migrate(engine: Engine) -> None:
@@ -95,3 +121,31 @@ def migrate(engine: Engine) -> None:
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, "head")
+
+
+def check_store(url: str, *, sqlite_synchronous: str = "FULL") -> None:
+    """Migrate, then write and commit a no-op update: the store takes writes now.
+
+    Raises :class:`~app.errors.Unavailable` naming the fault (disk full, read-only,
+    unreachable) instead of the driver's traceback.
+    """
+    shown = make_url(url).render_as_string()  # without the password
+    try:
+        engine = make_engine(url, sqlite_synchronous=sqlite_synchronous)
+    except OSError as exc:  # the SQLite file's folder cannot be made
+        fault = classify(exc)
+        raise Unavailable(fault.describe(f"the store at {shown} cannot take writes")) from exc
+    try:
+        migrate(engine)
+        with engine.begin() as conn:
+            conn.execute(text("UPDATE alembic_version SET version_num = version_num"))
+    except Exception as exc:
+        fault = classify(exc, sqlite_folder(engine))
+        if not isinstance(exc, DBAPIError) and not fault.storage:
+            raise
+        raise Unavailable(
+            fault.describe(f"the store at {shown} cannot take writes"),
+            retry_after=fault.retry_after,
+        ) from exc
+    finally:
+        engine.dispose()

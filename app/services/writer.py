@@ -9,9 +9,15 @@ transaction, and only then resolves the commands' futures and publishes their
 events: a robot is acknowledged once its object is durably stored, and one fsync
 serves many objects (group commit).
 
-If the commit fails (disk full, read-only file), the in-memory learners are ahead
-of the store: they are rebuilt from the store, which still holds the last committed
-graph, and every command of the batch fails with :class:`~app.errors.Unavailable`.
+If the commit fails (disk full, read-only file, database unreachable), the
+in-memory learners are ahead of the store: they are rebuilt from the store, which
+still holds the last committed graph, and every command of the batch fails with
+:class:`~app.errors.Unavailable` naming the fault (:mod:`app.db.faults`). If the
+store cannot even be read back, the writer keeps no learners and marks itself
+stale: each later batch first tries the reload again, and fails whole (503) while
+it cannot, so a command never runs on learners that differ from the store. The
+thread itself never ends on an error; :attr:`Writer.health` tells ``/healthz`` and
+the log (one line when a fault episode begins, one when it ends) how writes go.
 A command that is refused (bad dimension, answered query) changes nothing: the core
 validates before it mutates, and the writer checks before it calls the core.
 """
@@ -37,6 +43,7 @@ from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, Oscl
 from oscl_core.exemplar import ExemplarClusterer
 from oscl_core.learner import Label, LabelChange, Learner
 
+from ..db.faults import StoreHealth, classify, sqlite_folder
 from ..db.repository import Repository, WriteSet, aware, utcnow
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
 from ..settings import Settings
@@ -127,6 +134,10 @@ class Writer:
         self._query_stream: dict[int, _Stream] = {}
         self._next: dict[str, int] = {}
         self.loaded_s = 0.0
+        self.health = StoreHealth("writes to the database", log)
+        self._folder = sqlite_folder(repo.engine)
+        # Set while memory may differ from the store (a failed reload): the error to answer.
+        self._stale: Unavailable | None = None
 
     # ------------------------------------------------------------ lifecycle
     def load(self) -> None:
@@ -193,6 +204,11 @@ class Writer:
     def backlog(self) -> int:
         return self._queue.qsize()
 
+    @property
+    def running(self) -> bool:
+        """Whether the writer thread is alive (it ends only by :meth:`stop`)."""
+        return self._thread is not None and self._thread.is_alive()
+
     # -------------------------------------------------------------- submit
     def submit(self, kind: str, **args: Any) -> Future[Any]:
         cmd = _Command(kind, args)
@@ -250,11 +266,19 @@ class Writer:
                     stop = True
                     break
                 batch.append(nxt)
-            self._apply_batch(batch)
+            try:
+                self._apply_batch(batch)
+            except Exception as exc:  # a bug in the failure path itself: keep the thread
+                log.exception("the writer could not finish a batch")
+                self._stale = Unavailable(f"internal error in the writer: {exc!r}")
+                self._fail(batch, self._stale)
             if stop:
                 return
 
     def _apply_batch(self, batch: list[_Command]) -> None:
+        if self._stale is not None and not self._reload():
+            self._fail(batch, self._stale)
+            return
         ws = WriteSet()
         results: list[tuple[_Command, Any, BaseException | None]] = []
         for cmd in batch:
@@ -269,13 +293,23 @@ class Writer:
                 log.exception("writer command %s failed", cmd.kind)
                 self._recover(batch, Unavailable(f"internal error in {cmd.kind}: {exc!r}"))
                 return
-        try:
-            if ws:
+        if ws:
+            try:
                 self.repo.write(ws)
-        except Exception as exc:
-            log.error("group commit of %d commands failed: %s", len(batch), exc)
-            self._recover(batch, Unavailable(f"the store refused the write: {_short(exc)}"))
-            return
+            except Exception as exc:
+                log.debug("group commit of %d commands failed", len(batch), exc_info=True)
+                fault = classify(exc, self._folder)
+                self.health.failed(fault)
+                error = Unavailable(fault.describe(), retry_after=fault.retry_after)
+                if not self._recover(batch, error, ws.events[0]["id"] if ws.events else None):
+                    return
+                log.warning(
+                    "a group commit of %d commands reported failure but the store holds it; "
+                    "acknowledged",
+                    len(batch),
+                )
+            else:
+                self.health.succeeded()
         for cmd, result, err in results:
             if err is None:
                 cmd.future.set_result(result)
@@ -287,16 +321,41 @@ class Writer:
             except Exception:  # pushing is best effort; the log holds every event
                 log.exception("publishing events failed")
 
-    def _recover(self, batch: list[_Command], error: ServiceError) -> None:
-        """Rebuild the learners from the store after a failed batch; fail the whole batch.
+    def _recover(
+        self, batch: list[_Command], error: Unavailable, first_event: int | None = None
+    ) -> bool:
+        """After a failed batch, make memory equal to the store; fail the batch unless it is there.
 
         The futures fail only once the reload is done: a caller that sees the error
-        (and retries, or reads the state) finds memory equal to the store again.
+        (and retries, or reads the state) finds memory equal to the store again. A
+        commit may fail after the database made it durable (the connection cut while
+        COMMIT was answered): if the reloaded store holds ``first_event``, the batch's
+        first event, it holds the whole transaction, and the batch succeeded (True).
         """
+        self._stale = error
+        if self._reload() and first_event is not None and self._next["events"] > first_event:
+            return True
+        self._fail(batch, error)
+        return False
+
+    def _reload(self) -> bool:
+        """Rebuild the learners from the store; if it cannot be read, keep none (stale)."""
+        # Drop the learners that ran ahead of the store before building their successors.
+        self._streams, self._where, self._query_stream = {}, {}, {}
         try:
             self.load()
-        except Exception:
-            log.exception("reloading the graph after a failed commit failed")
+        except Exception as exc:
+            log.debug("reloading the graph failed", exc_info=True)
+            self._streams, self._where, self._query_stream = {}, {}, {}
+            fault = classify(exc, self._folder)
+            self.health.failed(fault)
+            self._stale = Unavailable(fault.describe(), retry_after=fault.retry_after)
+            return False
+        self._stale = None
+        return True
+
+    @staticmethod
+    def _fail(batch: list[_Command], error: ServiceError) -> None:
         for cmd in batch:
             if not cmd.future.done():
                 cmd.future.set_exception(error)

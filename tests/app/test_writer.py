@@ -268,7 +268,7 @@ def test_a_failed_commit_fails_the_batch_and_keeps_memory_equal_to_the_store(
     for f in doomed:
         exc = f.exception(WAIT_S)
         assert isinstance(exc, Unavailable)
-        assert "the store refused the write: disk I/O error" in str(exc)
+        assert "the database refused the write: disk I/O error" in str(exc)
     assert repo.writes == writes_before + 1  # one group commit, refused as a whole
     assert _canon(w.snapshot(STREAM)) == before
     assert repo.stats() == stats_before

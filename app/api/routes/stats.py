@@ -1,10 +1,11 @@
-"""Liveness and counts."""
+"""Liveness (with the store's health) and counts."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from fastapi import APIRouter
+from fastapi.responses import JSONResponse
 
 from ..deps import Services, SignedIn
 from ..schemas import StatsPublic
@@ -15,9 +16,23 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz")
-def healthz(svc: Services) -> dict[str, Any]:
-    """Liveness: the process answers and its writer thread runs."""
-    return {"status": "ok", "writer_backlog": svc.writer.backlog}
+def healthz(svc: Services) -> JSONResponse:
+    """Liveness, and how writes to the store go.
+
+    ``status`` is ``ok`` (200) while the process answers and its writer thread runs,
+    ``down`` (503) if that thread has ended: only then would a restart help. A store
+    that refuses writes (disk full, read-only, unreachable) leaves the process alive
+    and says so in ``store``: ``{"status": "failing", "problem": ..., "since": ...,
+    "failures": ...}`` from the first refused commit to the next one that succeeds.
+    """
+    running = svc.writer.running
+    body = {
+        "status": "ok" if running else "down",
+        "writer": "running" if running else "stopped",
+        "writer_backlog": svc.writer.backlog,
+        "store": svc.writer.health.public(),
+    }
+    return JSONResponse(body, status_code=200 if running else 503)
 
 
 @router.get("/api/v1/stats")
