@@ -49,12 +49,7 @@ import contextlib
 import json
 import os
 import platform
-import shutil
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -64,41 +59,29 @@ from typing import Any
 
 import httpx
 import numpy as np
+from _live import (
+    API,
+    BenchError,
+    Counts,
+    Server,
+    bearer_token,
+    cpu_meter,
+    encode,
+    feature_stream,
+    latency_stats,
+    object_doc,
+    post_objects,
+    refusal,
+    start_server,
+    stop_task,
+    wait_healthy,
+    warm_up,
+    ws_url,
+)
 from numpy.typing import NDArray
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from oscl_core.metrics import timing_summary  # noqa: E402
-from oscl_core.synthetic import make_stream  # noqa: E402
-
 SCENARIOS = ("throughput", "latency", "propagation")
-API = "/api/v1"
-# Decimals kept in the JSON of a synthetic vector: entries of a unit vector of
-# 2,000 dims are ~0.02, so 7 decimals keep 5 significant digits and a body half
-# the size of float32's shortest round-trip text.
-DECIMALS = 7
-RETRY_503 = (0.1, 0.2, 0.5, 1.0, 2.0)
 _LOAD_AT_START: list[float] = []
-
-
-class BenchError(Exception):
-    """A failure that ends the benchmark with a one-line message."""
-
-
-# --------------------------------------------------------------------------- statistics
-
-
-def latency_stats(seconds: Sequence[float] | NDArray[np.float64]) -> dict[str, float]:
-    """``n``, mean / p50 / p99 / max in milliseconds (numpy's linear percentiles).
-
-    >>> s = latency_stats([0.001 * k for k in range(1, 101)])
-    >>> s["n"], round(s["p50_ms"], 2), round(s["p99_ms"], 2), s["max_ms"]
-    (100.0, 50.5, 99.01, 100.0)
-    """
-    t = np.asarray(seconds, dtype=np.float64)
-    out = {k: v for k, v in timing_summary(t).items() if k != "total_s"}
-    return {"n": float(t.size), **out}
 
 
 def _fmt(stats: dict[str, float]) -> str:
@@ -107,65 +90,7 @@ def _fmt(stats: dict[str, float]) -> str:
     return f"{stats['p50_ms']:.1f} / {stats['p99_ms']:.1f} / {stats['max_ms']:.1f}"
 
 
-def _cpu_s(pid: int | None = None) -> float | None:
-    """CPU seconds (user + system, all threads) of this process or of ``pid`` (Linux /proc)."""
-    if pid is None:
-        t = os.times()
-        return t.user + t.system
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    # utime and stime are fields 14 and 15 of proc(5); [0] here is field 3.
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-@contextlib.contextmanager
-def cpu_meter(server_pid: int | None, into: dict[str, Any]) -> Iterator[None]:
-    """Record the client's and (when started here) the server's CPU seconds of a block."""
-    c0, s0 = _cpu_s(), _cpu_s(server_pid) if server_pid else None
-    t0 = time.perf_counter()
-    yield
-    wall = time.perf_counter() - t0
-    c1, s1 = _cpu_s(), _cpu_s(server_pid) if server_pid else None
-    into["client_cpu_s"] = (c1 or 0.0) - (c0 or 0.0)
-    into["server_cpu_s"] = None if s0 is None or s1 is None else s1 - s0
-    into["scenario_wall_s"] = wall
-
-
 # --------------------------------------------------------------------------- payloads
-
-
-def feature_stream(
-    n: int, d: int, *, classes: int, seed: int
-) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
-    """``n`` L2-normalised float32 vectors of ``classes`` seeded Gaussian classes.
-
-    The generator of ``benchmarks/insertion.py`` (a rank-5 covariance plus noise
-    around random means), so the server sees the same kind of stream.
-    """
-    X, y = make_stream(n, d, n_classes=classes, seed=seed, dtype=np.float32)
-    return X, y
-
-
-def object_doc(x: NDArray[Any], stream: str, truth: str | None = None) -> dict[str, Any]:
-    """The ``ObjectCreate`` JSON of one feature vector.
-
-    >>> object_doc(np.array([0.5, 0.123456789], dtype=np.float32), "s", "c1")
-    {'features': [0.5, 0.1234568], 'stream': 's', 'ground_truth': 'c1'}
-    """
-    doc: dict[str, Any] = {
-        "features": np.round(x.astype(np.float64), DECIMALS).tolist(),
-        "stream": stream,
-    }
-    if truth is not None:
-        doc["ground_truth"] = truth
-    return doc
-
-
-def encode(doc: Any) -> bytes:
-    """Compact JSON bytes (bodies are encoded before any clock starts)."""
-    return json.dumps(doc, separators=(",", ":")).encode()
 
 
 def split_requests(
@@ -193,171 +118,14 @@ def split_requests(
     return out
 
 
-# --------------------------------------------------------------------------- HTTP helpers
-
-
-def _detail(response: httpx.Response) -> str:
-    try:
-        return str(response.json().get("detail", response.text))
-    except (ValueError, AttributeError):
-        return response.text[:300]
-
-
-def _refuse(response: httpx.Response, what: str) -> BenchError:
-    status = response.status_code
-    if status in (401, 403):
-        return BenchError(
-            f"{what}: the server refused the credentials ({status}: {_detail(response)})"
-        )
-    return BenchError(f"{what}: {status} {_detail(response)}")
-
-
-@dataclass
-class Counts:
-    """What the acknowledgements said, summed over a run."""
-
-    objects: int = 0
-    centers: int = 0
-    queries: int = 0
-    retried_503: int = 0
-
-    def add(self, acks: list[dict[str, Any]]) -> None:
-        self.objects += len(acks)
-        self.centers += sum(a.get("role") == "center" for a in acks)
-        self.queries += sum(a.get("query_id") is not None for a in acks)
-
-
-async def post_objects(
-    client: httpx.AsyncClient, body: bytes, n: int, counts: Counts, *, batched: bool
-) -> list[dict[str, Any]]:
-    """POST one request to ``/objects`` or ``/objects/batch``, retrying 503 a few times."""
-    route = f"{API}/objects/batch" if batched else f"{API}/objects"
-    for attempt in range(len(RETRY_503) + 1):
-        try:
-            response = await client.post(
-                route, content=body, headers={"Content-Type": "application/json"}
-            )
-        except httpx.TransportError as exc:
-            raise BenchError(f"POST {route}: {type(exc).__name__}: {exc}") from None
-        if response.status_code == 503 and attempt < len(RETRY_503):
-            counts.retried_503 += 1
-            await asyncio.sleep(RETRY_503[attempt])
-            continue
-        if response.status_code not in (200, 201):
-            raise _refuse(response, f"POST {route}")
-        doc = response.json()
-        acks: list[dict[str, Any]] = doc["data"] if batched else [doc]
-        if len(acks) != n:
-            raise BenchError(f"POST {route}: {len(acks)} acknowledgements for {n} objects")
-        counts.add(acks)
-        return acks
-    raise AssertionError("unreachable")  # pragma: no cover
-
-
 # --------------------------------------------------------------------------- the server
-
-
-@dataclass
-class Server:
-    """Where the server is and how to sign in to it."""
-
-    url: str
-    api_key: str | None
-    username: str | None
-    password: str | None
-    started_here: bool = False
-    log: Path | None = None
-    process: subprocess.Popen[bytes] | None = field(default=None, repr=False)
-
-    def robot(self, **kwargs: Any) -> httpx.AsyncClient:
-        if not self.api_key:
-            raise BenchError("this scenario needs a robot key: --api-key or $OSCL_API_KEY")
-        return httpx.AsyncClient(base_url=self.url, headers={"X-API-Key": self.api_key}, **kwargs)
-
-
-def _oscl() -> list[str]:
-    beside = Path(sys.executable).with_name("oscl")
-    if beside.exists():
-        return [str(beside)]
-    on_path = shutil.which("oscl")
-    return [on_path] if on_path else [sys.executable, "-m", "app.cli"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _run_oscl(argv: list[str], data_dir: Path, stdin: bytes | None = None) -> str:
-    cmd = [*_oscl(), *argv, "--data-dir", str(data_dir)]
-    done = subprocess.run(cmd, input=stdin, capture_output=True, cwd=ROOT, check=False)
-    if done.returncode != 0:
-        raise BenchError(
-            f"`{' '.join(cmd)}` failed ({done.returncode}): "
-            f"{done.stderr.decode(errors='replace').strip()[-500:]}"
-        )
-    return done.stdout.decode()
-
-
-def _log_tail(path: Path | None, lines: int = 20) -> str:
-    """The server log's last lines, indented, on a new line; "" without a log."""
-    if path is None or not path.exists():
-        return ""
-    tail = path.read_text(errors="replace").splitlines()[-lines:]
-    return "".join(f"\n    {ln}" for ln in tail)
-
-
-def _wait_healthy(server: Server, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    last = ""
-    while time.monotonic() < deadline:
-        if server.process is not None and server.process.poll() is not None:
-            raise BenchError(
-                f"oscl serve exited with {server.process.returncode} before it was healthy:"
-                + _log_tail(server.log)
-            )
-        try:
-            if httpx.get(f"{server.url}/healthz", timeout=2.0).status_code == 200:
-                return
-            last = "not 200"
-        except httpx.TransportError as exc:
-            last = type(exc).__name__
-        time.sleep(0.2)
-    raise BenchError(
-        f"{server.url}/healthz did not answer 200 within {timeout_s:.0f} s ({last})"
-        + _log_tail(server.log)
-    )
 
 
 @contextlib.contextmanager
 def own_server(args: argparse.Namespace) -> Iterator[Server]:
     """``oscl serve`` on a free port with a temporary data directory, stopped on exit."""
-    with tempfile.TemporaryDirectory(prefix="oscl-bench-") as tmp:
-        data = Path(tmp)
-        key = _run_oscl(["keys", "add", "bench"], data).strip().splitlines()[-1].strip()
-        password = "bench-password"
-        _run_oscl(
-            ["users", "add", "sup", "--role", "supervisor", "--password-stdin"],
-            data,
-            stdin=password.encode(),
-        )
-        port = _free_port()
-        log = args.server_log or data / "serve.log"
-        cmd = [*_oscl(), "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", tmp]
-        with log.open("wb") as fh:
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT)
-        server = Server(f"http://127.0.0.1:{port}", key, "sup", password, True, log, proc)
-        try:
-            _wait_healthy(server, args.startup_timeout)
-            yield server
-        finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    with start_server(log=args.server_log, startup_timeout=args.startup_timeout) as server:
+        yield server
 
 
 @contextlib.contextmanager
@@ -368,21 +136,11 @@ def given_server(args: argparse.Namespace) -> Iterator[Server]:
         args.username,
         args.password if args.password is not None else os.environ.get("OSCL_PASSWORD"),
     )
-    _wait_healthy(server, 5.0)
+    wait_healthy(server, 5.0)
     yield server
 
 
 # --------------------------------------------------------------------------- scenarios
-
-
-async def _warm_up(server: Server, d: int, run: str, seed: int) -> None:
-    """A few objects first: the server's kernels compile and its caches fill off the clock."""
-    X, y = feature_stream(16, d, classes=4, seed=seed + 99)
-    counts = Counts()
-    async with server.robot(timeout=120.0) as client:
-        for x, label in zip(X, y, strict=True):
-            body = encode(object_doc(x, f"{run}-warmup", str(label)))
-            await post_objects(client, body, 1, counts, batched=False)
 
 
 async def throughput(
@@ -465,7 +223,7 @@ async def latency(
                 errors[type(exc).__name__] += 1
                 return
             if response.status_code in (401, 403):
-                raise _refuse(response, "POST /objects")
+                raise refusal(response, "POST /objects")
             if response.status_code != 201:
                 errors[str(response.status_code)] += 1
                 return
@@ -504,21 +262,6 @@ async def _listen(ws: Any, listener: _Listener) -> None:
             listener.events.put_nowait((t, msg))
 
 
-def _ws_url(url: str) -> str:
-    if url.startswith("https://"):
-        return "wss://" + url[len("https://") :]
-    return "ws://" + url[len("http://") :]
-
-
-async def _token(client: httpx.AsyncClient, username: str, password: str) -> str:
-    response = await client.post(
-        f"{API}/auth/token", data={"username": username, "password": password}
-    )
-    if response.status_code != 200:
-        raise _refuse(response, f"POST {API}/auth/token as {username!r}")
-    return str(response.json()["access_token"])
-
-
 async def _lease(sup: httpx.AsyncClient, stream: str, center: int) -> dict[str, Any]:
     """Lease queries of ``stream`` until the one about ``center`` comes up."""
     seen = []
@@ -527,7 +270,7 @@ async def _lease(sup: httpx.AsyncClient, stream: str, center: int) -> dict[str, 
         if response.status_code == 204:
             break
         if response.status_code != 200:
-            raise _refuse(response, f"POST {API}/queries/next")
+            raise refusal(response, f"POST {API}/queries/next")
         query: dict[str, Any] = response.json()
         if query.get("object_id") == center:
             return query
@@ -535,12 +278,6 @@ async def _lease(sup: httpx.AsyncClient, stream: str, center: int) -> dict[str, 
     raise BenchError(
         f"stream {stream}: no pending query about object {center} (leased queries of {seen})"
     )
-
-
-async def _stop(task: asyncio.Task[None]) -> None:
-    task.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await task
 
 
 def _near_duplicates(rng: np.random.Generator, d: int, satellites: int) -> NDArray[np.float32]:
@@ -586,7 +323,7 @@ async def _one_cluster(
     response = await sup.post(f"{API}/queries/{query['id']}/answer", json={"label": label})
     t_answer = time.perf_counter()
     if response.status_code != 200:
-        raise _refuse(response, f"POST {API}/queries/{query['id']}/answer")
+        raise refusal(response, f"POST {API}/queries/{query['id']}/answer")
     changed = int(response.json().get("changed", 0))
     got = 0
     t_first = t_last = None
@@ -637,12 +374,12 @@ async def propagation(
         httpx.AsyncClient(base_url=server.url, timeout=120.0) as sup,
         contextlib.AsyncExitStack() as stack,
     ):
-        token = await _token(sup, server.username, server.password)
+        token = await bearer_token(sup, server.username, server.password)
         sup.headers["Authorization"] = f"Bearer {token}"
         try:
             ws = await stack.enter_async_context(
                 websockets.connect(
-                    f"{_ws_url(server.url)}{API}/events",
+                    f"{ws_url(server.url)}{API}/events",
                     additional_headers={"Authorization": f"Bearer {token}"},
                     max_size=64 * 2**20,
                     open_timeout=10,
@@ -651,7 +388,7 @@ async def propagation(
         except (OSError, websockets.exceptions.WebSocketException) as exc:
             raise BenchError(f"WebSocket {API}/events: {type(exc).__name__}: {exc}") from None
         # The browser's reader runs throughout, stamping every message as it arrives.
-        stack.push_async_callback(_stop, asyncio.create_task(_listen(ws, listener)))
+        stack.push_async_callback(stop_task, asyncio.create_task(_listen(ws, listener)))
         for k in range(clusters):
             measured = await _one_cluster(
                 robot,
@@ -685,7 +422,7 @@ def _run(args: argparse.Namespace, server: Server) -> dict[str, Any]:
     results: dict[str, Any] = {}
     wanted = args.scenario or list(SCENARIOS)
     if "throughput" in wanted or "latency" in wanted:
-        asyncio.run(_warm_up(server, args.d, run, args.seed))
+        asyncio.run(warm_up(server, args.d, run, args.seed))
     pid = server.process.pid if server.process is not None else None
     cpu: dict[str, Any] = {}
     if "throughput" in wanted:
