@@ -25,6 +25,21 @@ BUSY_TIMEOUT_MS = 10_000
 PG_CONNECT_TIMEOUT_S = 10
 
 
+class _SecondaryErrors(logging.Filter):
+    """Drop psycopg's "error ignored terminating <pipeline>" warnings.
+
+    When a statement of a pipelined executemany fails (a read-only database), psycopg
+    logs that closing the pipeline failed too, once per refused commit; the first
+    error propagates, and the writer reports it once per fault episode.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("error ignored terminating")
+
+
+_PSYCOPG_FILTER = _SecondaryErrors()
+
+
 def make_engine(
     url: str, *, sqlite_synchronous: str = "FULL", auto_checkpoint: bool = True
 ) -> Engine:
@@ -41,6 +56,7 @@ def make_engine(
         connect_args: dict[str, Any] = {}
         if parsed.get_driver_name() in ("psycopg", "psycopg2"):
             connect_args["connect_timeout"] = PG_CONNECT_TIMEOUT_S
+            logging.getLogger("psycopg").addFilter(_PSYCOPG_FILTER)  # once: filters are a set
         return create_engine(
             url, pool_pre_ping=True, pool_size=10, max_overflow=10, connect_args=connect_args
         )

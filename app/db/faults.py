@@ -112,7 +112,8 @@ def classify(exc: BaseException, folder: Path | None = None) -> StoreFault:
     orig = getattr(exc, "orig", None) or exc
     cause = _first_line(orig)
     if isinstance(orig, sqlite3.Error):
-        return StoreFault(_sqlite_kind(orig, folder), cause)
+        kind, why = _sqlite_kind(orig, folder)
+        return StoreFault(kind, f"{cause}: {why}" if why else cause)
     if isinstance(orig, OSError) and orig.errno in _ERRNO_KIND:
         return StoreFault(_ERRNO_KIND[orig.errno], cause)
     if isinstance(exc, PoolTimeout):
@@ -129,21 +130,25 @@ def classify(exc: BaseException, folder: Path | None = None) -> StoreFault:
     return StoreFault("other", cause)
 
 
-def _sqlite_kind(err: sqlite3.Error, folder: Path | None) -> str:
+def _sqlite_kind(err: sqlite3.Error, folder: Path | None) -> tuple[str, str | None]:
+    """The kind, and what a probe of the folder said where SQLite's code is generic."""
     name = getattr(err, "sqlite_errorname", "") or ""
     if name.startswith("SQLITE_FULL"):
-        return "disk-full"
+        return "disk-full", None
     if name.startswith("SQLITE_READONLY"):
-        return "read-only"
+        return "read-only", None
     if name.startswith(("SQLITE_BUSY", "SQLITE_LOCKED")):
-        return "busy"
+        return "busy", None
     if name.startswith(("SQLITE_IOERR", "SQLITE_CANTOPEN")):
-        return _probe(folder) or "io-error"
-    return "other"
+        code = _probe(folder)
+        if code in _ERRNO_KIND:
+            return _ERRNO_KIND[code], os.strerror(code)
+        return "io-error", None
+    return "other", None
 
 
-def _probe(folder: Path | None) -> str | None:
-    """Write and remove a page-sized file in ``folder``: the kind its errno names, if any."""
+def _probe(folder: Path | None) -> int | None:
+    """Write and remove a page-sized file in ``folder``: the errno it fails with, if any."""
     if folder is None:
         return None
     path = folder / f".oscl-probe-{os.getpid()}-{threading.get_ident()}"
@@ -156,7 +161,7 @@ def _probe(folder: Path | None) -> str | None:
             os.close(fd)
             os.unlink(path)
     except OSError as exc:
-        return _ERRNO_KIND.get(exc.errno or 0)
+        return exc.errno
     return None
 
 

@@ -308,6 +308,7 @@ class Writer:
                     "acknowledged",
                     len(batch),
                 )
+                self.health.succeeded()
             else:
                 self.health.succeeded()
         for cmd, result, err in results:

@@ -126,7 +126,12 @@ def test_a_generic_sqlite_io_error_is_named_by_probing_the_folder(
         return open_
 
     monkeypatch.setattr(os, "open", refusing(errno.EROFS))
-    assert classify(cantopen, tmp_path).kind == "read-only"
+    ro = classify(cantopen, tmp_path)
+    assert ro.kind == "read-only"
+    assert ro.describe() == (
+        "the database refused the write: read-only "
+        "(unable to open database file: Read-only file system)"
+    )
     monkeypatch.setattr(os, "open", refusing(errno.ENOSPC))
     assert classify(cantopen, tmp_path).kind == "disk-full"
 
@@ -306,6 +311,7 @@ def test_a_commit_reported_failed_but_durable_is_acknowledged(
     repo.lose_ack = True
     rec = _insert(w, xs[4])  # no Unavailable: the store holds it
     assert rec["vertex"] == 4
+    assert w.health.public() == {"status": "ok"}
     assert events[published]["type"] == "object.created"
     assert events[published]["data"]["id"] == rec["id"]
     assert _canon(w.snapshot("s")) == _canon(_reloaded(tmp_path, "w.db"))
