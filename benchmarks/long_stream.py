@@ -201,6 +201,7 @@ class Run:
     acks: list[float] = field(default_factory=list)  # seconds per acknowledged post
     acked: dict[str, int] = field(default_factory=dict)  # source_ref → object id
     answers: list[float] = field(default_factory=list)
+    refused: list[str] = field(default_factory=list)  # answers refused with 409
     failures: list[str] = field(default_factory=list)
     first_post: float = 0.0
     last_ack: float = 0.0
@@ -245,6 +246,11 @@ async def supervisor(client: httpx.AsyncClient, run: Run, posting: asyncio.Event
         a = await client.post(
             f"/api/v1/queries/{q['id']}/answer", json={"label": center["ground_truth"]}
         )
+        if a.status_code == 409:
+            # Between the lease and the answer the clusterer dissolved the center (the
+            # query is withdrawn): the service's answer, not a failure.
+            run.refused.append(a.json()["detail"])
+            continue
         if a.status_code != 200:
             run.failures.append(f"answer {a.status_code}: {a.text[:200]}")
             continue
@@ -426,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         "objects_per_s": len(run.acked) / post_s if post_s else float("nan"),
         "ack_ms": {"p50": pct(run.acks, 50), "p99": pct(run.acks, 99), "max": pct(run.acks, 100)},
         "answers": len(run.answers),
+        "answers_refused_409": len(run.refused),
         "answer_ms": {"p50": pct(run.answers, 50), "p99": pct(run.answers, 99)},
         "startup_s": startup_s,
         "raw_feature_bytes": raw,
@@ -457,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"answers {out['answers']}: p50 {out['answer_ms']['p50']:.1f} ms, "
-        f"p99 {out['answer_ms']['p99']:.1f} ms"
+        f"p99 {out['answer_ms']['p99']:.1f} ms; {len(run.refused)} refused with 409 "
+        "(the center dissolved between lease and answer)"
     )
     print(
         f"memory: peak {peak / gib:.2f} GiB = {out['peak_over_raw']:.2f}× the raw features "
