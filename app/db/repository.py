@@ -15,7 +15,18 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Engine, Table, bindparam, case, func, insert, select, update
+from sqlalchemy import (
+    Connection,
+    Engine,
+    Table,
+    bindparam,
+    case,
+    func,
+    insert,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 
 from oscl_core import RowStore
@@ -126,6 +137,11 @@ class Repository:
         self.revocations = 0
 
     # ------------------------------------------------------------ the writer
+    def probe_write(self) -> None:
+        """Commit an update that changes nothing: raises if the store takes no writes now."""
+        with self.engine.begin() as conn:
+            conn.execute(text("UPDATE alembic_version SET version_num = version_num"))
+
     def write(self, ws: WriteSet) -> None:
         """Write one group commit in one transaction (all or nothing)."""
         with self.engine.begin() as conn:

@@ -51,6 +51,8 @@ from ..settings import Settings
 __all__ = ["NewObject", "Writer"]
 
 log = logging.getLogger("oscl.writer")
+# While writes fail and nothing is queued, the store is tried this often (seconds).
+PROBE_EVERY_S = 5.0
 FEATURE_DTYPE = "float32"
 
 
@@ -138,6 +140,7 @@ class Writer:
         self._folder = sqlite_folder(repo.engine)
         # Set while memory may differ from the store (a failed reload): the error to answer.
         self._stale: Unavailable | None = None
+        self.probe_s = PROBE_EVERY_S
 
     # ------------------------------------------------------------ lifecycle
     def load(self) -> None:
@@ -252,7 +255,12 @@ class Writer:
         most = int(getattr(numba.config, "NUMBA_NUM_THREADS", 1))
         numba.set_num_threads(min(self.settings.writer_threads, most))
         while True:
-            first = self._queue.get()
+            faulty = self._stale is not None or self.health.fault is not None
+            try:
+                first = self._queue.get(timeout=self.probe_s if faulty else None)
+            except queue.Empty:
+                self._probe()
+                continue
             if first is None:
                 return
             batch = [first]
@@ -274,6 +282,19 @@ class Writer:
                 self._fail(batch, self._stale)
             if stop:
                 return
+
+    def _probe(self) -> None:
+        """With a fault episode on and no command coming, try the store unasked, so that
+        ``/healthz`` and the log see the fault end without waiting for the next write
+        (and a stale writer has its learners back before the next command)."""
+        try:
+            if self._stale is not None and not self._reload():
+                return
+            self.repo.probe_write()
+        except Exception as exc:
+            self.health.failed(classify(exc, self._folder))
+        else:
+            self.health.succeeded()
 
     def _apply_batch(self, batch: list[_Command]) -> None:
         if self._stale is not None and not self._reload():

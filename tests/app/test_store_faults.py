@@ -13,6 +13,7 @@ import logging
 import os
 import sqlite3
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -460,3 +461,42 @@ def test_healthz_is_503_when_the_writer_thread_is_gone(make_service: ServiceFact
     r = svc.client.get("/healthz")
     assert r.status_code == 503
     assert (r.json()["status"], r.json()["writer"]) == ("down", "stopped")
+
+
+def test_healthz_sees_a_fault_end_without_a_new_write(
+    make_service: ServiceFactory, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An idle service tries the store on its own while a fault is on: once the store
+    takes writes again, /healthz says so before any robot posts."""
+    svc = make_service()
+    robot = svc.robot()
+    svc.post_many(robot, "AB")
+    writer = svc.state.writer
+    writer.probe_s = 0.05
+    full = _wrapped(_sqlite_full(tmp_path))
+    probes: list[str] = []
+
+    def refuse(*_: object) -> None:
+        raise full
+
+    def probe_refused() -> None:
+        probes.append("refused")
+        raise full
+
+    monkeypatch.setattr(writer.repo, "write", refuse)
+    monkeypatch.setattr(writer.repo, "probe_write", probe_refused)
+    r = svc.client.post("/api/v1/objects", json={"features": vec("C")}, headers=robot)
+    assert r.status_code == 503
+    deadline = time.monotonic() + WAIT_S
+    while len(probes) < 3 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    store = svc.client.get("/healthz").json()["store"]
+    assert (store["status"], store["problem"]) == ("failing", "disk full")
+    assert store["failures"] >= 1 + 3  # the commit, then the probes
+
+    monkeypatch.undo()  # space is back; nothing is posted
+    deadline = time.monotonic() + WAIT_S
+    while svc.client.get("/healthz").json()["store"] != {"status": "ok"}:
+        assert time.monotonic() < deadline, "the fault's end was never noticed"
+        time.sleep(0.02)
+    assert svc.post(robot, vec("C"))["vertex"] == 2
