@@ -209,8 +209,16 @@ def test_reconnect_with_after_replays_exactly_the_missed_events(live: Live) -> N
     for after, r in readers:
         got = [e["id"] for e in [*r.replayed, *r.wait_for_id(end)]]
         r.__exit__(None, None, None)
-        start = (after + 1) if after is not None else got[0]
-        assert got == list(range(start, end + 1)), f"after={after}"
+        assert r.ready is not None
+        if r.ready.get("reset"):
+            # ``after`` was beyond the log when it connected (m + 5): not our log's id,
+            # so it starts from our newest event instead of skipping until ``after``.
+            assert after is not None
+            assert after > (r.ready["last_event_id"] or 0)
+            start = (r.ready["last_event_id"] or 0) + 1
+        else:
+            start = (after + 1) if after is not None else got[0]
+        assert got == list(range(start, end + 1)), f"after={after}, ready={r.ready}"
 
 
 def test_kill9_mid_burst_loses_no_acknowledged_object(live: Live) -> None:
