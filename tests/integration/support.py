@@ -10,15 +10,16 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
 
 if TYPE_CHECKING:
-    from .conftest import LiveServer
+    from .conftest import Live, LiveServer
 
 OBJECTS = "/api/v1/objects"
 DIM = 16
@@ -272,3 +273,45 @@ def state(server: LiveServer, sup: httpx.Client, key: str) -> dict[str, Any]:
         "stats": stats(sup),
         "events": server.replay(key, after=0),
     }
+
+
+# ------------------------------------------------------ a failing store
+@dataclass
+class Pair:
+    """A server on the faulty store and a reference fed the same successful requests."""
+
+    failing: LiveServer
+    reference: LiveServer
+    keys: list[str]
+    sups: list[httpx.Client]
+    items: list[dict[str, Any]]
+    belt: list[dict[str, Any]]
+
+    def both(self) -> Iterator[tuple[LiveServer, str, httpx.Client]]:
+        yield from zip((self.failing, self.reference), self.keys, self.sups, strict=True)
+
+    def state(self) -> dict[str, Any]:
+        return state(self.failing, self.sups[0], self.keys[0])
+
+
+def reference_pair(live: Live, *, seed: int, database_url: str | None = None) -> Pair:
+    """Both servers started, with 30 objects posted and 3 queries answered on each.
+
+    The failing server is on ``database_url``, else on the test's backend.
+    """
+    if database_url is None:
+        failing = live.server("failing", omega="3")
+    else:
+        failing = live.server("failing", sqlite=True, omega="3", database_url=database_url)
+    reference = live.server("reference", sqlite=True, omega="3")
+    keys = [credentials(failing), credentials(reference)]
+    failing.start()
+    reference.start()
+    items = with_refs(clustered(60, seed=seed), "f")
+    belt = with_refs(clustered(10, seed=seed + 1, dim=8, prefix="belt"), "g", stream="belt")
+    sups = []
+    for server, key in zip((failing, reference), keys, strict=True):
+        post_all(server, key, items[:30])
+        sups.append(server.supervisor("sup"))
+        assert len(answer_all(sups[-1], at_most=3)) == 3
+    return Pair(failing, reference, keys, sups, items, belt)

@@ -36,6 +36,7 @@ from .support import (
     ok,
     post_all,
     post_concurrently,
+    reference_pair,
     state,
     stats,
     stripped,
@@ -414,18 +415,15 @@ def test_a_refused_commit_fails_its_commands_and_changes_nothing(live: Live) -> 
     """After a failed group commit the learners are rebuilt from the store: the refused
     objects and answer leave no trace, and the loop goes on as if they had never come.
     """
-    failing = live.server("failing", omega="3")
-    reference = live.server("reference", sqlite=True, omega="3")
-    keys = [credentials(failing), credentials(reference)]
-    failing.start()
-    reference.start()
-    items = with_refs(clustered(60, seed=40), "f")
-    belt = with_refs(clustered(10, seed=41, dim=8, prefix="belt"), "g", stream="belt")
-    sups = []
-    for server, key in zip((failing, reference), keys, strict=True):
-        post_all(server, key, items[:30])
-        sups.append(server.supervisor("sup"))
-        assert len(answer_all(sups[-1], at_most=3)) == 3
+    p = reference_pair(live, seed=40)
+    failing, reference, keys, sups, items, belt = (
+        p.failing,
+        p.reference,
+        p.keys,
+        p.sups,
+        p.items,
+        p.belt,
+    )
     sup, key = sups[0], keys[0]
     before = state(failing, sup, key)
     [top, *_] = before["queries"]["pending"]

@@ -50,6 +50,7 @@ import pytest
 from .conftest import PG_ADMIN_URL, ServerError
 from .support import (
     OBJECTS,
+    Pair,
     all_objects,
     answer_all,
     burst,
@@ -59,6 +60,7 @@ from .support import (
     credentials,
     ok,
     post_all,
+    reference_pair,
     state,
     stripped,
     with_refs,
@@ -244,47 +246,6 @@ def ext4(live: Live, tmp_path: Path) -> Iterator[Ext4]:
 
 
 # ------------------------------------------------------------ the scenario
-@dataclass
-class Pair:
-    """A server on the faulty store and a reference fed the same successful requests."""
-
-    failing: LiveServer
-    reference: LiveServer
-    keys: list[str]
-    sups: list[httpx.Client]
-    items: list[dict[str, Any]]
-    belt: list[dict[str, Any]]
-
-    def both(self) -> Iterator[tuple[LiveServer, str, httpx.Client]]:
-        yield from zip((self.failing, self.reference), self.keys, self.sups, strict=True)
-
-    def state(self) -> dict[str, Any]:
-        return state(self.failing, self.sups[0], self.keys[0])
-
-
-def _pair(live: Live, database_url: str | None = None) -> Pair:
-    """Both servers started, with 30 objects posted and 3 queries answered on each.
-
-    The failing server is on ``database_url``, else on the test's backend.
-    """
-    if database_url is None:
-        failing = live.server("failing", omega="3")
-    else:
-        failing = live.server("failing", sqlite=True, omega="3", database_url=database_url)
-    reference = live.server("reference", sqlite=True, omega="3")
-    keys = [credentials(failing), credentials(reference)]
-    failing.start()
-    reference.start()
-    items = with_refs(clustered(60, seed=70), "f")
-    belt = with_refs(clustered(10, seed=71, dim=8, prefix="belt"), "g", stream="belt")
-    sups = []
-    for server, key in zip((failing, reference), keys, strict=True):
-        post_all(server, key, items[:30])
-        sups.append(server.supervisor("sup"))
-        assert len(answer_all(sups[-1], at_most=3)) == 3
-    return Pair(failing, reference, keys, sups, items, belt)
-
-
 def _refused_writes(p: Pair, before: dict[str, Any], detail: str) -> None:
     """A post, a batch post and an answer, each answered 503 with ``detail`` and Retry-After."""
     robot = p.failing.robot(p.keys[0])
@@ -362,7 +323,7 @@ def _no_traceback(server: LiveServer) -> None:
 def test_a_full_disk_refuses_writes_with_503_and_the_service_recovers_when_space_returns(
     live: Live, disk: Disk
 ) -> None:
-    p = _pair(live, database_url=disk.url)
+    p = reference_pair(live, seed=70, database_url=disk.url)
     before = p.state()
     _empty_wal(disk.db)
     disk.fill()
@@ -425,7 +386,7 @@ def test_a_disk_that_fills_during_a_burst_stores_every_201_and_no_503(
 def test_a_file_system_turned_read_only_refuses_writes_and_the_service_recovers_after_repair(
     live: Live, ext4: Ext4
 ) -> None:
-    p = _pair(live, database_url=ext4.url)
+    p = reference_pair(live, seed=70, database_url=ext4.url)
     before = p.state()
     ext4.trigger_error()
 
@@ -500,7 +461,7 @@ def test_a_postgresql_database_that_refuses_writes_then_connections_gives_503_an
     live: Live, backend: Backend
 ) -> None:
     db = backend.env["OSCL_DATABASE_URL"].rsplit("/", 1)[1]
-    p = _pair(live)
+    p = reference_pair(live, seed=70)
     before = p.state()
 
     # Read-only (as a hot standby after a failover would be), every connection cut.
