@@ -308,7 +308,7 @@ def _oscl() -> list[str]:
     return [on_path] if on_path else [sys.executable, "-m", "app.cli"]
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -388,7 +388,7 @@ def start_server(
                 full_env,
                 stdin=password.encode(),
             )
-        port = _free_port()
+        port = free_port()
         log = log or data / "serve.log"
         cmd = [*_oscl(), "serve", "--host", "127.0.0.1", "--port", str(port), "--data-dir", tmp]
         with log.open("wb") as fh:

@@ -40,7 +40,6 @@ import json
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -56,6 +55,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _live import free_port, process_tree, rss_bytes  # noqa: E402
 
 from oscl_core.synthetic import stream_chunks  # noqa: E402
 
@@ -122,31 +123,18 @@ class Server:
         return time.perf_counter() - t0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pids(root: int) -> list[int]:
-    """``root`` and its descendants (the feature worker processes)."""
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        out.append(pid)
-        with contextlib.suppress(OSError):
-            for task in os.listdir(f"/proc/{pid}/task"):
-                with open(f"/proc/{pid}/task/{task}/children") as fh:
-                    todo.extend(int(c) for c in fh.read().split())
-    return out
-
-
 def _status_kb(pid: int, field_name: str) -> int:
+    """A ``/proc/<pid>/status`` figure in kB (``VmHWM``: the peak resident memory), 0 if gone."""
     with contextlib.suppress(OSError), open(f"/proc/{pid}/status") as fh:
         for line in fh:
             if line.startswith(field_name + ":"):
                 return int(line.split()[1])
     return 0
+
+
+def _tree_rss(pid: int) -> int:
+    """Resident bytes of ``pid`` and its descendants (the feature workers)."""
+    return sum(rss_bytes(p) or 0 for p in process_tree(pid))
 
 
 class MemoryMeter:
@@ -165,7 +153,7 @@ class MemoryMeter:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            rss = sum(_status_kb(p, "VmRSS") for p in _pids(self.pid)) * 1024
+            rss = _tree_rss(self.pid)
             self.samples.append((time.perf_counter() - self._t0, rss))
             self._stop.wait(self.every_s)
 
@@ -381,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
             env=env,
             stdin=PASSWORD + "\n",
         )
-        server = Server(args.data_dir, env, _free_port())
+        server = Server(args.data_dir, env, free_port())
         startup_s = server.start(120)
         token = httpx.post(
             f"{server.url}/api/v1/auth/token", data={"username": "sup", "password": PASSWORD}
@@ -408,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         restart_s = server.start(1800)
         assert server.proc is not None
         restart_peak = _status_kb(server.proc.pid, "VmHWM") * 1024
-        restart_rss = sum(_status_kb(q, "VmRSS") for q in _pids(server.proc.pid)) * 1024
+        restart_rss = _tree_rss(server.proc.pid)
         with httpx.Client(base_url=server.url, headers={"X-API-Key": key}, timeout=300) as c:
             again = c.get("/api/v1/stats").json()
         server.stop()
