@@ -25,10 +25,9 @@ from .hmp import (
     ChannelDictionary,
     HMPConfig,
     HMPDictionaries,
-    encode,
     layer1_patches,
+    layer1_pooled,
     layer2_patches,
-    max_pool,
 )
 from .ksvd import learn_dictionary
 
@@ -115,11 +114,9 @@ def learn_hmp_dictionaries(
         for channel, img in item.items():
             if channel not in first:
                 continue
-            P, rows, cols = layer1_patches(img, cfg.patch)
-            # exactly the layer-1 coding of extraction (hmp.encode), so that layer 2
-            # learns from the codes it will later see
-            codes = encode(P, first[channel], grams[channel], cfg.sparsity1)
-            pooled = max_pool(codes.reshape(cols, rows, -1).transpose(1, 0, 2), cfg.pool)
+            # exactly the layer-1 coding of extraction, so that layer 2 learns
+            # from the codes it will later see
+            pooled = layer1_pooled(img, first[channel], grams[channel], cfg)
             if min(pooled.shape[:2]) < cfg.patch2:
                 continue
             P2, _, _ = layer2_patches(pooled, cfg.patch2, cfg.contrast_floor)

@@ -48,8 +48,10 @@ __all__ = [
     "channel_feature",
     "encode",
     "layer1_patches",
+    "layer1_pooled",
     "layer2_patches",
     "max_pool",
+    "pooled_codes",
     "pyramid_pool",
 ]
 
@@ -77,15 +79,22 @@ class HMPConfig:
         return sum(p * p for p in self.pyramid)
 
 
+def _gram32(D: NDArray[Any]) -> NDArray[np.float32]:
+    """``DᵀD`` computed in float64 and stored in float32 (the OMP's working precision)."""
+    D64 = np.asarray(D, dtype=np.float64)
+    return np.ascontiguousarray(D64.T @ D64, dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class ChannelDictionary:
     """Layer-1 ``first`` (patch² · c, K1) and layer-2 ``second`` (patch2² · K1, K2) atoms."""
 
     first: NDArray[np.float64]
     second: NDArray[np.float64]
-    gram1: NDArray[np.float64] = field(init=False, repr=False, compare=False)
-    gram2: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    first32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
     second32: NDArray[np.float32] = field(init=False, repr=False, compare=False)
+    gram1: NDArray[np.float32] = field(init=False, repr=False, compare=False)
+    gram2: NDArray[np.float32] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name in ("first", "second"):
@@ -97,12 +106,12 @@ class ChannelDictionary:
                 f"layer-2 atoms have {self.second.shape[0]} rows, not a multiple of the "
                 f"{self.first.shape[1]} layer-1 atoms"
             )
-        # OMP works on the Gram matrices and on Dᵀx, computed once per dictionary
-        # (frozen dataclass: setattr). For layer 2, Dᵀx is a float32 GEMM — the largest
-        # single cost of a crop — and OMP then runs in float64 on those correlations.
-        object.__setattr__(self, "gram1", self.first.T @ self.first)
-        object.__setattr__(self, "gram2", self.second.T @ self.second)
-        object.__setattr__(self, "second32", np.ascontiguousarray(self.second, dtype=np.float32))
+        # Extraction runs in float32 (see channel_feature): the atoms and their Gram
+        # matrices are converted once per dictionary (frozen dataclass: setattr).
+        for name, D in (("first32", self.first), ("second32", self.second)):
+            object.__setattr__(self, name, np.ascontiguousarray(D, dtype=np.float32))
+        object.__setattr__(self, "gram1", _gram32(self.first))
+        object.__setattr__(self, "gram2", _gram32(self.second))
 
     @property
     def n_first(self) -> int:
@@ -182,14 +191,16 @@ class HMPDictionaries:
 
 
 # ---------------------------------------------------------------------- stages
-def layer1_patches(image: NDArray[Any], size: int = 5) -> tuple[NDArray[np.float64], int, int]:
+def layer1_patches(
+    image: NDArray[Any], size: int = 5, dtype: Any = np.float64
+) -> tuple[NDArray[Any], int, int]:
     """All ``size × size`` patches (stride 1) with their mean removed.
 
-    Returns ``(P, rows, cols)``: P is ``(rows · cols, size² · C)``, positions in
-    column-major order (position index = col · rows + row), each patch column-major
-    per channel and channel-major across channels.
+    Returns ``(P, rows, cols)``: P is ``(rows · cols, size² · C)`` of ``dtype``,
+    positions in column-major order (position index = col · rows + row), each
+    patch column-major per channel and channel-major across channels.
     """
-    img = np.asarray(image, dtype=np.float64)
+    img = np.asarray(image, dtype=dtype)
     if img.ndim == 2:
         img = img[:, :, None]
     H, W, C = img.shape
@@ -239,6 +250,14 @@ def layer2_patches(
     return P, rows, cols
 
 
+def _level_cells(n: int, p: int) -> NDArray[np.int64]:
+    """Cell index ⌈(i+1)/(n/p)⌉ − 1 (at most p − 1) of each of n rows at pyramid level p."""
+    out: NDArray[np.int64] = np.minimum(
+        np.ceil((np.arange(n) + 1) / (n / p)).astype(np.int64) - 1, p - 1
+    )
+    return out
+
+
 def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> NDArray[Any]:
     """Spatial-pyramid max pooling of an (R, C, K) map into ``Σ p²`` cells × K.
 
@@ -248,8 +267,8 @@ def pyramid_pool(codes: NDArray[Any], levels: tuple[int, ...] = (3, 2, 1)) -> ND
     R, C, K = codes.shape
     cells = []
     for p in levels:
-        row_cell = np.minimum(np.ceil((np.arange(R) + 1) / (R / p)).astype(int) - 1, p - 1)
-        col_cell = np.minimum(np.ceil((np.arange(C) + 1) / (C / p)).astype(int) - 1, p - 1)
+        row_cell = _level_cells(R, p)
+        col_cell = _level_cells(C, p)
         level = np.zeros((p, p, K), dtype=codes.dtype)
         # The mapping is monotone: each cell is a block of contiguous rows and columns,
         # so a slice and one max per cell (reduceat along rows is 20× slower).
@@ -273,19 +292,110 @@ def _scatter_abs(support: Any, coef: Any, out: Any) -> None:  # pragma: no cover
                 out[i, k] = abs(coef[i, t])
 
 
+@numba.njit(cache=True)
+def _max_abs_into_cells(
+    support: Any, coef: Any, cells: Any, out: Any
+) -> None:  # pragma: no cover - compiled
+    # out[c, k] = max |coef| of atom k over the positions p with c in cells[p]
+    # (cells[p] < 0: p is in no cell). One pass over the sparse codes instead of
+    # a dense (positions × atoms) map that is pooled afterwards.
+    for p in range(support.shape[0]):
+        for q in range(cells.shape[1]):
+            c = cells[p, q]
+            if c < 0:
+                continue
+            for t in range(support.shape[1]):
+                k = support[p, t]
+                if k >= 0:
+                    v = out.dtype.type(abs(coef[p, t]))
+                    if v > out[c, k]:
+                        out[c, k] = v
+
+
 def encode(
-    P: NDArray[Any], D: NDArray[Any], gram: NDArray[np.float64], n_nonzero: int
+    P: NDArray[Any], D: NDArray[Any], gram: NDArray[Any], n_nonzero: int
 ) -> NDArray[np.float32]:
     """|OMP codes| of the rows of P, dense (N, K) float32 (the dictionary is trusted).
 
-    ``Dᵀx`` is computed in the dtype of ``D`` (float32 for the large layer-2
-    dictionaries, where the GEMM is the cost; float64 for layer 1).
+    ``Dᵀx`` and the OMP's correlation updates run in the dtype of ``D``.
     """
     dtx = np.asarray(P, dtype=D.dtype) @ D
-    codes = omp_gram(gram, dtx.astype(np.float64, copy=False), n_nonzero)
+    codes = omp_gram(gram.astype(D.dtype, copy=False), dtx, n_nonzero)
     out = np.zeros((P.shape[0], D.shape[1]), dtype=np.float32)
     _scatter_abs(codes.support, codes.coef, out)
     return out
+
+
+def _pool_cells(rows: int, cols: int, block: int) -> NDArray[np.int64]:
+    """Cell of each column-major position under ``block × block`` pooling (−1: dropped)."""
+    r, c = rows // block, cols // block
+    if r == 0 or c == 0:
+        raise DimensionMismatchError(
+            f"a {rows}×{cols} code map is smaller than one {block}×{block} cell"
+        )
+    row_cell = np.arange(rows) // block
+    col_cell = np.arange(cols) // block
+    cell = col_cell[:, None] + c * row_cell[None, :]  # (col, row): column-major positions
+    cell[(col_cell[:, None] >= c) | (row_cell[None, :] >= r)] = -1
+    return cell.reshape(-1, 1)
+
+
+def _pyramid_cells(rows: int, cols: int, levels: tuple[int, ...]) -> NDArray[np.int64]:
+    """The cell of each column-major position at every pyramid level, as in :func:`pyramid_pool`."""
+    out = np.empty((rows * cols, len(levels)), dtype=np.int64)
+    offset = 0
+    for q, p in enumerate(levels):
+        row_cell = _level_cells(rows, p)
+        col_cell = _level_cells(cols, p)
+        out[:, q] = offset + (p * row_cell[None, :] + col_cell[:, None]).ravel()
+        offset += p * p
+    return out
+
+
+def pooled_codes(
+    P: NDArray[Any],
+    D: NDArray[Any],
+    gram: NDArray[Any],
+    n_nonzero: int,
+    cells: NDArray[np.int64],
+    n_cells: int,
+) -> NDArray[np.float32]:
+    """Max-pooled |OMP codes| of the rows of P: ``(n_cells, K)`` float32.
+
+    ``cells[p]`` lists the cells position ``p`` belongs to (−1: none). Equal to
+    :func:`encode` followed by :func:`max_pool` or :func:`pyramid_pool`, without
+    the dense code map.
+    """
+    dtx = np.asarray(P, dtype=D.dtype) @ D
+    codes = omp_gram(gram.astype(D.dtype, copy=False), dtx, n_nonzero)
+    out = np.zeros((n_cells, D.shape[1]), dtype=np.float32)
+    _max_abs_into_cells(codes.support, codes.coef, cells, out)
+    return out
+
+
+def layer1_pooled(
+    image: NDArray[Any], D: NDArray[Any], gram: NDArray[Any], config: HMPConfig | None = None
+) -> NDArray[np.float32]:
+    """Stages 1–2 of one channel image: its ``(H'/4, W'/4, K1)`` max-pooled |layer-1 codes|.
+
+    ``D`` is the layer-1 dictionary (cast to float32, the extraction's precision)
+    and ``gram`` its ``DᵀD``.
+    """
+    cfg = config or HMPConfig()
+    P, rows, cols = layer1_patches(image, cfg.patch, np.float32)
+    return _layer1_pooled(P, rows, cols, np.asarray(D, dtype=np.float32), gram, cfg)
+
+
+def _layer1_pooled(
+    P: NDArray[Any], rows: int, cols: int, D: NDArray[Any], gram: NDArray[Any], cfg: HMPConfig
+) -> NDArray[np.float32]:
+    if P.shape[1] != D.shape[0]:
+        raise DimensionMismatchError(
+            f"patches have {P.shape[1]} values, the layer-1 dictionary {D.shape[0]} rows"
+        )
+    r, c = rows // cfg.pool, cols // cfg.pool
+    cells = _pool_cells(rows, cols, cfg.pool)
+    return pooled_codes(P, D, gram, cfg.sparsity1, cells, r * c).reshape(r, c, -1)
 
 
 def _normalise(v: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -298,11 +408,10 @@ class StageTimes:
     """Seconds spent per stage (for the features benchmark)."""
 
     patches1: float = 0.0
-    omp1: float = 0.0
-    pool1: float = 0.0
+    layer1: float = 0.0  # Dᵀx, OMP and max pooling
     patches2: float = 0.0
-    omp2: float = 0.0
-    pyramid: float = 0.0
+    layer2: float = 0.0  # Dᵀx, OMP and pyramid pooling
+    normalise: float = 0.0
 
     def add(self, other: StageTimes) -> None:
         for k in vars(self):
@@ -315,28 +424,27 @@ def channel_feature(
     config: HMPConfig | None = None,
     times: StageTimes | None = None,
 ) -> NDArray[np.float64]:
-    """The two-layer HMP feature of one channel image (H, W) or (H, W, C): 14 · K2, unit norm."""
+    """The two-layer HMP feature of one channel image (H, W) or (H, W, C): 14 · K2, unit norm.
+
+    Patches, ``Dᵀx`` and the OMP's correlation updates are float32 (half the
+    memory traffic and twice the SIMD width of float64); OMP's Cholesky factor
+    and coefficients stay float64. Against an all-float64 pipeline the feature
+    differs only where a near-tie between two atoms is decided the other way.
+    """
     cfg = config or HMPConfig()
     t = time.perf_counter()
-    P, rows, cols = layer1_patches(image, cfg.patch)
-    if P.shape[1] != dictionary.first.shape[0]:
-        raise DimensionMismatchError(
-            f"patches have {P.shape[1]} values, the layer-1 dictionary "
-            f"{dictionary.first.shape[0]} rows"
-        )
+    P, rows, cols = layer1_patches(image, cfg.patch, np.float32)
     t1 = time.perf_counter()
-    codes = encode(P, dictionary.first, dictionary.gram1, cfg.sparsity1)
+    pooled = _layer1_pooled(P, rows, cols, dictionary.first32, dictionary.gram1, cfg)
     t2 = time.perf_counter()
-    # back from column-major positions to a (rows, cols, K1) map
-    cmap = codes.reshape(cols, rows, -1).transpose(1, 0, 2)
-    pooled = max_pool(cmap, cfg.pool)
-    t3 = time.perf_counter()
     P2, rows2, cols2 = layer2_patches(pooled, cfg.patch2, cfg.contrast_floor)
+    t3 = time.perf_counter()
+    cells = _pyramid_cells(rows2, cols2, cfg.pyramid)
+    pyramid = pooled_codes(
+        P2, dictionary.second32, dictionary.gram2, cfg.sparsity2, cells, cfg.n_cells
+    )
     t4 = time.perf_counter()
-    codes2 = encode(P2, dictionary.second32, dictionary.gram2, cfg.sparsity2)
-    t5 = time.perf_counter()
-    cmap2 = codes2.reshape(cols2, rows2, -1).transpose(1, 0, 2)
-    feature = _normalise(pyramid_pool(cmap2, cfg.pyramid).ravel().astype(np.float64))
+    feature = _normalise(pyramid.ravel().astype(np.float64))
     if times is not None:
-        times.add(StageTimes(t1 - t, t2 - t1, t3 - t2, t4 - t3, t5 - t4, time.perf_counter() - t5))
+        times.add(StageTimes(t1 - t, t2 - t1, t3 - t2, t4 - t3, time.perf_counter() - t4))
     return feature

@@ -8,9 +8,24 @@ dictionary ``D`` with unit-norm atoms (columns) and a signal ``x``, with
 step n of a signal
 
 1. picks the atom ``k = argmax_j |α_j|`` (the first on ties);
-2. appends row ``[wᵀ, √(1 − wᵀw)]`` to the Cholesky factor ``L`` of
+2. appends row ``[wᵀ, l]``, ``l = √(1 − wᵀw)``, to the Cholesky factor ``L`` of
    ``G_{I,I}``, where ``L w = G_{I,k}`` (``G_{k,k} = 1`` for a unit-norm atom);
-3. solves ``L Lᵀ γ_I = α⁰_I`` and sets ``α = α⁰ − G_{:,I} γ_I``.
+3. updates the correlations of the residual with every atom.
+
+Step 3 is where the time goes. Batch-OMP solves ``L Lᵀ γ_I = α⁰_I`` and recomputes
+``α = α⁰ − G_{:,I} γ_I`` (n + 1 passes over K values and two triangular solves,
+each a chain of divisions, per step). We keep instead the correlations of the
+atoms with the orthonormal basis of the support, ``B = G_{:,I} L⁻ᵀ`` (K × n),
+and ``b = L⁻¹ α⁰_I`` (the signal's coordinates in that basis). Appending atom k
+adds one column and one coordinate,
+
+    B_{:,n} = (G_{:,k} − B w) / l,        b_n = (α⁰_k − wᵀb) / l,
+
+and since ``α = α⁰ − B b`` the new correlations are ``α ← α − b_n B_{:,n}``: the
+same vector work, no re-solve, and ``γ_I = L⁻ᵀ b`` is solved once at the end.
+``L`` and ``b`` are float64 always; ``α`` and ``B`` are kept in the dtype of
+``α⁰`` — float32 halves the vector work of the large HMP dictionaries (their
+supports then match float64's except on near-ties).
 
 It stops after ``n_nonzero`` atoms, or earlier — exactly where ompcore.c does —
 when the picked atom is already in the support, when ``α_k² < 1e-14``, or when
@@ -66,98 +81,132 @@ _CHUNK_VALUES = 1 << 22
 # the authors' ASCII dictionaries are far inside it; an unnormalised one is not.
 _NORM_TOL = 1e-4
 
+# The IEEE bits of a float, read as a signed integer with the sign bit cleared,
+# order like its absolute value. An integer max vectorises; numba's float
+# max-with-index does not (it ran one element per 1.5 cycles).
+_ABS_BITS = {
+    np.dtype(np.float32): (np.int32, np.int32(0x7FFF_FFFF)),
+    np.dtype(np.float64): (np.int64, np.int64(0x7FFF_FFFF_FFFF_FFFF)),
+}
 
-@numba.njit(cache=True)
-def _omp_signal(
-    G: Any, dtx: Any, support: Any, coef: Any, alpha: Any, L: Any, w: Any, b: Any, chosen: Any
+
+@numba.njit(fastmath=True, boundscheck=False, inline="always")
+def _argmax_abs(bits: Any, mask: Any) -> int:  # pragma: no cover - compiled
+    top = bits[0] & mask
+    for j in range(1, bits.shape[0]):
+        top = max(top, bits[j] & mask)
+    for j in range(bits.shape[0]):
+        if bits[j] & mask == top:
+            return j
+    return 0
+
+
+@numba.njit(fastmath=True, boundscheck=False, inline="always")
+def _append_direction(
+    B: Any, n: int, g_k: Any, w: Any, inv_l: float, b_n: float, alpha: Any
 ) -> None:  # pragma: no cover - compiled
-    K = dtx.shape[0]
-    T = support.shape[0]
-    for j in range(K):
-        alpha[j] = dtx[j]
-    n = 0
-    while n < T:
-        # Compare squares, keep the first maximum: ompbox's maxabs().
-        pos = 0
-        best = alpha[0] * alpha[0]
-        for j in range(1, K):
-            v = alpha[j] * alpha[j]
-            if v > best:
-                best = v
-                pos = j
-        if chosen[pos] or best < _EPS:
-            break
-        if n > 0:
-            # L w = G_{I,k} by forward substitution; L[0, 0] = 1 for a unit-norm atom.
+    # B_{:,n} = (G_{:,k} − B w) / l, then α −= b_n B_{:,n} (module docstring).
+    col = B[n]
+    for j in range(col.shape[0]):
+        col[j] = g_k[j]
+    for i in range(n):
+        wi = col.dtype.type(w[i])
+        Bi = B[i]
+        for j in range(col.shape[0]):
+            col[j] -= wi * Bi[j]
+    scale = col.dtype.type(inv_l)
+    step = col.dtype.type(b_n)
+    for j in range(col.shape[0]):
+        col[j] *= scale
+        alpha[j] -= step * col[j]
+
+
+@numba.njit(cache=True, boundscheck=False)
+def _omp_rows(
+    G: Any, DtX: Any, support: Any, coef: Any, start: int, stop: int, bits_of: Any, mask: Any
+) -> None:  # pragma: no cover - compiled
+    """Codes of signals ``start:stop``; ``bits_of`` is an empty array of the matching int type."""
+    K = G.shape[0]
+    T = support.shape[1]
+    alpha = np.empty(K, dtype=DtX.dtype)
+    bits = alpha.view(bits_of.dtype)
+    B = np.empty((T, K), dtype=DtX.dtype)  # row i holds the column B_{:,i}
+    L = np.zeros((T, T))
+    inv_diag = np.ones(T)
+    w = np.empty(T)
+    b = np.empty(T)
+    gamma = np.empty(T)
+    picked = np.empty(T, dtype=np.int64)
+    chosen = np.zeros(K, dtype=np.bool_)
+    for s in range(start, stop):
+        dtx = DtX[s]
+        for j in range(K):
+            alpha[j] = dtx[j]
+        n = 0
+        while n < T:
+            k = _argmax_abs(bits, mask)
+            a_k = np.float64(alpha[k])
+            if chosen[k] or a_k * a_k < _EPS:
+                break
+            # L w = G_{I,k} by forward substitution, and wᵀb on the way.
             sumsq = 0.0
+            wb = 0.0
             for i in range(n):
-                acc = G[support[i], pos]
+                acc = np.float64(G[picked[i], k])
                 for q in range(i):
                     acc -= L[i, q] * w[q]
-                acc /= L[i, i]
+                acc *= inv_diag[i]
                 w[i] = acc
                 sumsq += acc * acc
+                wb += acc * b[i]
             if 1.0 - sumsq <= _EPS:
                 break
             for q in range(n):
                 L[n, q] = w[q]
             L[n, n] = np.sqrt(1.0 - sumsq)
-        support[n] = pos
-        chosen[pos] = True
-        n += 1
-        # L Lᵀ γ_I = α⁰_I: forward (into b), then backward substitution.
-        for i in range(n):
-            acc = dtx[support[i]]
-            for q in range(i):
-                acc -= L[i, q] * b[q]
-            b[i] = acc / L[i, i]
+            inv_diag[n] = 1.0 / L[n, n]
+            b[n] = (np.float64(dtx[k]) - wb) * inv_diag[n]
+            picked[n] = k
+            chosen[k] = True
+            if n + 1 < T:
+                _append_direction(B, n, G[k], w, inv_diag[n], b[n], alpha)
+            n += 1
+        # γ_I = L⁻ᵀ b by backward substitution.
         for i in range(n - 1, -1, -1):
             acc = b[i]
             for q in range(i + 1, n):
-                acc -= L[q, i] * coef[q]
-            coef[i] = acc / L[i, i]
-        if n < T:
-            # α = α⁰ − G_{:,I} γ_I, read along rows of the symmetric G.
-            for j in range(K):
-                alpha[j] = dtx[j]
-            for i in range(n):
-                gi = coef[i]
-                row = G[support[i]]
-                for j in range(K):
-                    alpha[j] -= gi * row[j]
-    for i in range(n):
-        chosen[support[i]] = False
-    for i in range(n, T):
-        support[i] = -1
-        coef[i] = 0.0
+                acc -= L[q, i] * gamma[q]
+            gamma[i] = acc * inv_diag[i]
+        for i in range(n):
+            chosen[picked[i]] = False
+            support[s, i] = picked[i]
+            coef[s, i] = gamma[i]
+        for i in range(n, T):
+            support[s, i] = -1
+            coef[s, i] = 0.0
 
 
 @numba.njit(cache=True)
-def _omp_rows(
-    G: Any, DtX: Any, support: Any, coef: Any, start: int, stop: int
-) -> None:  # pragma: no cover - compiled
-    K = G.shape[0]
-    T = support.shape[1]
-    alpha = np.empty(K)
-    L = np.zeros((T, T))
-    L[0, 0] = 1.0
-    w = np.empty(T)
-    b = np.empty(T)
-    chosen = np.zeros(K, dtype=np.bool_)
-    for s in range(start, stop):
-        _omp_signal(G, DtX[s], support[s], coef[s], alpha, L, w, b, chosen)
-
-
-@numba.njit(cache=True)
-def _omp_serial(G: Any, DtX: Any, support: Any, coef: Any) -> None:  # pragma: no cover
-    _omp_rows(G, DtX, support, coef, 0, DtX.shape[0])
+def _omp_serial(
+    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any
+) -> None:  # pragma: no cover
+    _omp_rows(G, DtX, support, coef, 0, DtX.shape[0], bits_of, mask)
 
 
 @numba.njit(parallel=True, cache=True)
-def _omp_parallel(G: Any, DtX: Any, support: Any, coef: Any) -> None:  # pragma: no cover
+def _omp_parallel(
+    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any
+) -> None:  # pragma: no cover
     N = DtX.shape[0]
     for blk in numba.prange((N + _BLOCK - 1) // _BLOCK):
-        _omp_rows(G, DtX, support, coef, blk * _BLOCK, min(N, (blk + 1) * _BLOCK))
+        _omp_rows(G, DtX, support, coef, blk * _BLOCK, min(N, (blk + 1) * _BLOCK), bits_of, mask)
+
+
+def _run_kernel(G: FloatArray, DtX: FloatArray, support: Any, coef: Any, parallel: bool) -> None:
+    """Dispatch on the working dtype of ``DtX`` (``G`` must already have it)."""
+    int_type, mask = _ABS_BITS[DtX.dtype]
+    kernel = _omp_parallel if parallel else _omp_serial
+    kernel(G, DtX, support, coef, np.empty(0, dtype=int_type), mask)
 
 
 class SparseCodes(NamedTuple):
@@ -211,8 +260,8 @@ def _check_dictionary(D: ArrayLike) -> NDArray[np.float64]:
     return D64
 
 
-def _check_gram(gram: ArrayLike, n_atoms: int) -> NDArray[np.float64]:
-    G = np.ascontiguousarray(_as_float_matrix(gram, "gram"), dtype=np.float64)
+def _check_gram(gram: ArrayLike, n_atoms: int, dtype: Any = np.float64) -> FloatArray:
+    G = np.ascontiguousarray(_as_float_matrix(gram, "gram"), dtype=dtype)
     if G.shape != (n_atoms, n_atoms):
         raise DimensionMismatchError(
             f"the Gram matrix must be ({n_atoms}, {n_atoms}), got {G.shape}"
@@ -233,7 +282,10 @@ def omp_gram(
     G : array_like, shape (K, K)
         ``DᵀD``.
     DtX : array_like, shape (N, K)
-        Row ``i`` is ``Dᵀ x_i`` (that is, ``X @ D``).
+        Row ``i`` is ``Dᵀ x_i`` (that is, ``X @ D``). Its dtype is the working
+        precision of the correlation updates: float32 (cast ``G`` to float32
+        once beforehand, or every call pays the copy) or float64 (any other
+        input). The Cholesky factor and the coefficients are float64 either way.
     n_nonzero : int
         Most atoms per code, ``1 <= n_nonzero <= K``.
     parallel : bool, default False
@@ -245,14 +297,15 @@ def omp_gram(
         Supports and coefficients, shape (N, n_nonzero) each.
     """
     K = np.shape(G)[0] if np.ndim(G) == 2 else 0
-    G64 = _check_gram(G, K)
-    C = np.ascontiguousarray(_as_float_matrix(DtX, "DtX"), dtype=np.float64)
+    C = _as_float_matrix(DtX, "DtX")
+    C = np.ascontiguousarray(C, dtype=np.float32 if C.dtype == np.float32 else np.float64)
+    Gw = _check_gram(G, K, C.dtype)
     if C.shape[1] != K:
         raise DimensionMismatchError(f"DtX has {C.shape[1]} columns, G has {K} atoms")
     T = _check_n_nonzero(n_nonzero, K)
     support = np.empty((C.shape[0], T), dtype=np.int64)
     coef = np.empty((C.shape[0], T), dtype=np.float64)
-    (_omp_parallel if parallel else _omp_serial)(G64, C, support, coef)
+    _run_kernel(Gw, C, support, coef, parallel)
     return SparseCodes(support, coef)
 
 
@@ -291,12 +344,11 @@ def sparse_code(
     N = Xa.shape[0]
     support = np.empty((N, T), dtype=np.int64)
     coef = np.empty((N, T), dtype=np.float64)
-    kernel = _omp_parallel if parallel else _omp_serial
     step = max(1, _CHUNK_VALUES // K)
     for start in range(0, N, step):
         stop = min(N, start + step)
         DtX = np.ascontiguousarray(Xa[start:stop].astype(np.float64, copy=False) @ D64)
-        kernel(G, DtX, support[start:stop], coef[start:stop])
+        _run_kernel(G, DtX, support[start:stop], coef[start:stop], parallel)
     return SparseCodes(support, coef)
 
 
@@ -348,13 +400,14 @@ def batch_omp(
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) every OMP variant, for float32 and float64 input.
+    """Compile (or load from numba's cache) every OMP kernel, serial and parallel.
 
-    The compiled kernels only ever see float64; the call also runs the
-    conversions and checks of both input types once.
+    :func:`batch_omp` works in float64 whatever its input; :func:`omp_gram` also
+    in float32, so both working precisions are compiled.
     """
     D = np.eye(4)[:, [0, 1, 2, 3, 0]]
     for dt in (np.float32, np.float64):
         X = np.ones((3, 4), dtype=dt)
         for parallel in (False, True):
             batch_omp(D, X, 2, parallel=parallel)
+            omp_gram((D.T @ D).astype(dt), X @ D.astype(dt), 2, parallel=parallel)

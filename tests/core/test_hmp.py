@@ -11,7 +11,9 @@ from oscl_core.hmp import (
     HMPConfig,
     HMPDictionaries,
     channel_feature,
+    encode,
     layer1_patches,
+    layer1_pooled,
     layer2_patches,
     max_pool,
     pyramid_pool,
@@ -92,6 +94,44 @@ def test_channel_feature_is_a_unit_vector_of_14_cells() -> None:
     assert f.shape == (14 * 20,)
     assert np.linalg.norm(f) == pytest.approx(1.0)
     assert (f >= 0).all()
+
+
+def _dense_pipeline(image: np.ndarray, d: ChannelDictionary, dtype: type) -> np.ndarray:
+    """channel_feature spelled out with dense code maps and the reference poolings."""
+    first, second = d.first.astype(dtype), d.second.astype(dtype)
+    P, rows, cols = layer1_patches(image, 5, dtype)
+    codes = encode(P, first, first.T @ first, 5)
+    pooled = max_pool(codes.reshape(cols, rows, -1).transpose(1, 0, 2), 4)
+    P2, rows2, cols2 = layer2_patches(pooled.astype(dtype), 4, 0.1)
+    codes2 = encode(P2, second, second.T @ second, 10)
+    f = pyramid_pool(codes2.reshape(cols2, rows2, -1).transpose(1, 0, 2)).ravel()
+    return f / np.linalg.norm(f)
+
+
+@pytest.mark.parametrize("shape", [(40, 44), (47, 53, 3)])
+def test_fused_pooling_equals_dense_codes_then_pooling(shape: tuple[int, ...]) -> None:
+    # Sides that are not multiples of 4 and pyramid cells of unequal size.
+    rng = np.random.default_rng(3)
+    c = shape[2] if len(shape) == 3 else 1
+    d = ChannelDictionary(unit_columns(rng, 25 * c, 12), unit_columns(rng, 16 * 12, 20))
+    image = rng.random(shape)
+    P, rows, cols = layer1_patches(image, 5, np.float32)
+    dense = encode(P, d.first32, d.gram1, 5).reshape(cols, rows, -1).transpose(1, 0, 2)
+    np.testing.assert_array_equal(layer1_pooled(image, d.first, d.gram1), max_pool(dense, 4))
+    np.testing.assert_allclose(
+        channel_feature(image, d), _dense_pipeline(image, d, np.float32), rtol=0, atol=1e-7
+    )
+
+
+def test_float32_extraction_is_the_float64_feature() -> None:
+    rng = np.random.default_rng(4)
+    d = ChannelDictionary(unit_columns(rng, 75, 150), unit_columns(rng, 16 * 150, 300))
+    image = rng.random((60, 64, 3))
+    ours = channel_feature(image, d)
+    ref = _dense_pipeline(image, d, np.float64)
+    # Only near-ties between atoms may be decided differently.
+    assert float(ours @ ref) > 0.9999
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=2e-3)
 
 
 def test_dictionaries_round_trip_and_bad_files_are_named(tmp_path) -> None:

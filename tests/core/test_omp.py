@@ -133,6 +133,40 @@ def test_omp_gram_is_the_same_computation(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(low.to_dense(75), batch_omp(D, X, 5))
 
 
+@pytest.mark.parametrize(("m", "K", "k", "N"), [(25, 75, 5, 400), (2400, 1000, 10, 40)])
+def test_float32_working_precision_picks_the_float64_atoms(
+    m: int, K: int, k: int, N: int, rng: np.random.Generator
+) -> None:
+    # omp_gram updates the correlations in the dtype of DtX: float32 here.
+    D = unit_dictionary(rng, m, K)
+    X = rng.normal(size=(N, m))
+    G, C = D.T @ D, X @ D
+    ref = omp_gram(G, C, k)
+    low = omp_gram(G.astype(np.float32), C.astype(np.float32), k)
+    assert low.coef.dtype == np.float64
+    # Generic signals have no near-ties, so the same atoms in the same order; the
+    # coefficients differ by float32's rounding of the correlations.
+    np.testing.assert_array_equal(low.support, ref.support)
+    np.testing.assert_allclose(low.coef, ref.coef, rtol=1e-4, atol=1e-5)
+    # a float64 Gram matrix is converted to the working precision, not the reverse
+    same = omp_gram(G, C.astype(np.float32), k)
+    np.testing.assert_array_equal(same.coef, low.coef)
+    np.testing.assert_array_equal(
+        omp_gram(G.astype(np.float32), C.astype(np.float32), k, parallel=True).coef, low.coef
+    )
+
+
+def test_ties_go_to_the_first_atom_of_largest_magnitude() -> None:
+    # |α| = (1, 3, −3, 2): atoms 1 and 2 tie; the first wins (scikit-learn's argmax of |α|).
+    D = np.eye(4)
+    for dt in (np.float32, np.float64):
+        codes = omp_gram(D.astype(dt), np.array([[1.0, 3.0, -3.0, 2.0]], dtype=dt), 1)
+        np.testing.assert_array_equal(codes.support, [[1]])
+        codes = omp_gram(D.astype(dt), np.array([[1.0, -3.0, 3.0, 2.0]], dtype=dt), 2)
+        np.testing.assert_array_equal(codes.support, [[1, 2]])
+        np.testing.assert_allclose(codes.coef, [[-3.0, 3.0]])
+
+
 def test_no_signals_give_an_empty_code_matrix(rng: np.random.Generator) -> None:
     D = unit_dictionary(rng, 25, 75)
     assert batch_omp(D, np.empty((0, 25)), 5).shape == (0, 75)
