@@ -3,7 +3,7 @@
     python benchmarks/features.py --kind rgbd --json rgbd.json
     python benchmarks/features.py --kind lidar --json lidar.json
 
-``rgbd``: 100 × 100 synthetic RGB-D crops → the 42,000-dim vector (paper-sized
+``rgbd``: 100 × 100 (``--size``) synthetic RGB-D crops → the 42,000-dim vector (paper-sized
 dictionaries). ``lidar``: the KITTI drive-0001 crops of ``../shared/data`` (or,
 if absent, synthetic car-like point clouds) → the 21,000-dim depth-only vector.
 Runs one single-threaded process per worker (``--workers``, default 2: the
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -35,9 +36,9 @@ from oscl_core.hmp import HMPDictionaries, StageTimes  # noqa: E402
 KITTI = ROOT.parent / "shared" / "data" / "kitti_raw_2011_09_26_drive_0001"
 
 
-def _objects(kind: str, n: int, seed: int) -> list[Any]:
+def _objects(kind: str, n: int, seed: int, size: int) -> list[Any]:
     if kind == "rgbd":
-        return [(rgb, depth) for rgb, depth in synthetic_scenes(n, size=100, seed=seed)]
+        return [(rgb, depth) for rgb, depth in synthetic_scenes(n, size=size, seed=seed)]
     if (KITTI / "derived_object_crops" / "index.csv").exists():
         from oscl_core.readers import iter_kitti_crops
 
@@ -65,7 +66,7 @@ def _init(dict_path: str) -> None:
     _STATE["fx"] = FeatureExtractor(HMPDictionaries.load(dict_path))
 
 
-def _run(job: tuple[str, list[Any]]) -> tuple[float, dict[str, float], int]:
+def _run(job: tuple[str, list[Any]]) -> tuple[float, dict[str, float], int, float]:
     kind, objects = job
     fx: FeatureExtractor = _STATE["fx"]
     warm = objects[0]
@@ -77,7 +78,10 @@ def _run(job: tuple[str, list[Any]]) -> tuple[float, dict[str, float], int]:
             fx.rgbd(obj[0], obj[1], (200, 270), times=times)
         else:
             fx.lidar(obj, times=times)
-    return time.perf_counter() - t0, vars(times), len(objects)
+    elapsed = time.perf_counter() - t0
+    # ru_maxrss is in KiB on Linux: the worker's peak, interpreter and dictionaries included
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return elapsed, vars(times), len(objects), peak_mib
 
 
 def main() -> None:
@@ -86,6 +90,7 @@ def main() -> None:
     )
     p.add_argument("--kind", choices=("rgbd", "lidar"), default="rgbd")
     p.add_argument("--n", type=int, default=60, help="crops per worker")
+    p.add_argument("--size", type=int, default=100, help="side of the RGB-D crops (pixels)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dictionaries", type=Path)
@@ -99,7 +104,10 @@ def main() -> None:
         dict_path = args.cache
         if not dict_path.exists():
             default_dictionaries().save(dict_path)
-    jobs = [(args.kind, _objects(args.kind, args.n, args.seed + w)) for w in range(args.workers)]
+    jobs = [
+        (args.kind, _objects(args.kind, args.n, args.seed + w, args.size))
+        for w in range(args.workers)
+    ]
     ctx = get_context("spawn")
     with ProcessPoolExecutor(
         args.workers, mp_context=ctx, initializer=_init, initargs=(str(dict_path),)
@@ -114,6 +122,7 @@ def main() -> None:
 
     report = {
         "kind": args.kind,
+        "size": args.size if args.kind == "rgbd" else None,
         "workers": args.workers,
         "crops": total,
         "crops_per_s": total / slowest,
@@ -122,6 +131,7 @@ def main() -> None:
         "stage_ms_per_crop": stages,
         "hmp_ms_per_crop": sum(stages.values()),
         "total_ms_per_crop": results[0][0] / results[0][2] * 1e3,
+        "peak_rss_mib_per_worker": max(r[3] for r in results),
     }
     print(
         f"{args.kind}: {report['crops_per_s']:.1f} crops/s on {args.workers} processes "
@@ -132,6 +142,7 @@ def main() -> None:
         print(f"  {k:<9} {v:7.2f} ms")
     rest = report["total_ms_per_crop"] - report["hmp_ms_per_crop"]
     print(f"  {'prepare':<9} {rest:7.2f} ms  (gray, normals, resize, range image)")
+    print(f"peak RSS of a worker: {report['peak_rss_mib_per_worker']:.0f} MiB")
     if args.json:
         args.json.write_text(json.dumps(report, indent=2))
 
