@@ -42,7 +42,11 @@ _DEPTH_MISSING_MM = 400.0
 
 
 def opencv_gray(rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    """OpenCV's RGB→GRAY on 8-bit data: Y = 0.299 R + 0.587 G + 0.114 B in 14-bit fixed point."""
+    """OpenCV 2.4's RGB→GRAY on 8-bit data: Y = 0.299 R + 0.587 G + 0.114 B in 14-bit fixed point.
+
+    That is the authors' OpenCV (2015). OpenCV ≥ 4 rounds with 15-bit weights and
+    differs by one grey level in about 0.2 % of pixels.
+    """
     r, g, b = (rgb[..., k].astype(np.int32) for k in range(3))
     y = (r * 4899 + g * 9617 + b * 1868 + (1 << 13)) >> 14
     return y.astype(np.uint8)

@@ -59,6 +59,16 @@ def test_opencv_gray_weights() -> None:
     assert opencv_gray(rgb).tolist() == [[76, 150, 29, 255]]
 
 
+def test_opencv_gray_is_within_a_level_of_todays_opencv() -> None:
+    # Ours is OpenCV 2.4's 14-bit conversion (the authors'); OpenCV ≥ 4 rounds
+    # with 15-bit weights, one grey level apart in a few pixels.
+    cv2 = pytest.importorskip("cv2", reason="opencv-python-headless (a dev dependency) is absent")
+    rgb = np.random.default_rng(5).integers(0, 256, size=(64, 80, 3), dtype=np.uint8)
+    diff = opencv_gray(rgb).astype(int) - cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    assert np.abs(diff).max() == 1
+    assert 0 < np.count_nonzero(diff) < 0.01 * diff.size
+
+
 def test_rgbd_preprocessing_rules() -> None:
     rgb = np.full((60, 60, 3), 120, dtype=np.uint8)
     rgb[:10] = 0  # black off the object: gray 0 → RGB 0.5

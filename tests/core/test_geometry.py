@@ -17,6 +17,7 @@ from oscl_core.geometry import (
     KINECT,
     Intrinsics,
     RangeImage,
+    cubic_weights,
     depth_normals,
     depth_to_points,
     hmp_size,
@@ -539,6 +540,43 @@ def test_resize_preserves_constants_and_returns_a_copy_when_no_resize_is_needed(
     np.testing.assert_array_equal(same, small)
 
 
+def test_cubic_weights_are_keys_kernel_with_clamped_borders() -> None:
+    M = cubic_weights(4, 8)  # ×2: samples at −0.25, 0.25, 0.75, …, 3.25
+    np.testing.assert_allclose(M.sum(axis=1), 1.0, atol=1e-15)
+    # x = 1.25 → taps 0..3 at distances 1.25, 0.25, 0.75, 1.75; with a = −0.75,
+    # W(d) = 1.25d³ − 2.25d² + 1 (d ≤ 1) and −0.75d³ + 3.75d² − 6d + 3 (1 < d < 2)
+    keys = [-0.10546875, 0.87890625, 0.26171875, -0.03515625]
+    np.testing.assert_allclose(M[3], keys)
+    # x = −0.25 → taps −2..1 at distances 1.75, 0.75, 0.25, 1.25: the two outside
+    # the image fall on pixel 0
+    np.testing.assert_allclose(M[0], [keys[3] + keys[2] + keys[1], keys[0], 0.0, 0.0])
+    # the resize commutes with mirroring the image
+    M = cubic_weights(7, 12)
+    np.testing.assert_allclose(M[::-1, ::-1], M, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("shape", "steps"),
+    [
+        ((300, 100), [(250, 83)]),
+        ((30, 40, 3), [(50, 67)]),
+        ((600, 40), [(250, 17), (735, 50)]),  # the C++ resizes twice
+        ((1, 5), [(50, 250)]),
+        ((400, 400, 3), [(250, 250)]),
+    ],
+)
+def test_resize_is_opencvs_bicubic(shape: tuple[int, ...], steps: list[tuple[int, int]]) -> None:
+    cv2 = pytest.importorskip("cv2", reason="opencv-python-headless (a dev dependency) is absent")
+    img = np.random.default_rng(2).random(shape).astype(np.float32)
+    expected = img
+    for h, w in steps:
+        expected = cv2.resize(expected, (w, h), interpolation=cv2.INTER_CUBIC)
+        expected = expected.reshape(h, w, *shape[2:])
+    out = resize_for_hmp(img)
+    assert out.shape == expected.shape
+    np.testing.assert_allclose(out, expected, rtol=0, atol=1e-6)
+
+
 def test_bad_images_are_refused_by_resize() -> None:
     with pytest.raises(DimensionMismatchError):
         resize_for_hmp(np.zeros((4, 4, 3, 1)))
@@ -547,4 +585,4 @@ def test_bad_images_are_refused_by_resize() -> None:
     with pytest.raises(NonFiniteInputError):
         resize_for_hmp(np.array([[np.nan]]))
     with pytest.raises(InvalidParameterError):
-        resize_for_hmp(np.zeros((4, 4)), order=7)
+        resize_for_hmp(np.zeros((4, 4)), min_side=0)
