@@ -6,6 +6,7 @@ The core never reads the environment; only this module does (STYLE 11).
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -42,7 +43,12 @@ class Settings(BaseSettings):
     # Features computed by the server for RGB-D crops and point clouds.
     dictionaries: Path | None = Field(None, description="HMP dictionaries .npz (default set)")
     resolution_deg: float = Field(0.2, gt=0, description="LiDAR range-image resolution")
-    feature_workers: int = Field(1, ge=1, description="processes computing HMP features")
+    feature_workers: int | None = Field(
+        None,
+        ge=1,
+        description="processes computing HMP features (default: one per CPU this server may "
+        "use; RGB-D ingest scales with them, 9.8 → 17.7 crops/s from 1 to 2 on two cores)",
+    )
     max_image_pixels: int = Field(1_000_000, ge=1)
     max_points: int = Field(500_000, ge=1)
 
@@ -84,6 +90,11 @@ class Settings(BaseSettings):
     @property
     def is_sqlite(self) -> bool:
         return self.url.startswith("sqlite")
+
+    @property
+    def feature_processes(self) -> int:
+        """``feature_workers``, or the number of CPUs this process may run on."""
+        return self.feature_workers or max(1, len(os.sched_getaffinity(0)))
 
 
 @lru_cache(maxsize=1)

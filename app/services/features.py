@@ -69,7 +69,7 @@ class FeatureService:
         with self._lock:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
-                    self.settings.feature_workers,
+                    self.settings.feature_processes,
                     mp_context=get_context("spawn"),
                     initializer=init_worker,
                     initargs=(str(self._dictionaries_path()), self.settings.resolution_deg),
