@@ -17,7 +17,9 @@ Settings, and where their parameters come from:
   ramp up over the same share of the stream as in the paper — fixed by a rule,
   not by looking at the results;
 * ``tuned``: ω 15, τ 2e-3, chosen on this very stream in an earlier sweep (shown
-  for reference: tuned on the test stream, so optimistic).
+  for reference: tuned on the test stream, so optimistic);
+* ``osc-lp``: the paper's baseline, Online Star Clustering with label propagation,
+  ϑ 0.016 (also chosen on this stream; the paper gives no KITTI ϑ).
 
 The issue's line is accuracy ≥ 0.90 with ≤ 10 % of the crops queried (15
 physical objects pass the sensor: a perfect learner asks about 15). Accuracy is
@@ -50,16 +52,19 @@ PAPER_STREAM = 41_876  # the paper's RGB-D stream, for which τ = 2e-4 was chose
 @dataclass(frozen=True)
 class Setting:
     name: str
-    omega: int
-    tau: float
     origin: str
+    method: str = "exemplar"
+    omega: int = 25
+    tau: float = 2e-4
+    theta: float = 0.009
 
 
 def settings(n: int) -> list[Setting]:
     return [
-        Setting("paper", 25, 2e-4, "paper defaults"),
-        Setting("rule", 15, 2e-4 * PAPER_STREAM / n, "authors' KITTI ω, τ scaled to n"),
-        Setting("tuned", 15, 2e-3, "tuned on this stream"),
+        Setting("paper", "paper defaults"),
+        Setting("rule", "authors' KITTI ω, τ scaled to n", omega=15, tau=2e-4 * PAPER_STREAM / n),
+        Setting("tuned", "tuned on this stream", omega=15, tau=2e-3),
+        Setting("osc-lp", "ϑ tuned on this stream", method="osc-lp", theta=0.016),
     ]
 
 
@@ -89,7 +94,13 @@ def features(cache: Path, dictionaries: str, resolution: float, workers: int) ->
 
 def evaluate(data: Any, s: Setting, shuffle: bool, seed: int) -> dict[str, float]:
     config = ExperimentConfig(
-        omega=s.omega, tau_omega=s.tau, tau_q=s.tau, shuffle=shuffle, seed=seed
+        method=s.method,
+        omega=s.omega,
+        tau_omega=s.tau,
+        tau_q=s.tau,
+        theta=s.theta,
+        shuffle=shuffle,
+        seed=seed,
     )
     summary = run_experiment(data, config).summary
     return {k: float(summary[k]) for k in ("accuracy", "v_measure", "queries", "query_fraction")}
@@ -124,8 +135,10 @@ def main() -> None:
                         "dictionaries": dictionaries,
                         "resolution": resolution,
                         "setting": s.name,
+                        "method": s.method,
                         "omega": s.omega,
                         "tau": s.tau,
+                        "theta": s.theta,
                         "origin": s.origin,
                         "file_order": ordered,
                         "shuffled": shuffled,
@@ -133,14 +146,19 @@ def main() -> None:
                 )
 
     print(
-        "\ndictionaries  res   setting  ω   τ        | file order: acc    V     queries"
+        "\ndictionaries  res   setting  param     | file order: acc    V     queries"
         "        | shuffled: acc (min–max)  queries % (min–max)  meets"
     )
     for r in rows:
         o, sh = r["file_order"], r["shuffled"]
+        param = (
+            f"ϑ {r['theta']:<6g}"
+            if r["method"] != "exemplar"
+            else f"ω{r['omega']} τ{r['tau']:<5.2g}"
+        )
         line = (
             f"{r['dictionaries']:<12}  {r['resolution']:<4g}  {r['setting']:<7}  "
-            f"{r['omega']:<2}  {r['tau']:<8.2g} | {o['accuracy']:.3f}  {o['v_measure']:.3f}  "
+            f"{param:<9} | {o['accuracy']:.3f}  {o['v_measure']:.3f}  "
             f"{o['queries']:4.0f} ({100 * o['query_fraction']:4.1f} %) "
             f"{_meets(o):<4} |"
         )
