@@ -30,7 +30,10 @@ from PIL import Image
 
 from app import security
 from app.api.deps import ServiceState
+from app.db.engine import make_engine, migrate
+from app.db.repository import Repository
 from app.main import create_app
+from app.services.writer import Writer
 from app.settings import Settings
 
 PASSWORD = "password1"
@@ -102,6 +105,45 @@ def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.fixture
 def fast_passwords(monkeypatch: pytest.MonkeyPatch) -> None:
     _isolate(monkeypatch, env=False)
+
+
+@contextmanager
+def writer_opener(
+    settings: Settings, repository: type[Repository] = Repository
+) -> Iterator[Callable[..., tuple[Writer, Any]]]:
+    """``open_(db_path, publish=None, start=True, **settings_overrides)`` → (writer, store).
+
+    Each call migrates a SQLite file, wraps it in ``repository`` and loads a
+    :class:`Writer` on it (started unless ``start=False``); every writer is stopped
+    and every engine disposed on exit.
+    """
+    engines: list[Any] = []
+    writers: list[Writer] = []
+
+    def open_(
+        path: Path,
+        publish: Callable[[list[dict[str, Any]]], None] | None = None,
+        start: bool = True,
+        **overrides: Any,
+    ) -> tuple[Writer, Any]:
+        engine = make_engine(f"sqlite:///{path}", sqlite_synchronous="NORMAL")
+        migrate(engine)
+        engines.append(engine)
+        repo = repository(engine)
+        w = Writer(repo, settings.model_copy(update=overrides) if overrides else settings, publish)
+        w.load()
+        if start:
+            w.start()
+            writers.append(w)
+        return w, repo
+
+    try:
+        yield open_
+    finally:
+        for w in writers:
+            w.stop()
+        for e in engines:
+            e.dispose()
 
 
 @contextmanager

@@ -30,8 +30,7 @@ from app.db.faults import StoreFault, StoreHealth, classify
 from app.db.repository import Repository, WriteSet
 from app.errors import Unavailable
 from app.services.writer import NewObject, Writer
-from app.settings import Settings
-from tests.app.conftest import ServiceFactory, make_settings, vec
+from tests.app.conftest import ServiceFactory, make_settings, vec, writer_opener
 from tests.live import free_port
 
 D = 8
@@ -218,27 +217,14 @@ Opened = tuple[Writer, FaultyRepository, list[dict[str, Any]]]
 @pytest.fixture
 def open_writer(tmp_path: Path) -> Iterator[Callable[[str], Opened]]:
     """``open_writer(name)``: a started writer on ``tmp_path/name``, its store, its events."""
-    settings: Settings = make_settings(tmp_path, omega=4, tau=0.05)
-    engines: list[Engine] = []
-    writers: list[Writer] = []
+    with writer_opener(make_settings(tmp_path, omega=4, tau=0.05), FaultyRepository) as open_:
 
-    def open_(name: str) -> Opened:
-        engine = make_engine(f"sqlite:///{tmp_path / name}", sqlite_synchronous="NORMAL")
-        migrate(engine)
-        engines.append(engine)
-        repo = FaultyRepository(engine)
-        events: list[dict[str, Any]] = []
-        w = Writer(repo, settings, publish=events.extend)
-        w.load()
-        w.start()
-        writers.append(w)
-        return w, repo, events
+        def open_named(name: str) -> Opened:
+            events: list[dict[str, Any]] = []
+            w, repo = open_(tmp_path / name, publish=events.extend)
+            return w, repo, events
 
-    yield open_
-    for w in writers:
-        w.stop()
-    for e in engines:
-        e.dispose()
+        yield open_named
 
 
 def _vectors(n: int, seed: int) -> list[np.ndarray]:

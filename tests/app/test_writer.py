@@ -20,13 +20,12 @@ import pytest
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 
-from app.db.engine import make_engine, migrate
 from app.db.repository import Repository, WriteSet
 from app.errors import Conflict, NotFound, Unavailable
 from app.services.writer import NewObject, Writer
 from app.settings import Settings
 from oscl_core.exceptions import DimensionMismatchError
-from tests.app.conftest import make_settings
+from tests.app.conftest import make_settings, writer_opener
 
 D = 8
 STREAM = "s"
@@ -91,29 +90,8 @@ def settings(tmp_path: Path) -> Settings:
 @pytest.fixture
 def open_writer(settings: Settings) -> Iterator[Opener]:
     """``open_writer(db_path, publish=None, start=True)``: a loaded writer on a SQLite file."""
-    engines: list[Engine] = []
-    writers: list[Writer] = []
-
-    def open_(
-        path: Path, publish: Gate | None = None, start: bool = True, **overrides: Any
-    ) -> tuple[Writer, CountingRepository]:
-        engine = make_engine(f"sqlite:///{path}", sqlite_synchronous="NORMAL")
-        migrate(engine)
-        engines.append(engine)
-        repo = CountingRepository(engine)
-        s = settings.model_copy(update=overrides) if overrides else settings
-        w = Writer(repo, s, publish=publish)
-        w.load()
-        if start:
-            w.start()
-            writers.append(w)
-        return w, repo
-
-    yield open_
-    for w in writers:
-        w.stop()
-    for e in engines:
-        e.dispose()
+    with writer_opener(settings, CountingRepository) as open_:
+        yield open_
 
 
 def _vectors(n: int, seed: int) -> list[np.ndarray]:
