@@ -146,7 +146,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             extra={"streams": len(writer.stream_names()), "load_s": round(writer.loaded_s, 3)},
         )
         features = FeatureService(settings)
-        app.state.oscl = ServiceState(settings, repo, auth_service, writer, features, hub)
+        app.state.oscl = ServiceState(
+            settings, repo, auth_service, writer, features, hub, checkpointer
+        )
         try:
             yield
         finally:

@@ -9,6 +9,7 @@ from typing import Annotated
 from fastapi import Depends, Path, Request
 from starlette.requests import HTTPConnection
 
+from ..db.engine import Checkpointer
 from ..db.repository import Repository
 from ..errors import AuthError, Forbidden
 from ..security import Principal, same_digest
@@ -53,6 +54,7 @@ class ServiceState:
     writer: Writer
     features: FeatureService
     hub: Hub
+    checkpointer: Checkpointer | None = None  # SQLite only
 
 
 def get_services(conn: HTTPConnection) -> ServiceState:

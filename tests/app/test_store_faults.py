@@ -389,6 +389,7 @@ def test_writes_get_503_naming_the_fault_and_healthz_shows_it(
         "writer": "running",
         "writer_backlog": 0,
         "store": {"status": "ok"},
+        "wal_checkpoints": {"status": "ok"},
     }
 
     full = _wrapped(_sqlite_full(tmp_path))
@@ -439,6 +440,22 @@ def test_a_read_that_fails_on_the_store_is_503_and_a_bug_stays_500(
     monkeypatch.setattr(repo, "stats", bug)
     with pytest.raises(IntegrityError):
         svc.client.get("/api/v1/stats", headers=sup)
+
+
+def test_healthz_reports_failing_wal_checkpoints(
+    make_service: ServiceFactory, tmp_path: Path
+) -> None:
+    svc = make_service()
+    checkpointer = svc.state.checkpointer
+    assert checkpointer is not None  # SQLite
+    checkpointer.health.failed(classify(_wrapped(_sqlite_full(tmp_path)), tmp_path))
+    health = svc.client.get("/healthz")
+    assert health.status_code == 200  # writes may still work: the WAL only grows
+    ckpt = health.json()["wal_checkpoints"]
+    assert (ckpt["status"], ckpt["problem"], ckpt["failures"]) == ("failing", "disk full", 1)
+    assert health.json()["store"] == {"status": "ok"}
+    checkpointer.health.succeeded()
+    assert svc.client.get("/healthz").json()["wal_checkpoints"] == {"status": "ok"}
 
 
 def test_healthz_is_503_when_the_writer_thread_is_gone(make_service: ServiceFactory) -> None:

@@ -24,14 +24,18 @@ def healthz(svc: Services) -> JSONResponse:
     that refuses writes (disk full, read-only, unreachable) leaves the process alive
     and says so in ``store``: ``{"status": "failing", "problem": ..., "since": ...,
     "failures": ...}`` from the first refused commit to the next one that succeeds.
+    On SQLite, ``wal_checkpoints`` reports the background WAL checkpoints the same
+    way: while they fail (a full disk) the WAL file only grows.
     """
     running = svc.writer.running
-    body = {
+    body: dict[str, Any] = {
         "status": "ok" if running else "down",
         "writer": "running" if running else "stopped",
         "writer_backlog": svc.writer.backlog,
         "store": svc.writer.health.public(),
     }
+    if svc.checkpointer is not None:
+        body["wal_checkpoints"] = svc.checkpointer.health.public()
     return JSONResponse(body, status_code=200 if running else 503)
 
 
