@@ -47,7 +47,8 @@ class Settings(BaseSettings):
         None,
         ge=1,
         description="processes computing HMP features (default: one per CPU this server may "
-        "use; RGB-D ingest scales with them, 9.8 → 17.7 crops/s from 1 to 2 on two cores)",
+        "use, at most 8; each holds about 300 MiB; RGB-D ingest went from 9.8 to 17.7 crops/s "
+        "with 1 → 2 on two cores)",
     )
     max_image_pixels: int = Field(1_000_000, ge=1)
     max_points: int = Field(500_000, ge=1)
@@ -93,8 +94,8 @@ class Settings(BaseSettings):
 
     @property
     def feature_processes(self) -> int:
-        """``feature_workers``, or the number of CPUs this process may run on."""
-        return self.feature_workers or max(1, len(os.sched_getaffinity(0)))
+        """``feature_workers``, or one per CPU this process may run on, at most 8."""
+        return self.feature_workers or min(8, max(1, len(os.sched_getaffinity(0))))
 
 
 @lru_cache(maxsize=1)

@@ -16,6 +16,8 @@ def test_feature_workers_default_to_the_cpus_the_server_may_use(
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 2, 5})
     assert Settings(data_dir=tmp_path).feature_processes == 3
     assert Settings(data_dir=tmp_path, feature_workers=1).feature_processes == 1
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(64)))
+    assert Settings(data_dir=tmp_path).feature_processes == 8  # ~300 MiB each
     monkeypatch.setenv("OSCL_FEATURE_WORKERS", "4")
     assert Settings(data_dir=tmp_path).feature_processes == 4
     with pytest.raises(ValidationError, match="feature_workers"):
