@@ -6,6 +6,7 @@ The core never reads the environment; only this module does (STYLE 11).
 
 from __future__ import annotations
 
+import math
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -94,8 +95,26 @@ class Settings(BaseSettings):
 
     @property
     def feature_processes(self) -> int:
-        """``feature_workers``, or one per CPU this process may run on, at most 8."""
-        return self.feature_workers or min(8, max(1, len(os.sched_getaffinity(0))))
+        """``feature_workers``, or one per CPU this process may use (:func:`usable_cpus`), ≤ 8."""
+        return self.feature_workers or min(8, usable_cpus())
+
+
+#: cgroup v2's CPU limit of this process's container ("max 100000" or "200000 100000")
+CGROUP_CPU_MAX = Path("/sys/fs/cgroup/cpu.max")
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on, lowered to a container's CPU quota if it has one."""
+    # Linux has the affinity mask (taskset, cpusets); elsewhere, all CPUs.
+    affinity = getattr(os, "sched_getaffinity", None)
+    n = len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+    try:
+        quota, period = CGROUP_CPU_MAX.read_text().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):  # no cgroup v2 file here, or one we cannot read
+        pass
+    return max(1, n)
 
 
 @lru_cache(maxsize=1)

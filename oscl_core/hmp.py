@@ -429,7 +429,9 @@ def channel_feature(
     Patches, ``Dᵀx`` and the OMP's correlation updates are float32 (half the
     memory traffic and twice the SIMD width of float64); OMP's Cholesky factor
     and coefficients stay float64. Against an all-float64 pipeline the feature
-    differs only where a near-tie between two atoms is decided the other way.
+    differs only where a near-tie between two atoms is decided the other way, or
+    where float32's stopping floor ends a code before an atom worth < 1e-5 of the
+    first (:mod:`oscl_core.omp`).
     """
     cfg = config or HMPConfig()
     t = time.perf_counter()

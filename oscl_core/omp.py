@@ -30,9 +30,11 @@ supports then match float64's except on near-ties).
 It stops after ``n_nonzero`` atoms, or earlier — exactly where ompcore.c does —
 when the picked atom is already in the support, when ``α_k² < 1e-14``, or when
 the update is singular (``1 − wᵀw ≤ 1e-14``); then the code holds only the atoms
-selected so far. A zero signal has a zero code. scikit-learn's
-``orthogonal_mp_gram`` runs the same steps but with thresholds at machine
-epsilon (2.2e-16), one signal per Python call.
+selected so far. In float32 the correlations are only good to ~1e-7 of their
+size, so there it also stops once ``|α_k|`` has fallen to 1e-5 of the first
+pick's, and takes a pivot below 1e-6 as singular (``_PRECISION``). A zero signal
+has a zero code. scikit-learn's ``orthogonal_mp_gram`` runs the same steps but
+with thresholds at machine epsilon (2.2e-16), one signal per Python call.
 
 Parallelism: ``parallel=True`` spreads the signals over numba's threads. Numba's
 and OpenBLAS's thread pools both spin-wait after a call; on a machine with few
@@ -81,16 +83,22 @@ _CHUNK_VALUES = 1 << 22
 # the authors' ASCII dictionaries are far inside it; an unnormalised one is not.
 _NORM_TOL = 1e-4
 
-# The IEEE bits of a float, read as a signed integer with the sign bit cleared,
-# order like its absolute value. An integer max vectorises; numba's float
-# max-with-index does not (it ran one element per 1.5 cycles).
-_ABS_BITS = {
-    np.dtype(np.float32): (np.int32, np.int32(0x7FFF_FFFF)),
-    np.dtype(np.float64): (np.int64, np.int64(0x7FFF_FFFF_FFFF_FFFF)),
+# Per working precision: the integer type and mask of the atom pick (the IEEE
+# bits of a float, read as a signed integer with the sign bit cleared, order like
+# its absolute value: an integer max vectorises, numba's float max-with-index ran
+# one element per 1.5 cycles), and two stopping thresholds. float64 has the
+# authors' (α² < 1e-14, pivot ≤ 1e-14) alone. In float32, α carries rounding
+# noise of ~1e-7 of the signal's correlations, so a represented signal would
+# never reach α² < 1e-14 and would pick noise atoms: there the code also ends
+# when |α_k| ≤ 1e-5·|α_first| (the first pick's correlation), and the pivot
+# bound is 1e-6 (Gram entries rounded to float32 are off by ~6e-8).
+_PRECISION = {
+    np.dtype(np.float32): (np.int32, np.int32(0x7FFF_FFFF), 1e-5, 1e-6),
+    np.dtype(np.float64): (np.int64, np.int64(0x7FFF_FFFF_FFFF_FFFF), 0.0, _EPS),
 }
 
 
-@numba.njit(fastmath=True, boundscheck=False, inline="always")
+@numba.njit(boundscheck=False, inline="always")
 def _argmax_abs(bits: Any, mask: Any) -> int:  # pragma: no cover - compiled
     top = bits[0] & mask
     for j in range(1, bits.shape[0]):
@@ -101,7 +109,7 @@ def _argmax_abs(bits: Any, mask: Any) -> int:  # pragma: no cover - compiled
     return 0
 
 
-@numba.njit(fastmath=True, boundscheck=False, inline="always")
+@numba.njit(boundscheck=False, inline="always")
 def _append_direction(
     B: Any, n: int, g_k: Any, w: Any, inv_l: float, b_n: float, alpha: Any
 ) -> None:  # pragma: no cover - compiled
@@ -123,9 +131,19 @@ def _append_direction(
 
 @numba.njit(cache=True, boundscheck=False)
 def _omp_rows(
-    G: Any, DtX: Any, support: Any, coef: Any, start: int, stop: int, bits_of: Any, mask: Any
+    G: Any,
+    DtX: Any,
+    support: Any,
+    coef: Any,
+    start: int,
+    stop: int,
+    bits_of: Any,
+    mask: Any,
+    rel_stop: float,
+    pivot_eps: float,
 ) -> None:  # pragma: no cover - compiled
-    """Codes of signals ``start:stop``; ``bits_of`` is an empty array of the matching int type."""
+    """Codes of signals ``start:stop``; ``bits_of`` is an empty array of the matching int
+    type; ``rel_stop`` and ``pivot_eps`` are the precision's thresholds (``_PRECISION``)."""
     K = G.shape[0]
     T = support.shape[1]
     alpha = np.empty(K, dtype=DtX.dtype)
@@ -143,11 +161,14 @@ def _omp_rows(
         for j in range(K):
             alpha[j] = dtx[j]
         n = 0
+        floor = 0.0
         while n < T:
             k = _argmax_abs(bits, mask)
             a_k = np.float64(alpha[k])
-            if chosen[k] or a_k * a_k < _EPS:
+            if chosen[k] or a_k * a_k < _EPS or abs(a_k) <= floor:
                 break
+            if n == 0:
+                floor = rel_stop * abs(a_k)
             # L w = G_{I,k} by forward substitution, and wᵀb on the way.
             sumsq = 0.0
             wb = 0.0
@@ -159,7 +180,7 @@ def _omp_rows(
                 w[i] = acc
                 sumsq += acc * acc
                 wb += acc * b[i]
-            if 1.0 - sumsq <= _EPS:
+            if 1.0 - sumsq <= pivot_eps:
                 break
             for q in range(n):
                 L[n, q] = w[q]
@@ -188,25 +209,26 @@ def _omp_rows(
 
 @numba.njit(cache=True)
 def _omp_serial(
-    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any
+    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any, rel: float, pivot: float
 ) -> None:  # pragma: no cover
-    _omp_rows(G, DtX, support, coef, 0, DtX.shape[0], bits_of, mask)
+    _omp_rows(G, DtX, support, coef, 0, DtX.shape[0], bits_of, mask, rel, pivot)
 
 
 @numba.njit(parallel=True, cache=True)
 def _omp_parallel(
-    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any
+    G: Any, DtX: Any, support: Any, coef: Any, bits_of: Any, mask: Any, rel: float, pivot: float
 ) -> None:  # pragma: no cover
     N = DtX.shape[0]
     for blk in numba.prange((N + _BLOCK - 1) // _BLOCK):
-        _omp_rows(G, DtX, support, coef, blk * _BLOCK, min(N, (blk + 1) * _BLOCK), bits_of, mask)
+        start, stop = blk * _BLOCK, min(N, (blk + 1) * _BLOCK)
+        _omp_rows(G, DtX, support, coef, start, stop, bits_of, mask, rel, pivot)
 
 
 def _run_kernel(G: FloatArray, DtX: FloatArray, support: Any, coef: Any, parallel: bool) -> None:
     """Dispatch on the working dtype of ``DtX`` (``G`` must already have it)."""
-    int_type, mask = _ABS_BITS[DtX.dtype]
+    int_type, mask, rel_stop, pivot_eps = _PRECISION[DtX.dtype]
     kernel = _omp_parallel if parallel else _omp_serial
-    kernel(G, DtX, support, coef, np.empty(0, dtype=int_type), mask)
+    kernel(G, DtX, support, coef, np.empty(0, dtype=int_type), mask, rel_stop, pivot_eps)
 
 
 class SparseCodes(NamedTuple):

@@ -7,13 +7,22 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from app.settings import Settings
+from app import settings as settings_module
+from app.settings import Settings, usable_cpus
+
+
+@pytest.fixture
+def cpus(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """Three CPUs in the affinity mask; the returned path stands for cgroup's cpu.max."""
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 2, 5})
+    cpu_max = tmp_path / "cpu.max"
+    monkeypatch.setattr(settings_module, "CGROUP_CPU_MAX", cpu_max)
+    return cpu_max
 
 
 def test_feature_workers_default_to_the_cpus_the_server_may_use(
-    tmp_path: Path, clean_env: None, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, clean_env: None, monkeypatch: pytest.MonkeyPatch, cpus: Path
 ) -> None:
-    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 2, 5})
     assert Settings(data_dir=tmp_path).feature_processes == 3
     assert Settings(data_dir=tmp_path, feature_workers=1).feature_processes == 1
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(64)))
@@ -22,3 +31,27 @@ def test_feature_workers_default_to_the_cpus_the_server_may_use(
     assert Settings(data_dir=tmp_path).feature_processes == 4
     with pytest.raises(ValidationError, match="feature_workers"):
         Settings(data_dir=tmp_path, feature_workers=0)
+
+
+def test_a_container_cpu_quota_lowers_the_count(cpus: Path) -> None:
+    assert usable_cpus() == 3  # no cgroup file
+    cpus.write_text("max 100000\n")
+    assert usable_cpus() == 3
+    cpus.write_text("150000 100000\n")  # 1.5 CPUs: two processes can use them
+    assert usable_cpus() == 2
+    cpus.write_text("50000 100000\n")
+    assert usable_cpus() == 1
+    cpus.write_text("800000 100000\n")  # more quota than CPUs
+    assert usable_cpus() == 3
+    cpus.write_text("garbage\n")
+    assert usable_cpus() == 3
+
+
+def test_without_an_affinity_mask_the_cpu_count_is_used(
+    monkeypatch: pytest.MonkeyPatch, cpus: Path
+) -> None:
+    monkeypatch.delattr("os.sched_getaffinity")
+    monkeypatch.setattr("os.cpu_count", lambda: 6)
+    assert usable_cpus() == 6
+    monkeypatch.setattr("os.cpu_count", lambda: None)
+    assert usable_cpus() == 1

@@ -156,6 +156,19 @@ def test_float32_working_precision_picks_the_float64_atoms(
     )
 
 
+def test_float32_stops_once_the_signal_is_represented(rng: np.random.Generator) -> None:
+    # In float32 the residual correlations never fall below 1e-7 (α² < 1e-14 would not
+    # end the code): the relative floor must, or noise atoms get picked.
+    D = unit_dictionary(rng, 25, 75)
+    X = np.stack([200.0 * D[:, 3] + 150.0 * D[:, 10], 0.002 * D[:, 7] - 0.001 * D[:, 60]])
+    G = (D.T @ D).astype(np.float32)
+    codes = omp_gram(G, (X @ D).astype(np.float32), 5)
+    np.testing.assert_array_equal(np.sort(codes.support[:, :2]), [[3, 10], [7, 60]])
+    np.testing.assert_array_equal(codes.support[:, 2:], -1)
+    np.testing.assert_allclose(codes.coef[0, :2], [200.0, 150.0], rtol=1e-5)
+    np.testing.assert_allclose(codes.coef[1, :2], [0.002, -0.001], rtol=1e-4)
+
+
 def test_ties_go_to_the_first_atom_of_largest_magnitude() -> None:
     # |α| = (1, 3, −3, 2): atoms 1 and 2 tie; the first wins (scikit-learn's argmax of |α|).
     D = np.eye(4)
