@@ -108,9 +108,10 @@ def _dense_pipeline(image: np.ndarray, d: ChannelDictionary, dtype: type) -> np.
     return f / np.linalg.norm(f)
 
 
-@pytest.mark.parametrize("shape", [(40, 44), (47, 53, 3)])
+@pytest.mark.parametrize("shape", [(40, 44), (47, 53, 3), (21, 22)])
 def test_fused_pooling_equals_dense_codes_then_pooling(shape: tuple[int, ...]) -> None:
-    # Sides that are not multiples of 4 and pyramid cells of unequal size.
+    # Sides that are not multiples of 4, pyramid cells of unequal size, and (21, 22):
+    # a 1 × 1 layer-2 map, where most pyramid cells stay empty.
     rng = np.random.default_rng(3)
     c = shape[2] if len(shape) == 3 else 1
     d = ChannelDictionary(unit_columns(rng, 25 * c, 12), unit_columns(rng, 16 * 12, 20))
