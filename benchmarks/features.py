@@ -57,13 +57,13 @@ def _objects(kind: str, n: int, seed: int, size: int) -> list[Any]:
 _STATE: dict[str, Any] = {}
 
 
-def _init(dict_path: str) -> None:
+def _init(dict_path: str, resolution: float) -> None:
     import numba
     from threadpoolctl import threadpool_limits
 
     numba.set_num_threads(1)
     _STATE["limits"] = threadpool_limits(1)
-    _STATE["fx"] = FeatureExtractor(HMPDictionaries.load(dict_path))
+    _STATE["fx"] = FeatureExtractor(HMPDictionaries.load(dict_path), resolution_deg=resolution)
 
 
 def _run(job: tuple[str, list[Any]]) -> tuple[float, dict[str, float], int, float]:
@@ -91,6 +91,9 @@ def main() -> None:
     p.add_argument("--kind", choices=("rgbd", "lidar"), default="rgbd")
     p.add_argument("--n", type=int, default=60, help="crops per worker")
     p.add_argument("--size", type=int, default=100, help="side of the RGB-D crops (pixels)")
+    p.add_argument(
+        "--resolution", type=float, default=0.2, help="LiDAR range-image degrees per pixel"
+    )
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dictionaries", type=Path)
@@ -110,7 +113,7 @@ def main() -> None:
     ]
     ctx = get_context("spawn")
     with ProcessPoolExecutor(
-        args.workers, mp_context=ctx, initializer=_init, initargs=(str(dict_path),)
+        args.workers, mp_context=ctx, initializer=_init, initargs=(str(dict_path), args.resolution)
     ) as pool:
         start = time.perf_counter()
         results = list(pool.map(_run, jobs))
@@ -123,6 +126,7 @@ def main() -> None:
     report = {
         "kind": args.kind,
         "size": args.size if args.kind == "rgbd" else None,
+        "resolution_deg": args.resolution if args.kind == "lidar" else None,
         "workers": args.workers,
         "crops": total,
         "crops_per_s": total / slowest,
