@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Path, Request
 from starlette.requests import HTTPConnection
@@ -30,6 +30,7 @@ __all__ = [
     "Supervisor",
     "authenticate",
     "get_services",
+    "sign_in_check",
 ]
 
 SESSION_COOKIE = "oscl_session"
@@ -92,6 +93,10 @@ def authenticate(conn: HTTPConnection, method: str) -> Principal:
     raise AuthError("sign in: send X-API-Key (robots) or Authorization: Bearer (supervisors)")
 
 
+# The dependencies made by require(): a route that uses one is for signed-in callers.
+_SIGN_IN: set[Callable[..., Any]] = set()
+
+
 def require(*roles: str) -> Callable[[Request], Principal]:
     def dependency(request: Request) -> Principal:
         principal = authenticate(request, request.method)
@@ -101,7 +106,26 @@ def require(*roles: str) -> Callable[[Request], Principal]:
             )
         return principal
 
+    _SIGN_IN.add(dependency)
     return dependency
+
+
+def sign_in_check(conn: HTTPConnection) -> Callable[[Request], Principal] | None:
+    """The :func:`require` dependency of the route this request matched, if it has one.
+
+    For the error handlers: FastAPI decodes a declared body before it runs the
+    route's dependencies, so without this check a body it cannot parse would get
+    a 400/422 before the caller's credentials and role are looked at.
+    """
+    dependant = getattr(conn.scope.get("route"), "dependant", None)
+    stack = [dependant] if dependant is not None else []
+    while stack:
+        d = stack.pop()
+        if d.call in _SIGN_IN:
+            check: Callable[[Request], Principal] = d.call
+            return check
+        stack.extend(d.dependencies)
+    return None
 
 
 SignedIn = Annotated[Principal, Depends(require("admin", "supervisor", "robot"))]

@@ -12,10 +12,13 @@ import threading
 import time
 
 from fastapi import FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from oscl_core.exceptions import (
     InvalidInputError,
@@ -35,6 +38,7 @@ from ..errors import (
     ServiceError,
     Unavailable,
 )
+from .deps import sign_in_check
 
 __all__ = ["install_error_handlers", "status_of"]
 
@@ -76,9 +80,28 @@ def install_error_handlers(app: FastAPI) -> None:
             headers = {"Retry-After": str(getattr(exc, "retry_after", 60))}
         return JSONResponse({"detail": str(exc)}, status_code=code, headers=headers)
 
+    async def refused_caller(request: Request) -> JSONResponse | None:
+        """The 401/403 a protected route owes this caller, or None if it is let in.
+
+        Checked before reporting a body FastAPI could not decode (see
+        :func:`deps.sign_in_check`): a caller who may not use the route learns
+        nothing of its request schema, and gets the same answer whatever it sent.
+        """
+        check = sign_in_check(request)
+        if check is None:
+            return None
+        try:
+            await run_in_threadpool(check, request)  # may read the store
+        except (AuthError, Forbidden) as refused:
+            return await handle(request, refused)
+        return None
+
     async def invalid(request: Request, exc: Exception) -> JSONResponse:
         # Without the offending input: it may be huge, or NaN (not representable in JSON).
         assert isinstance(exc, RequestValidationError)
+        refused = await refused_caller(request)
+        if refused is not None:
+            return refused
         errors = [
             {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
             for e in exc.errors()
@@ -111,7 +134,17 @@ def install_error_handlers(app: FastAPI) -> None:
             headers={"Retry-After": str(fault.retry_after)},
         )
 
+    async def http_error(request: Request, exc: Exception) -> Response:
+        # FastAPI's 400 for a body it cannot read (a broken form) comes this way.
+        assert isinstance(exc, StarletteHTTPException)
+        if exc.status_code == 400:
+            refused = await refused_caller(request)
+            if refused is not None:
+                return refused
+        return await http_exception_handler(request, exc)
+
     app.add_exception_handler(RequestValidationError, invalid)
+    app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(DBAPIError, store_fault)
     app.add_exception_handler(PoolTimeout, store_fault)
     app.add_exception_handler(ServiceError, handle)

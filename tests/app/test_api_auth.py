@@ -102,6 +102,42 @@ def test_every_route_needs_credentials(svc: Service) -> None:
     assert svc.client.get("/healthz").json()["status"] == "ok"
 
 
+BROKEN_BODIES = [
+    ("application/json", b"{"),  # FastAPI decodes a body before the route's dependencies: 422
+    ("application/json", b"\xff\xfe"),
+    ("application/json", b"\x80{}"),  # not UTF-8: FastAPI's own 400
+]
+
+
+@pytest.mark.parametrize(("content_type", "raw"), BROKEN_BODIES)
+def test_credentials_and_role_come_before_an_undecodable_body(
+    svc: Service, robot: dict[str, str], content_type: str, raw: bytes
+) -> None:
+    """A caller who may not use a route gets its 401/403 whatever body it sent: nothing
+    of the route's schema before sign-in; only a caller let in hears about the body."""
+    posting = [(m, p) for m, p, body, _ in ROUTES if m == "post" and body is not None]
+    for method, path in posting:
+        for headers in ({}, {"X-API-Key": "not-a-key"}):
+            r = svc.client.request(
+                method.upper(), path, content=raw, headers={**headers, "Content-Type": content_type}
+            )
+            assert r.status_code == 401, (path, headers, r.status_code, r.text)
+            assert r.headers["www-authenticate"] == "Bearer"
+    refused = svc.client.post(
+        "/api/v1/queries/1/answer", content=raw, headers={**robot, "Content-Type": content_type}
+    )
+    assert refused.status_code == 403, refused.text
+    assert "signed in as robot" in refused.json()["detail"]
+    let_in = svc.client.post(
+        "/api/v1/objects", content=raw, headers={**robot, "Content-Type": content_type}
+    )
+    assert let_in.status_code in (400, 422), let_in.text
+    # sign-in itself is public: its broken body is reported as such
+    form = {"Content-Type": content_type}
+    token = svc.client.post("/api/v1/auth/token", content=raw, headers=form)
+    assert token.status_code in (400, 422), token.text
+
+
 def test_roles_admit_exactly_their_routes(
     svc: Service, robot: dict[str, str], sup: dict[str, str], admin: dict[str, str]
 ) -> None:

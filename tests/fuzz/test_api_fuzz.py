@@ -217,13 +217,6 @@ def test_signed_in(case: Any, fuzz_service: FuzzService) -> None:
     TALLY.finished.add(f"signed-in {label}")
 
 
-def _unparsable_body(response: httpx.Response) -> bool:
-    detail = response.json()["detail"]
-    if response.status_code == 400:
-        return bool(detail == "There was an error parsing the body")
-    return response.status_code == 422 and {e["type"] for e in detail} == {"json_invalid"}
-
-
 @SCHEMA.parametrize()
 @settings(FUZZ, max_examples=15)
 def test_anonymous(case: Any, fuzz_service: FuzzService) -> None:
@@ -231,11 +224,11 @@ def test_anonymous(case: Any, fuzz_service: FuzzService) -> None:
     response = _exercise(fuzz_service, case, {}, "anonymous")
     if label not in PUBLIC:
         status = response.status_code
-        # FastAPI reads and decodes a declared body before the route's dependencies (our
-        # auth) run, so a body it cannot parse at all is a 400 or a 422 ``json_invalid``
-        # even without credentials; any other answer to a protected operation is a 401
-        # (or a 404/405 when the generated path no longer matches the route).
-        assert status in (401, 404, 405) or _unparsable_body(response), (
+        # Whatever the body (even one FastAPI cannot decode, which it reports before
+        # the route's dependencies run: app/api/errors.py checks the caller first), a
+        # protected operation says 401 (or 404/405 when the generated path no longer
+        # matches the route).
+        assert status in (401, 404, 405), (
             f"{label} without credentials: {status} {response.text[:300]}"
         )
     TALLY.finished.add(f"anonymous {label}")
