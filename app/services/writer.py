@@ -825,7 +825,10 @@ class Writer:
             self._event(ws, st, "query.reopened", self._public_query(st, aq))
         elif label is None:
             st.answered_query.pop(v, None)
-        self._changed_labels(ws, st, changes, "undo" if label is None else "relabel", None, user_id)
+        # A correction names the query whose answer it changed, so the log says so too.
+        corrected = st.answered_query.get(v) if label is not None else None
+        cause = "undo" if label is None else "relabel"
+        self._changed_labels(ws, st, changes, cause, corrected, user_id)
         if is_center:
             if label is None:
                 self._resuggest_from(ws, st, v)

@@ -4,7 +4,9 @@ One ``oscl serve`` is killed with SIGKILL ``OSCL_CRASH_KILLS`` times (20 by defa
 and restarted on the same store after each kill. Between two kills three robots post
 (two on a 16-dimensional stream, one on an 8-dimensional stream, alternating single
 objects and small batches) and two supervisors lease queries with
-``POST /queries/next`` and answer them with the center's ground truth. Both streams
+``POST /queries/next`` and answer them with the center's ground truth; now and then
+a supervisor corrects the answer just given (``POST /objects/{id}/label``) or
+withdraws it (``DELETE``, which puts a center's question back in the queue). Both streams
 first get 200 objects, unanswered, so that the kills come where the clusterer starts
 dissolving centers (withdrawing their queries) and the supervisors find a queue. A
 kill comes after a random number of acknowledgements, after a random number of
@@ -20,7 +22,9 @@ that never reached it). After every restart:
   holes, a request cut off by the kill is stored whole or not at all (a batch is
   all or nothing), and nothing else is stored — neither then nor later;
 * every acknowledged answer is there: the query answered with that label by that
-  supervisor, its center human-labelled, the center's members labelled from it;
+  supervisor (a correction's label, if one was acknowledged), its center
+  human-labelled, the center's members labelled from it; an acknowledged
+  withdrawal is kept (the object has no human label, unless answered again);
   an acknowledged lease is still held, and a supervisor holds at most one;
 * the event log has ids 1..N, still starts with the log replayed after the
   previous restart, and holds everything the WebSocket watcher was pushed before
@@ -85,6 +89,9 @@ STREAMS = {"default": (16, "class", 6), "belt": (8, "belt", 5)}
 ROBOTS = ("default", "default", "belt")
 BATCHING = {2}  # robots that also post batches of 2–4 objects
 BUDGET = (4, 14)  # objects one robot posts between two kills, at least and at most
+# After an acknowledged answer a supervisor corrects it with this chance, and withdraws
+# it with this chance.
+CORRECT_P = 0.15
 # Before the first kill each stream gets this many objects, unanswered: the clusterer
 # starts dissolving centers at about 210 (so kills meet withdrawn queries), and the
 # supervisors find a queue.
@@ -132,6 +139,8 @@ class Ledger:
     answers_cut: dict[int, tuple[str, str]] = field(default_factory=dict)
     changed: dict[int, int] = field(default_factory=dict)  # query → labels its answer changed
     withdrawn: set[int] = field(default_factory=set)  # a 409 said so
+    undone: dict[int, int] = field(default_factory=dict)  # query → its object, answer withdrawn
+    uncertain: set[int] = field(default_factory=set)  # a correction or withdrawal was cut off
     query_ids: set[int] = field(default_factory=set)  # named by some response
     lease: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(SUPERVISORS))
     lease_unknown: set[str] = field(default_factory=set)
@@ -184,7 +193,11 @@ class Life:
             for k in range(len(ROBOTS))
         ]
         threads += [
-            threading.Thread(target=self._guarded, args=(self._supervisor, n)) for n in SUPERVISORS
+            threading.Thread(
+                target=self._guarded,
+                args=(self._supervisor, n, random.Random(self.rng.getrandbits(64))),
+            )
+            for n in SUPERVISORS
         ]
         mode = self.rng.choice(("acks", "answers", "delay"))
         if mode == "delay":
@@ -278,7 +291,7 @@ class Life:
         return True
 
     # ------------------------------------------------------- supervisors
-    def _supervisor(self, name: str) -> None:
+    def _supervisor(self, name: str, rng: random.Random) -> None:
         led = self.ledger
         with self.server.client({"Authorization": f"Bearer {self.tokens[name]}"}) as c:
             while True:
@@ -317,18 +330,24 @@ class Life:
                 except httpx.TransportError:
                     with self.cond:
                         led.answers_cut[q["id"]] = (label, name)
+                        led.undone.pop(q["id"], None)
+                        led.changed.pop(q["id"], None)
                         led.lease_unknown.add(name)
                     return
+                answered = False
                 with self.cond:
                     if r.status_code == 200:
                         got = r.json()
                         if (got["query"]["status"], got["query"]["answer"]) != ("answered", label):
                             return self._error(f"answered {q['id']} with {label!r}: {got}")
                         led.answers[q["id"]] = (label, name)
+                        led.undone.pop(q["id"], None)
+                        led.uncertain.discard(q["id"])  # this answer is the state now
                         led.changed[q["id"]] = got["changed"]
                         self.acked_answers.append(q["id"])
                         self.answers += 1
                         self.acks += 1
+                        answered = True
                     elif r.status_code == 409 and "withdrawn" in r.json()["detail"]:
                         # An insertion dissolved the center between the lease and the answer.
                         led.withdrawn.add(q["id"])
@@ -336,6 +355,52 @@ class Life:
                         return self._error(f"answer {q['id']}: {r.status_code} {r.text}")
                     led.lease[name] = None
                     self.cond.notify_all()
+                if answered and not self._correct(c, q, label, name, rng):
+                    return
+
+    def _correct(
+        self, c: httpx.Client, q: dict[str, Any], label: str, name: str, rng: random.Random
+    ) -> bool:
+        """Maybe correct or withdraw the answer just given; False once the server is gone."""
+        roll = rng.random()
+        if roll >= 2 * CORRECT_P:
+            return True
+        led, qid, oid = self.ledger, q["id"], q["object_id"]
+        undo = roll < CORRECT_P
+        fixed = f"{label}-fixed"
+        try:
+            if undo:
+                r = c.delete(f"{OBJECTS}/{oid}/label")
+            else:
+                r = c.post(f"{OBJECTS}/{oid}/label", json={"label": fixed})
+        except httpx.ConnectError:
+            return False
+        except httpx.TransportError:  # applied or not: this query's label is unknown now
+            with self.cond:
+                led.answers.pop(qid, None)
+                led.undone.pop(qid, None)
+                led.uncertain.add(qid)
+            return False
+        with self.cond:
+            if r.status_code != 200:
+                self._error_locked(
+                    f"{'undo' if undo else 'relabel'} {oid}: {r.status_code} {r.text}"
+                )
+                return False
+            if qid not in led.uncertain:
+                if undo:
+                    led.answers.pop(qid, None)
+                    led.undone[qid] = oid
+                else:  # the query keeps its answerer, with the new label
+                    led.answers[qid] = (fixed, name)
+            led.counts["undo" if undo else "relabel"] += 1
+            self.acks += 1
+            self.cond.notify_all()
+        return True
+
+    def _error_locked(self, text: str) -> None:
+        self.errors.append(text)
+        self.cond.notify_all()
 
     def _error(self, text: str) -> None:
         with self.cond:
@@ -354,6 +419,7 @@ class Folded:
     object_asked: dict[int, int] = field(default_factory=dict)  # a query about it
     query_touched: dict[int, int] = field(default_factory=dict)
     answered: Counter[int] = field(default_factory=Counter)
+    reopened: Counter[int] = field(default_factory=Counter)
     label_changes: dict[int, int] = field(default_factory=dict)  # query → changes on answer
 
 
@@ -385,6 +451,11 @@ def fold(events: list[dict[str, Any]]) -> Folded:
                 f.object_touched[c["object_id"]] = eid
             if d["cause"] == "answer":
                 f.label_changes[d["query_id"]] = len(d["changes"])
+            elif d["cause"] == "relabel" and d["query_id"] is not None:
+                q = qs[d["query_id"]]  # a correction of that query's answer
+                (fixed,) = (c["label"] for c in d["changes"] if c["object_id"] == q["object_id"])
+                q["answer"] = fixed
+                f.query_touched[d["query_id"]] = eid
         elif kind in ("query.created", "query.reopened"):
             was = qs.get(d["id"])
             assert (was is None) == (kind == "query.created"), (eid, kind, was)
@@ -398,6 +469,8 @@ def fold(events: list[dict[str, Any]]) -> Folded:
             }
             if kind == "query.created":
                 objs[d["object_id"]]["query_id"] = d["id"]
+            else:
+                f.reopened[d["id"]] += 1
             f.query_touched[d["id"]] = f.object_asked[d["object_id"]] = eid
         elif kind in ("query.answered", "query.withdrawn"):
             q = qs[d["query_id"]]
@@ -557,17 +630,19 @@ def check_restarted(
             assert live == [o["query_id"]], f"center {o['id']}: queries {mine}"
         else:
             assert all(q["status"] != "pending" for q in mine), f"satellite {o['id']}: {mine}"
-    assert all(n == 1 for n in f.answered.values())
+    assert all(n <= 1 + f.reopened[qid] for qid, n in f.answered.items()), "answered twice"
 
     # Answers: acknowledged ones are there with their labels; cut-off ones resolve.
     for qid, (label, who) in led.answers_cut.items():
         q = queries[qid]
-        if q["status"] == "answered":
+        if q["status"] == "answered" and qid not in led.uncertain:
             assert (q["answer"], q["answered_by"]) == (label, who), q
             led.answers[qid] = (label, who)
             led.counts["cut answers stored"] += 1
         led.counts["cut answers"] += 1
     led.answers_cut.clear()
+    for qid, oid in led.undone.items():  # withdrawn answers stay withdrawn
+        assert by_id[oid]["label_source"] != "human", (queries[qid], by_id[oid])
     members: defaultdict[int, list[dict[str, Any]]] = defaultdict(list)
     for o in objs:
         members[o["cluster"]].append(o)
@@ -583,7 +658,8 @@ def check_restarted(
                     label,
                 ), (q, m)
     for qid in life.acked_answers:
-        assert f.label_changes[qid] == led.changed[qid], qid
+        if qid in led.changed:  # not if a later answer to it was cut off
+            assert f.label_changes[qid] == led.changed[qid], qid
     for qid in led.withdrawn:
         assert queries[qid]["status"] == "withdrawn", queries[qid]
 
@@ -709,3 +785,6 @@ def test_random_sigkills_lose_nothing_acknowledged(live: Live) -> None:
     assert server.starts == kills + 2
     assert led.answers
     assert led.counts["cut stored"] + led.counts["cut lost"] > 0
+    assert led.counts["relabel"] > 0, dict(led.counts)
+    assert led.counts["undo"] > 0, dict(led.counts)
+    assert kinds["query.reopened"] > 0, "no withdrawn answer put a question back"
