@@ -235,8 +235,12 @@ class LiveServer:
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def start(self) -> None:
-        """Start on the previous port (restarts keep the address), else a free one."""
+    def start(self, wait: bool = True) -> None:
+        """Start on the previous port (restarts keep the address), else a free one.
+
+        ``wait=False`` returns as soon as the process exists (to kill it during its
+        start-up); otherwise this waits until ``/healthz`` answers.
+        """
         assert not self.running, "already running"
         for attempt in range(3):
             if self.port is None or attempt > 0:
@@ -263,6 +267,8 @@ class LiveServer:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                 )
+            if not wait:
+                return
             try:
                 self._wait_healthy()
                 return

@@ -1,7 +1,8 @@
 """Many SIGKILLs at random moments while robots post and supervisors answer.
 
 One ``oscl serve`` is killed with SIGKILL ``OSCL_CRASH_KILLS`` times (20 by default)
-and restarted on the same store after each kill. Between two kills three robots post
+and restarted on the same store after each kill; about one restart in four is itself
+killed at a random moment of its start-up, and started again. Between two kills three robots post
 (two on a 16-dimensional stream, one on an 8-dimensional stream, alternating single
 objects and small batches) and two supervisors lease queries with
 ``POST /queries/next`` and answer them with the center's ground truth; now and then
@@ -92,6 +93,10 @@ BUDGET = (4, 14)  # objects one robot posts between two kills, at least and at m
 # After an acknowledged answer a supervisor corrects it with this chance, and withdraws
 # it with this chance.
 CORRECT_P = 0.15
+# After a kill, the restart is itself killed with this chance, at a random moment of
+# its start-up (imports, migrations, the store check's write, the graph load: ~3 s).
+STARTUP_KILL_P = 0.25
+STARTUP_KILL_S = (0.0, 3.0)
 # Before the first kill each stream gets this many objects, unanswered: the clusterer
 # starts dissolving centers at about 210 (so kills meet withdrawn queries), and the
 # supervisors find a queue.
@@ -746,6 +751,7 @@ def test_random_sigkills_lose_nothing_acknowledged(live: Live) -> None:
     pools = _pools(rng, kills)
     reference = Reference()
     plans: list[str] = []
+    startup_kills = 0
     try:
         for _ in range(kills):
             life = Life(server, key, tokens, led, pools, rng)
@@ -753,6 +759,13 @@ def test_random_sigkills_lose_nothing_acknowledged(live: Live) -> None:
                 plans.append(life.run())
                 assert watcher.closed.wait(WAIT_S), "the WebSocket outlived the server"
                 pushed = [*watcher.replayed, *watcher.events]
+            if rng.random() < STARTUP_KILL_P:
+                delay = rng.uniform(*STARTUP_KILL_S)
+                server.start(wait=False)
+                time.sleep(delay)
+                server.kill9()
+                startup_kills += 1
+                plans[-1] += f", then {delay:.2f} s into the restart"
             server.start()
             sup = server.client({"Authorization": f"Bearer {tokens['sup']}"})
             check_restarted(server, sup, key, led, life, pushed, reference)
@@ -779,10 +792,11 @@ def test_random_sigkills_lose_nothing_acknowledged(live: Live) -> None:
     print(
         f"crash harness: {kills} kills ({'; '.join(plans)}); {len(led.stored)} objects, "
         f"{len(led.answers)} answers, {len(events)} events, {dissolved} centers dissolved, "
-        f"{kinds['query.withdrawn']} queries withdrawn; {dict(led.counts)}"
+        f"{kinds['query.withdrawn']} queries withdrawn; {startup_kills} kills during a "
+        f"restart; {dict(led.counts)}"
     )
     # The harness did what it is for: answers happened, and kills cut requests off.
-    assert server.starts == kills + 2
+    assert server.starts == kills + startup_kills + 2
     assert led.answers
     assert led.counts["cut stored"] + led.counts["cut lost"] > 0
     assert led.counts["relabel"] > 0, dict(led.counts)
