@@ -3,7 +3,7 @@
 A dataset is an ``.npz`` of feature vectors (``X``, ``y``), a Washington RGB-D
 Object tree or a folder of KITTI object crops with an ``index.csv`` (DESIGN.md);
 each object becomes one ``ObjectCreate`` payload (``features``, ``rgb`` +
-``depth`` PNGs, or ``points``) carrying its ground truth and a ``source_ref``
+``depth`` PNGs, or ``points_f32``) carrying its ground truth and a ``source_ref``
 the robot can recognise it by. Objects are read lazily and posted in batches
 (``POST /api/v1/objects/batch``; one at a time with ``batch=1``).
 
@@ -215,6 +215,15 @@ def _rgbd_payload(
     return payload
 
 
+def _points_payload(points: NDArray[np.floating[Any]]) -> dict[str, Any]:
+    # float32 bytes: exact, a third of the JSON size, and no number parsing on the server
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    return {
+        "points_f32": base64.b64encode(pts.tobytes()).decode("ascii"),
+        "point_fields": int(pts.shape[1]),
+    }
+
+
 def _features_items(path: Path) -> tuple[int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
     from oscl_core.datasets import load_dataset
 
@@ -248,7 +257,7 @@ def _folder_items(
                 yield Path(obj.source).name, obj.label, payload
             else:
                 ref = f"{obj.frame}/{obj.track_id}"
-                yield ref, obj.label, {"points": obj.points.tolist()}
+                yield ref, obj.label, _points_payload(obj.points)
 
     return folder.kind, len(folder), items()
 

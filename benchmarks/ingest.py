@@ -6,7 +6,8 @@
 Starts ``oscl serve`` (SQLite, default dictionaries) once per ``--feature-workers``
 value, and ``--robots`` closed-loop robots post ``--n`` objects one per request:
 100 × 100 synthetic RGB-D crops as base64 PNGs (8-bit RGB, 16-bit depth in mm), or
-the KITTI drive-0001 crops' points (synthetic boxes without ``../shared/data``).
+the KITTI drive-0001 crops' points (synthetic boxes without ``../shared/data``) as
+``points_f32`` (``--points json``: as JSON numbers).
 The server decodes them, computes the HMP feature in its worker processes
 (42,000 or 21,000 dims), inserts and acknowledges. Reported: objects/s end to end,
 acknowledgement latency, and the server's CPU seconds per object (all its
@@ -55,7 +56,7 @@ def _png(array: np.ndarray) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def bodies(kind: str, n: int, seed: int) -> list[bytes]:
+def bodies(kind: str, n: int, seed: int, encoding: str = "f32") -> list[bytes]:
     """The request bodies, encoded before any clock starts."""
     docs: list[dict[str, Any]] = []
     if kind == "rgbd":
@@ -74,8 +75,12 @@ def bodies(kind: str, n: int, seed: int) -> list[bytes]:
                 pts[:, 0] = rng.uniform(10, 40)
                 crops.append(pts.astype(np.float32))
         for i in range(n):
-            pts = crops[i % len(crops)][:, :3].astype(np.float64)
-            docs.append({"points": np.round(pts, 4).tolist()})
+            pts = crops[i % len(crops)][:, :3].astype("<f4")
+            if encoding == "f32":
+                raw = base64.b64encode(pts.tobytes()).decode()
+                docs.append({"points_f32": raw, "point_fields": 3})
+            else:
+                docs.append({"points": pts.tolist()})
     return [encode({**doc, "stream": kind}) for doc in docs]
 
 
@@ -106,8 +111,8 @@ async def robots(server: Any, work: list[bytes], n_robots: int) -> dict[str, Any
 
 
 def run(kind: str, workers: int, args: argparse.Namespace) -> dict[str, Any]:
-    work = bodies(kind, args.n, args.seed)
-    warm = bodies(kind, WARM_UP * workers, args.seed + 1)
+    work = bodies(kind, args.n, args.seed, args.points)
+    warm = bodies(kind, WARM_UP * workers, args.seed + 1, args.points)
     env = {"OSCL_FEATURE_WORKERS": str(workers)}
     with start_server(env=env, startup_timeout=args.startup_timeout) as server:
         assert server.process is not None
@@ -119,6 +124,7 @@ def run(kind: str, workers: int, args: argparse.Namespace) -> dict[str, Any]:
     lat = latency_stats(done["latencies"])
     return {
         "kind": kind,
+        "points": args.points if kind == "lidar" else None,
         "feature_workers": workers,
         "robots": args.robots,
         "objects": done["counts"].objects,
@@ -135,6 +141,12 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--kind", choices=("rgbd", "lidar"), default="rgbd")
+    p.add_argument(
+        "--points",
+        choices=("f32", "json"),
+        default="f32",
+        help="LiDAR payload: points_f32 (base64 float32, default) or points (JSON numbers)",
+    )
     p.add_argument("--n", type=int, default=300, help="objects per run (default 300)")
     p.add_argument("--robots", type=int, default=4, help="concurrent robots (default 4)")
     p.add_argument("--feature-workers", type=int, nargs="+", default=[1, 2])
@@ -149,7 +161,8 @@ def main() -> None:
             reports.append(r)
             a = r["ack_ms"]
             print(
-                f"{r['kind']}, {workers} feature worker(s), {r['robots']} robots: "
+                f"{r['kind']}{'' if r['points'] is None else ' (' + r['points'] + ')'}, "
+                f"{workers} feature worker(s), {r['robots']} robots: "
                 f"{r['objects']} objects, {r['objects_per_s']:.1f}/s; ack p50 {a['p50_ms']:.0f} "
                 f"/ p99 {a['p99_ms']:.0f} / max {a['max_ms']:.0f} ms; server CPU "
                 f"{r['server_cpu_ms_per_object']:.0f} ms/object; {r['request_kib']:.0f} KiB "

@@ -40,7 +40,7 @@ class _Strict(BaseModel):
 
 class ObjectCreate(_Strict):
     """One segmented object: exactly one of ``features`` (or ``features_f32``), ``rgb`` +
-    ``depth``, ``points``."""
+    ``depth``, ``points`` (or ``points_f32``)."""
 
     features: list[FiniteFloat] | None = Field(None, min_length=1)
     features_f32: Base64 | None = Field(
@@ -59,6 +59,16 @@ class ObjectCreate(_Strict):
     points: list[list[FiniteFloat]] | None = Field(
         None, min_length=1, description="n × 3 (x, y, z) or n × 4 (x, y, z, intensity)"
     )
+    points_f32: Base64 | None = Field(
+        None,
+        description=(
+            "the point cloud as base64 of little-endian float32 values, row by row "
+            "(x, y, z[, intensity]): exact, a third of the JSON size, no number parsing"
+        ),
+    )
+    point_fields: Literal[3, 4] = Field(
+        3, description="values per point in 'points_f32': 3 (x, y, z) or 4 (+ intensity)"
+    )
     stream: StreamName = "default"
     source_ref: Ref | None = Field(None, description="the robot's own id for the object")
     ground_truth: Ref | None = Field(None, description="kept for evaluation, never learned from")
@@ -72,15 +82,18 @@ class ObjectCreate(_Strict):
                 ("features_f32", self.features_f32 is not None),
                 ("rgb/depth", self.rgb is not None or self.depth is not None),
                 ("points", self.points is not None),
+                ("points_f32", self.points_f32 is not None),
             )
             if given
         ]
         if len(kinds) != 1:
             raise ValueError(
                 "send exactly one payload: 'features', 'features_f32', 'rgb' + 'depth', "
-                "or 'points' "
+                "'points' or 'points_f32' "
                 f"(got {', '.join(kinds) if kinds else 'none'})"
             )
+        if "point_fields" in self.model_fields_set and kinds[0] != "points_f32":
+            raise ValueError("'point_fields' belongs to 'points_f32'")
         if kinds[0] == "rgb/depth" and (self.rgb is None or self.depth is None):
             raise ValueError("an RGB-D crop needs both 'rgb' and 'depth'")
         if (self.mask is not None or self.loc is not None) and kinds[0] != "rgb/depth":
@@ -95,7 +108,9 @@ class ObjectCreate(_Strict):
     def kind(self) -> Literal["features", "rgbd", "points"]:
         if self.features is not None or self.features_f32 is not None:
             return "features"
-        return "points" if self.points is not None else "rgbd"
+        if self.points is not None or self.points_f32 is not None:
+            return "points"
+        return "rgbd"
 
 
 class ObjectBatchCreate(_Strict):

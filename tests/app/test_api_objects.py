@@ -386,6 +386,70 @@ def test_point_clouds_are_accepted(featured: Service, width: int) -> None:
     np.testing.assert_array_equal(back, pts)
 
 
+def test_points_f32_is_the_same_cloud_as_json_numbers(featured: Service) -> None:
+    robot = featured.robot("lidar-f32")
+    rng = np.random.default_rng(9)
+    clouds = [
+        np.c_[
+            rng.uniform(8, 12, n), rng.uniform(-1, 1, n), rng.uniform(-0.5, 1, n), rng.random(n)
+        ].astype(np.float32)
+        for n in (120, 300, 80, 200)
+    ]
+    acks = {}
+    for name, encode in (
+        ("json", lambda pts: {"points": pts.tolist()}),
+        ("f32", lambda pts: {"points_f32": b64(pts.astype("<f4").tobytes()), "point_fields": 4}),
+    ):
+        acks[name] = []
+        for pts in clouds:
+            r = featured.client.post(
+                "/api/v1/objects", json={**encode(pts), "stream": f"pts-{name}"}, headers=robot
+            )
+            assert r.status_code == 201, r.text
+            acks[name].append(r.json())
+    assert [a["kind"] for a in acks["f32"]] == ["points"] * len(clouds)
+    fields = ("vertex", "role")
+    assert [[a[k] for k in fields] for a in acks["f32"]] == [
+        [a[k] for k in fields] for a in acks["json"]
+    ]
+    snap = {n: featured.state.writer.snapshot(f"pts-{n}") for n in ("json", "f32")}
+    # the stored similarities come from the features: equal bits, equal features
+    assert np.array_equal(snap["f32"]["stored"], snap["json"]["stored"], equal_nan=True)
+    stored = featured.client.get(
+        f"/api/v1/objects/{acks['f32'][1]['id']}/media/points", headers=robot
+    )
+    np.testing.assert_array_equal(np.load(io.BytesIO(stored.content)), clouds[1])
+    xyz = b64(clouds[0][:, :3].astype("<f4").tobytes())  # point_fields defaults to 3
+    r = featured.client.post(
+        "/api/v1/objects", json={"points_f32": xyz, "stream": "pts-xyz"}, headers=robot
+    )
+    assert r.status_code == 201, r.text
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "says"),
+    [
+        ({"points_f32": f32([9.0, 0.0, 0.0, 1.0])}, 422, "not a whole number of rows of 3"),
+        ({"points_f32": f32([9.0, 0.0, 0.0]), "point_fields": 4}, 422, "rows of 4"),
+        ({"points_f32": f32([9.0, 0.0, float("nan")])}, 422, "not finite"),
+        ({"points_f32": "%%%%"}, 422, "not valid base64"),
+        ({"points_f32": f32([9.0, 0.0, 0.0]), "point_fields": 5}, 422, "point_fields"),
+        ({"points": [[9.0, 0.0, 0.0]], "point_fields": 3}, 422, "belongs to 'points_f32'"),
+        ({"points_f32": f32([9.0, 0.0, 0.0]), "points": [[9.0, 0, 0]]}, 422, "exactly one"),
+        ({"points_f32": f32([9.0, 0.0, 0.0] * 500_001)}, 413, "the limit is 500000"),
+    ],
+)
+def test_bad_points_f32_is_refused_and_changes_nothing(
+    svc: Service, robot: dict[str, str], body: dict[str, Any], status: int, says: str
+) -> None:
+    svc.post(robot, vec("A"))
+    before = svc.stats(robot)
+    r = svc.client.post("/api/v1/objects", json={**body, "stream": "lidar"}, headers=robot)
+    assert r.status_code == status, r.text
+    assert says in r.text
+    assert svc.stats(robot) == before
+
+
 def test_a_point_cloud_at_the_sensor_origin_is_refused(featured: Service) -> None:
     robot = featured.robot("origin")
     before = featured.stats(robot)

@@ -303,11 +303,11 @@ def test_kitti_crops_become_points_payloads() -> None:
     crops = [c for _, c in zip(range(3), iter_kitti_crops(KITTI_CROPS), strict=False)]
     assert len(server.stored) == 3
     for crop, body in zip(crops, server.stored, strict=True):
-        assert set(body) == {"points", "stream", "ground_truth", "source_ref"}
-        points = np.array(body["points"], dtype=np.float32)
-        assert points.shape == crop.points.shape
-        assert points.shape[1] == 4
-        np.testing.assert_array_equal(points, crop.points)
+        assert set(body) == {"points_f32", "point_fields", "stream", "ground_truth", "source_ref"}
+        assert body["point_fields"] == 4
+        raw = base64.b64decode(body["points_f32"])
+        points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4)
+        np.testing.assert_array_equal(points, crop.points)  # exact
         assert body["ground_truth"] == crop.label
         assert body["source_ref"] == f"{crop.frame}/{crop.track_id}"
 

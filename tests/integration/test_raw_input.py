@@ -2,13 +2,14 @@
 
 A live ``oscl serve`` (SQLite; the store plays no part here) with two feature worker
 processes gets, one request at a time, the KITTI drive-0001 crops' points in file
-order and RGB-D crops (the Washington apple quartet among synthetic ones) as base64
-PNGs. The same dictionaries, in this process, give the offline features
-(:class:`FeatureExtractor`, as ``oscl features`` computes them), and an
-:class:`ExemplarClusterer` with the server's parameters is fed them: every 201 must
-report the role and cluster that clusterer gives, and the final clusters must be its
-partition. So a robot's raw input is turned into exactly the features the research
-command line computes, in the order the robot sent them.
+order (alternately as JSON numbers and as base64 float32) and RGB-D crops (the
+Washington apple quartet among synthetic ones) as base64 PNGs. The same
+dictionaries, in this process, give the offline features (:class:`FeatureExtractor`,
+as ``oscl features`` computes them), and an :class:`ExemplarClusterer` with the
+server's parameters is fed them: every 201 must report the role and cluster that
+clusterer gives, and the final clusters must be its partition. So a robot's raw
+input is turned into exactly the features the research command line computes, in
+the order the robot sent them.
 """
 
 from __future__ import annotations
@@ -91,9 +92,17 @@ def _lidar_objects() -> list[tuple[dict[str, Any], Any]]:
     for k, crop in enumerate(iter_kitti_crops(KITTI)):
         if k == N_LIDAR:
             break
-        # float32 values survive JSON exactly (shortest repr of the same double)
-        doc = {"points": crop.points.tolist(), "stream": "lidar", "ground_truth": crop.label}
-        out.append((doc, crop.points))
+        # Every other crop as base64 float32, the rest as JSON numbers (float32
+        # values survive JSON exactly: shortest repr of the same double).
+        if k % 2:
+            raw = np.ascontiguousarray(crop.points, dtype="<f4").tobytes()
+            cloud: dict[str, Any] = {
+                "points_f32": base64.b64encode(raw).decode(),
+                "point_fields": crop.points.shape[1],
+            }
+        else:
+            cloud = {"points": crop.points.tolist()}
+        out.append(({**cloud, "stream": "lidar", "ground_truth": crop.label}, crop.points))
     return out
 
 

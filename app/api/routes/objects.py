@@ -96,22 +96,48 @@ def _b64(name: str, text: str, at: str = "") -> bytes:
         raise InvalidInputError(f"{at}'{name}' is not valid base64: {exc}") from exc
 
 
-def _f32_vector(text: str, max_dim: int, at: str) -> NDArray[np.float32]:
-    raw = _b64("features_f32", text, at)
-    if len(raw) % 4:
+def _f32_values(name: str, text: str, per_row: int, limit: int, what: str, at: str) -> Any:
+    """Base64 little-endian float32 → an (n, per_row) float32 array, n ≤ ``limit``."""
+    raw = _b64(name, text, at)
+    row_bytes = 4 * per_row
+    if len(raw) % row_bytes:
+        unit = "float32s" if per_row == 1 else f"rows of {per_row} float32s"
         raise InvalidInputError(
-            f"{at}'features_f32' decodes to {len(raw)} bytes, not a whole number of float32s"
+            f"{at}'{name}' decodes to {len(raw)} bytes, not a whole number of {unit}"
         )
-    if len(raw) // 4 > max_dim:
-        raise PayloadTooLarge(f"{at}{len(raw) // 4} features; the limit is {max_dim}")
+    n = len(raw) // row_bytes
+    if n > limit:
+        raise PayloadTooLarge(f"{at}{n} {what}; the limit is {limit}")
     x = np.frombuffer(raw, dtype="<f4")
     bad = np.flatnonzero(~np.isfinite(x))
     if bad.size:
         raise InvalidInputError(
-            f"{at}'features_f32' holds {bad.size} value(s) that are not finite "
+            f"{at}'{name}' holds {bad.size} value(s) that are not finite "
             f"(NaN or ±inf), the first at index {int(bad[0])}"
         )
-    return x.astype(np.float32)  # native byte order, writable
+    return x.astype(np.float32).reshape(n, per_row)  # native byte order, writable
+
+
+def _f32_vector(text: str, max_dim: int, at: str) -> NDArray[np.float32]:
+    out: NDArray[np.float32] = _f32_values("features_f32", text, 1, max_dim, "features", at)
+    return out.ravel()
+
+
+def _point_cloud(body: ObjectCreate, max_points: int, at: str) -> NDArray[np.float32]:
+    """The (n, 3) or (n, 4) float32 points of ``points`` or ``points_f32``, checked."""
+    if body.points_f32 is not None:
+        pts: NDArray[np.float32] = _f32_values(
+            "points_f32", body.points_f32, body.point_fields, max_points, "points", at
+        )
+        return pts
+    assert body.points is not None
+    if len(body.points) > max_points:
+        raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {max_points}")
+    with np.errstate(over="ignore"):  # beyond float32 → inf, refused just below
+        pts = np.asarray(body.points, dtype=np.float32)
+    if not np.isfinite(pts).all():
+        raise InvalidInputError(f"{at}'points' hold a value beyond float32's range (±3.4e38)")
+    return pts
 
 
 @dataclass
@@ -135,13 +161,8 @@ def _decode(body: ObjectCreate, svc: ServiceState, index: int | None) -> _Decode
         return _Decoded(meta(vector=np.asarray(body.features, dtype=np.float64)))
     if body.features_f32 is not None:
         return _Decoded(meta(vector=_f32_vector(body.features_f32, s.max_dim, at)))
-    if body.points is not None:
-        if len(body.points) > s.max_points:
-            raise PayloadTooLarge(f"{at}{len(body.points)} points; the limit is {s.max_points}")
-        with np.errstate(over="ignore"):  # beyond float32 → inf, refused just below
-            pts = np.asarray(body.points, dtype=np.float32)
-        if not np.isfinite(pts).all():
-            raise InvalidInputError(f"{at}'points' hold a value beyond float32's range (±3.4e38)")
+    if body.kind == "points":
+        pts = _point_cloud(body, s.max_points, at)
         buf = io.BytesIO()
         np.save(buf, pts, allow_pickle=False)
         obj = meta(
