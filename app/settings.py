@@ -99,21 +99,39 @@ class Settings(BaseSettings):
         return self.feature_workers or min(8, usable_cpus())
 
 
-#: cgroup v2's CPU limit of this process's container ("max 100000" or "200000 100000")
+#: A container's CPU quota: cgroup v2's file ("max 100000" or "200000 100000"), and
+#: cgroup v1's two ("-1" for none, then the period in µs).
 CGROUP_CPU_MAX = Path("/sys/fs/cgroup/cpu.max")
+CGROUP_V1_CPU = Path("/sys/fs/cgroup/cpu")
+
+
+def _cpu_quota() -> float | None:
+    """CPUs' worth of time this container may use per period; None if unlimited or unknown."""
+    try:
+        if CGROUP_CPU_MAX.exists():
+            quota, period = CGROUP_CPU_MAX.read_text().split()[:2]
+        else:
+            quota = (CGROUP_V1_CPU / "cpu.cfs_quota_us").read_text().strip()
+            period = (CGROUP_V1_CPU / "cpu.cfs_period_us").read_text().strip()
+        if quota in ("max", "-1") or int(period) <= 0:
+            return None
+        return int(quota) / int(period)
+    except (OSError, ValueError):  # no such files here, or ones we cannot read
+        return None
 
 
 def usable_cpus() -> int:
-    """The CPUs this process may run on, lowered to a container's CPU quota if it has one."""
+    """The CPUs this process may run on, lowered to a container's CPU quota if it has one.
+
+    Only the quota of this process's own cgroup is read (not its parents', nor a
+    systemd ``CPUQuota=`` set above it).
+    """
     # Linux has the affinity mask (taskset, cpusets); elsewhere, all CPUs.
     affinity = getattr(os, "sched_getaffinity", None)
     n = len(affinity(0)) if affinity is not None else os.cpu_count() or 1
-    try:
-        quota, period = CGROUP_CPU_MAX.read_text().split()[:2]
-        if quota != "max":
-            n = min(n, max(1, math.ceil(int(quota) / int(period))))
-    except (OSError, ValueError):  # no cgroup v2 file here, or one we cannot read
-        pass
+    quota = _cpu_quota()
+    if quota is not None:
+        n = min(n, max(1, math.ceil(quota)))
     return max(1, n)
 
 

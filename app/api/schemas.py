@@ -66,8 +66,10 @@ class ObjectCreate(_Strict):
             "(x, y, z[, intensity]): exact, a third of the JSON size, no number parsing"
         ),
     )
-    point_fields: Literal[3, 4] = Field(
-        3, description="values per point in 'points_f32': 3 (x, y, z) or 4 (+ intensity)"
+    point_fields: Literal[3, 4] | None = Field(
+        None,
+        description="values per point in 'points_f32' (required with it): 3 (x, y, z) or 4 "
+        "(+ intensity)",
     )
     stream: StreamName = "default"
     source_ref: Ref | None = Field(None, description="the robot's own id for the object")
@@ -92,8 +94,13 @@ class ObjectCreate(_Strict):
                 "'points' or 'points_f32' "
                 f"(got {', '.join(kinds) if kinds else 'none'})"
             )
-        if "point_fields" in self.model_fields_set and kinds[0] != "points_f32":
-            raise ValueError("'point_fields' belongs to 'points_f32'")
+        # No default width: 4-column data read as 3 columns would be accepted as garbage.
+        if (self.point_fields is None) != (kinds[0] != "points_f32"):
+            raise ValueError(
+                "'points_f32' needs 'point_fields' (3 or 4 values per point)"
+                if self.point_fields is None
+                else "'point_fields' belongs to 'points_f32'"
+            )
         if kinds[0] == "rgb/depth" and (self.rgb is None or self.depth is None):
             raise ValueError("an RGB-D crop needs both 'rgb' and 'depth'")
         if (self.mask is not None or self.loc is not None) and kinds[0] != "rgb/depth":

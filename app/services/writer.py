@@ -825,8 +825,10 @@ class Writer:
             self._event(ws, st, "query.reopened", self._public_query(st, aq))
         elif label is None:
             st.answered_query.pop(v, None)
-        # A correction names the query whose answer it changed, so the log says so too.
-        corrected = st.answered_query.get(v) if label is not None else None
+        # A correction names the query whose answer it changed (the center's own label
+        # is among the changes then), so the log says so too.
+        relabelled = label is not None and any(c.vertex == v for c in changes)
+        corrected = st.answered_query.get(v) if relabelled else None
         cause = "undo" if label is None else "relabel"
         self._changed_labels(ws, st, changes, cause, corrected, user_id)
         if is_center:

@@ -111,7 +111,7 @@ BROKEN_BODIES = [
 
 @pytest.mark.parametrize(("content_type", "raw"), BROKEN_BODIES)
 def test_credentials_and_role_come_before_an_undecodable_body(
-    svc: Service, robot: dict[str, str], content_type: str, raw: bytes
+    svc: Service, robot: dict[str, str], sup: dict[str, str], content_type: str, raw: bytes
 ) -> None:
     """A caller who may not use a route gets its 401/403 whatever body it sent: nothing
     of the route's schema before sign-in; only a caller let in hears about the body."""
@@ -132,6 +132,11 @@ def test_credentials_and_role_come_before_an_undecodable_body(
         "/api/v1/objects", content=raw, headers={**robot, "Content-Type": content_type}
     )
     assert let_in.status_code in (400, 422), let_in.text
+    # a route whose body FastAPI decodes itself, for a caller who may use it
+    answer = svc.client.post(
+        "/api/v1/queries/1/answer", content=raw, headers={**sup, "Content-Type": content_type}
+    )
+    assert answer.status_code in (400, 422), answer.text
     # sign-in itself is public: its broken body is reported as such
     form = {"Content-Type": content_type}
     token = svc.client.post("/api/v1/auth/token", content=raw, headers=form)

@@ -419,24 +419,24 @@ def test_points_f32_is_the_same_cloud_as_json_numbers(featured: Service) -> None
         f"/api/v1/objects/{acks['f32'][1]['id']}/media/points", headers=robot
     )
     np.testing.assert_array_equal(np.load(io.BytesIO(stored.content)), clouds[1])
-    xyz = b64(clouds[0][:, :3].astype("<f4").tobytes())  # point_fields defaults to 3
-    r = featured.client.post(
-        "/api/v1/objects", json={"points_f32": xyz, "stream": "pts-xyz"}, headers=robot
-    )
+    xyz = b64(clouds[0][:, :3].astype("<f4").tobytes())
+    body = {"points_f32": xyz, "point_fields": 3, "stream": "pts-xyz"}
+    r = featured.client.post("/api/v1/objects", json=body, headers=robot)
     assert r.status_code == 201, r.text
 
 
 @pytest.mark.parametrize(
     ("body", "status", "says"),
     [
-        ({"points_f32": f32([9.0, 0.0, 0.0, 1.0])}, 422, "not a whole number of rows of 3"),
+        ({"points_f32": f32([9.0, 0.0, 0.0, 1.0]), "point_fields": 3}, 422, "rows of 3"),
+        ({"points_f32": f32([9.0, 0.0, 0.0])}, 422, "needs 'point_fields'"),
         ({"points_f32": f32([9.0, 0.0, 0.0]), "point_fields": 4}, 422, "rows of 4"),
-        ({"points_f32": f32([9.0, 0.0, float("nan")])}, 422, "not finite"),
-        ({"points_f32": "%%%%"}, 422, "not valid base64"),
+        ({"points_f32": f32([9.0, 0.0, float("nan")]), "point_fields": 3}, 422, "not finite"),
+        ({"points_f32": "%%%%", "point_fields": 3}, 422, "not valid base64"),
         ({"points_f32": f32([9.0, 0.0, 0.0]), "point_fields": 5}, 422, "point_fields"),
         ({"points": [[9.0, 0.0, 0.0]], "point_fields": 3}, 422, "belongs to 'points_f32'"),
         ({"points_f32": f32([9.0, 0.0, 0.0]), "points": [[9.0, 0, 0]]}, 422, "exactly one"),
-        ({"points_f32": f32([9.0, 0.0, 0.0] * 500_001)}, 413, "the limit is 500000"),
+        ({"points_f32": f32([9.0, 0, 0] * 500_001), "point_fields": 3}, 413, "limit is 500000"),
     ],
 )
 def test_bad_points_f32_is_refused_and_changes_nothing(

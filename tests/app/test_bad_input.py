@@ -221,12 +221,11 @@ def test_an_oversized_body_is_refused(make_service: ServiceFactory) -> None:
         "/api/v1/objects", content=iter([body[:1500], body[1500:]]), headers={**w.robot, **JSON}
     )
     w.refused(r, 413, "2048 bytes")
-    # So is a body that FastAPI parses itself (an answer).
-    r = w.svc.client.post(
-        f"/api/v1/queries/{w.pending['query_id']}/answer",
-        content=json.dumps({"label": "x" * 3000}).encode(),
-        headers={**w.sup, **JSON},
-    )
+    # So is a body that FastAPI parses itself (an answer), with a length or chunked.
+    answer = f"/api/v1/queries/{w.pending['query_id']}/answer"
+    big = json.dumps({"label": "x" * 3000}).encode()
+    w.refused(w.svc.client.post(answer, content=big, headers={**w.sup, **JSON}), 413, "2048 bytes")
+    r = w.svc.client.post(answer, content=iter([big[:1500], big[1500:]]), headers={**w.sup, **JSON})
     w.refused(r, 413, "2048 bytes")
     assert w.snapshot() == before
 

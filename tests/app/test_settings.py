@@ -13,10 +13,12 @@ from app.settings import Settings, usable_cpus
 
 @pytest.fixture
 def cpus(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    """Three CPUs in the affinity mask; the returned path stands for cgroup's cpu.max."""
+    """Three CPUs in the affinity mask; the returned path stands for cgroup v2's cpu.max
+    (absent at first), and ``tmp_path / "v1"`` for cgroup v1's cpu folder."""
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 2, 5})
     cpu_max = tmp_path / "cpu.max"
     monkeypatch.setattr(settings_module, "CGROUP_CPU_MAX", cpu_max)
+    monkeypatch.setattr(settings_module, "CGROUP_V1_CPU", tmp_path / "v1")
     return cpu_max
 
 
@@ -44,6 +46,20 @@ def test_a_container_cpu_quota_lowers_the_count(cpus: Path) -> None:
     cpus.write_text("800000 100000\n")  # more quota than CPUs
     assert usable_cpus() == 3
     cpus.write_text("garbage\n")
+    assert usable_cpus() == 3
+    cpus.write_text("100000 0\n")  # a period of 0 is not a quota
+    assert usable_cpus() == 3
+
+
+def test_a_cgroup_v1_quota_is_read_too(cpus: Path) -> None:
+    v1 = cpus.parent / "v1"
+    v1.mkdir()
+    (v1 / "cpu.cfs_period_us").write_text("100000\n")
+    (v1 / "cpu.cfs_quota_us").write_text("-1\n")
+    assert usable_cpus() == 3
+    (v1 / "cpu.cfs_quota_us").write_text("100000\n")
+    assert usable_cpus() == 1
+    cpus.write_text("max 100000\n")  # v2 wins where both exist
     assert usable_cpus() == 3
 
 

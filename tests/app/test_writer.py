@@ -365,6 +365,35 @@ def test_event_ids_increase_and_the_log_holds_what_was_published(
     assert repo.stats()["last_event_id"] == ids[-1]
 
 
+def test_a_correction_names_the_query_whose_answer_it_changes(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "relabel.db", publish=gate)
+    for i in range(0, 60, 3):
+        _insert(w, *_vectors(60, seed=8)[i : i + 3])
+    snap = w.snapshot(STREAM)
+    (center, qid), *_ = snap["open"].items()
+    satellite = next(oid for oid, c in zip(snap["ids"], snap["center"], strict=True) if c != oid)
+    w.answer(qid, "mug", None).result(WAIT_S)
+
+    def relabel(oid: int, label: str | None) -> list[dict[str, Any]]:
+        seen = len(gate.events)
+        w.set_label(oid, label, None).result(WAIT_S)
+        return [e["data"] for e in gate.events[seen:] if e["type"] == "labels.changed"]
+
+    [fixed] = relabel(center, "cup")
+    assert (fixed["cause"], fixed["query_id"]) == ("relabel", qid)
+    assert {"object_id": center, "label": "cup", "source": "human"} in fixed["changes"]
+    assert repo.get_query(qid)["answer"] == "cup"
+    assert relabel(center, "cup") == []  # the same label again: nothing changes
+    [other] = relabel(satellite, "spoon")  # no query of its own
+    assert (other["cause"], other["query_id"]) == ("relabel", None)
+    [undo] = relabel(center, None)
+    assert (undo["cause"], undo["query_id"]) == ("undo", None)
+    w.stop()
+
+
 def test_stop_finishes_what_is_queued_then_refuses(tmp_path: Path, open_writer: Opener) -> None:
     gate = Gate()
     w, repo = open_writer(tmp_path / "stop.db", publish=gate)

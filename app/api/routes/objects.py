@@ -126,6 +126,7 @@ def _f32_vector(text: str, max_dim: int, at: str) -> NDArray[np.float32]:
 def _point_cloud(body: ObjectCreate, max_points: int, at: str) -> NDArray[np.float32]:
     """The (n, 3) or (n, 4) float32 points of ``points`` or ``points_f32``, checked."""
     if body.points_f32 is not None:
+        assert body.point_fields is not None  # the schema requires it with points_f32
         pts: NDArray[np.float32] = _f32_values(
             "points_f32", body.points_f32, body.point_fields, max_points, "points", at
         )
