@@ -90,9 +90,9 @@ STREAMS = {"default": (16, "class", 6), "belt": (8, "belt", 5)}
 ROBOTS = ("default", "default", "belt")
 BATCHING = {2}  # robots that also post batches of 2–4 objects
 BUDGET = (4, 14)  # objects one robot posts between two kills, at least and at most
-# After an acknowledged answer a supervisor corrects it with this chance, and withdraws
-# it with this chance.
-CORRECT_P = 0.15
+# After an acknowledged answer a supervisor corrects or withdraws it (alternately) with
+# this chance; always, until the run has had an acknowledged one of each.
+CORRECT_P = 0.3
 # After a kill, the restart is itself killed with this chance, at a random moment of
 # its start-up (imports, migrations, the store check's write, the graph load: ~3 s).
 STARTUP_KILL_P = 0.25
@@ -146,6 +146,7 @@ class Ledger:
     withdrawn: set[int] = field(default_factory=set)  # a 409 said so
     undone: dict[int, int] = field(default_factory=dict)  # query → its object, answer withdrawn
     uncertain: set[int] = field(default_factory=set)  # a correction or withdrawal was cut off
+    corrections: int = 0  # tried
     query_ids: set[int] = field(default_factory=set)  # named by some response
     lease: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(SUPERVISORS))
     lease_unknown: set[str] = field(default_factory=set)
@@ -367,11 +368,13 @@ class Life:
         self, c: httpx.Client, q: dict[str, Any], label: str, name: str, rng: random.Random
     ) -> bool:
         """Maybe correct or withdraw the answer just given; False once the server is gone."""
-        roll = rng.random()
-        if roll >= 2 * CORRECT_P:
-            return True
         led, qid, oid = self.ledger, q["id"], q["object_id"]
-        undo = roll < CORRECT_P
+        with self.cond:
+            missing = [k for k in ("undo", "relabel") if not led.counts[k]]
+            if not missing and rng.random() >= CORRECT_P:
+                return True
+            undo = missing[0] == "undo" if missing else led.corrections % 2 == 0
+            led.corrections += 1
         fixed = f"{label}-fixed"
         try:
             if undo:
@@ -802,7 +805,8 @@ def test_random_sigkills_lose_nothing_acknowledged(live: Live) -> None:
     assert server.starts >= kills + startup_kills + 2  # more if a port was taken meanwhile
     assert led.answers
     assert led.counts["cut stored"] + led.counts["cut lost"] > 0
-    if kills >= 10:  # (a short run may draw none of these)
+    if kills >= 10:  # (a short run may draw too few answers for these)
         assert led.counts["relabel"] > 0, dict(led.counts)
         assert led.counts["undo"] > 0, dict(led.counts)
+        # (an undo reopens a question unless the center dissolved just before it)
         assert kinds["query.reopened"] > 0, "no withdrawn answer put a question back"
