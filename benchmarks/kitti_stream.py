@@ -14,8 +14,8 @@ Settings, and where their parameters come from:
 * ``paper``: the paper's defaults, ω 25, q 0.9, τ 2e-4 (tuned for 41,876 RGB-D crops);
 * ``rule``: the authors' own KITTI ω of 15 (REFERENCE §1.5) and the paper's τ
   rescaled to the stream's length, τ = 2e-4 · 41,876 / n, so that ω_t and q_t
-  ramp up over the same share of the stream as in the paper — fixed by a rule,
-  not by looking at the results;
+  ramp up over the same share of the stream as in the paper — derived by a rule,
+  not a sweep (though its ω is also the one the earlier sweep picked);
 * ``tuned``: ω 15, τ 2e-3, chosen on this very stream in an earlier sweep (shown
   for reference: tuned on the test stream, so optimistic);
 * ``osc-lp``: the paper's baseline, Online Star Clustering with label propagation,
