@@ -21,6 +21,13 @@ def conformance_stream(name: str) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def need(path: Path) -> Path:
+    """``path``, or skip the test when the team's shared data is not there."""
+    if not path.exists():
+        pytest.skip(f"{path} is not present (shared/data is not beside the repo)")
+    return path
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

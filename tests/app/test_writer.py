@@ -137,6 +137,13 @@ def _events(events: list[dict[str, Any]]) -> list[tuple[int, str, Any]]:
     return out
 
 
+def _fill(w: Writer) -> None:
+    """Sixty objects in groups of three: a stream with open queries and satellites."""
+    X = _vectors(60, seed=8)
+    for i in range(0, 60, 3):
+        _insert(w, *X[i : i + 3])
+
+
 def _human_session(w: Writer, repo: Repository) -> int:
     """Answers, corrections and undos on a filled stream; returns the supervisor's id."""
     user = repo.add_user("sup", "supervisor", "not-a-real-hash")
@@ -350,8 +357,7 @@ def test_event_ids_increase_and_the_log_holds_what_was_published(
 ) -> None:
     gate = Gate()
     w, repo = open_writer(tmp_path / "events.db", publish=gate)
-    for i in range(0, 60, 3):
-        _insert(w, *_vectors(60, seed=8)[i : i + 3])
+    _fill(w)
     _human_session(w, repo)
     _insert(w, *_vectors(10, seed=9))
     w.insert([_obj(np.zeros(D + 2, np.float32))]).exception(WAIT_S)  # refused: no event
@@ -370,8 +376,7 @@ def test_a_correction_names_the_query_whose_answer_it_changes(
 ) -> None:
     gate = Gate()
     w, repo = open_writer(tmp_path / "relabel.db", publish=gate)
-    for i in range(0, 60, 3):
-        _insert(w, *_vectors(60, seed=8)[i : i + 3])
+    _fill(w)
     snap = w.snapshot(STREAM)
     (center, qid), *_ = snap["open"].items()
     satellite = next(oid for oid, c in zip(snap["ids"], snap["center"], strict=True) if c != oid)

@@ -22,15 +22,11 @@ from oscl_core.features import (
 )
 from oscl_core.hmp import ChannelDictionary, HMPDictionaries
 
+from ..conftest import need
+
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 APPLE = DATA / "wrgbd_samples" / "oscl" / "app" / "hmp" / "apple_1_1_1_crop.png"
 KITTI = DATA / "kitti_raw_2011_09_26_drive_0001"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"{path} is not present (shared/data is not beside the repo)")
-    return path
 
 
 def random_dictionaries(sizes: dict[str, tuple[int, int]], seed: int = 0) -> HMPDictionaries:

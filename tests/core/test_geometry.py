@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,17 +25,11 @@ from oscl_core.geometry import (
     resize_for_hmp,
 )
 
-from ..conftest import SHARED
+from ..conftest import SHARED, need
 
 DATA = SHARED / "data"
 APPLE = DATA / "wrgbd_samples"
 KITTI_CROPS = DATA / "kitti_raw_2011_09_26_drive_0001" / "derived_object_crops"
-
-
-def need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"{path} is not present (shared/data is not beside the repo)")
-    return path
 
 
 # --------------------------------------------------------------------------- helpers

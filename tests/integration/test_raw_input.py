@@ -31,7 +31,7 @@ from oscl_core.features import FeatureExtractor, prepare_rgbd
 from oscl_core.hmp import HMPDictionaries
 from oscl_core.readers import iter_kitti_crops, read_rgbd_crop
 
-from ..conftest import SHARED
+from ..conftest import SHARED, need
 from .conftest import Backend, Live, LiveServer
 from .support import OBJECTS, ok
 
@@ -44,12 +44,6 @@ N_LIDAR = 150  # the first crops of the drive, several tracklets
 N_RGBD = 12
 # Small dictionaries keep the test fast; the pipeline is the one of the default set.
 SIZES = {"gray": (12, 24), "rgb": (24, 48), "depth": (12, 24), "normal": (24, 48)}
-
-
-def _need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"{path} is not present (shared/data is not beside the repo)")
-    return path
 
 
 def _png(array: np.ndarray) -> str:
@@ -87,7 +81,7 @@ def server(tmp_path: Path, dictionaries: Path) -> Iterator[LiveServer]:
 
 
 def _lidar_objects() -> list[tuple[dict[str, Any], Any]]:
-    _need(KITTI / "derived_object_crops" / "index.csv")
+    need(KITTI / "derived_object_crops" / "index.csv")
     out = []
     for k, crop in enumerate(iter_kitti_crops(KITTI)):
         if k == N_LIDAR:
@@ -107,7 +101,7 @@ def _lidar_objects() -> list[tuple[dict[str, Any], Any]]:
 
 
 def _rgbd_objects() -> list[tuple[dict[str, Any], Any]]:
-    apple = read_rgbd_crop(_need(APPLE), label="apple")
+    apple = read_rgbd_crop(need(APPLE), label="apple")
     crops = [(apple.rgb, apple.depth, apple.loc)]
     for rgb, depth in synthetic_scenes(N_RGBD - 1, size=60, seed=11):
         crops.append((rgb, depth, (120, 200)))
