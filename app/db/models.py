@@ -86,7 +86,9 @@ class Object(Base):
     stored_delta: Mapped[float | None] = mapped_column(Float(precision=53))
     queried: Mapped[bool] = mapped_column(Boolean, default=False)
     label: Mapped[str | None] = mapped_column(String(200))
-    label_source: Mapped[str] = mapped_column(String(16))  # human | propagated | pending
+    label_source: Mapped[str] = mapped_column(String(16))  # human|propagated|predicted|pending
+    # How sure the learner is of ``label`` (0–1); NULL where it was written without one.
+    label_confidence: Mapped[float | None] = mapped_column(Float)
     labelled_by: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
     source_ref: Mapped[str | None] = mapped_column(String(200))
     ground_truth: Mapped[str | None] = mapped_column(String(200))
