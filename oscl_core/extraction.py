@@ -2,11 +2,13 @@
 
 A dataset folder is either a Washington RGB-D Object tree
 (``<class>/<instance>/*_crop.png`` with its depth, mask and loc siblings) or a
-folder of KITTI object crops with an ``index.csv`` (DESIGN.md). Objects are read
-one at a time, features are computed in ``workers`` single-threaded processes
-(two processes beat one process with two threads on two cores: the numba and
-BLAS thread pools spin-wait on each other), and rows are written as they come
-into a memory-mapped array, so memory stays bounded whatever the folder's size.
+folder of KITTI object crops with an ``index.csv`` (as ``oscl_core.readers`` reads
+them). Objects are read one at a time, features are computed in ``workers``
+single-threaded processes (two processes beat one process with two threads on two
+cores: the numba and BLAS thread pools spin-wait on each other), and rows are
+written as they come into a memory-mapped array, so memory stays bounded whatever
+the folder's size. With one worker the features are computed in the calling
+process, single-threaded too, and the caller's thread settings are restored after.
 """
 
 from __future__ import annotations
@@ -14,13 +16,16 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from .exceptions import InvalidInputError
 from .features import FeatureExtractor
@@ -78,11 +83,10 @@ _WORKER: dict[str, Any] = {}
 def init_worker(dictionaries_path: str, resolution_deg: float) -> None:
     """Initialise a feature worker process: one thread, one :class:`FeatureExtractor`.
 
-    One thread per process: the parallelism is the processes themselves.
+    One thread per process: the parallelism is the processes themselves. Only for
+    processes of our own pools: it changes the thread settings of the process for good
+    (:func:`compute_features` scopes them with :func:`_one_thread` instead).
     """
-    import numba
-    from threadpoolctl import threadpool_limits
-
     numba.set_num_threads(1)
     _WORKER["limits"] = threadpool_limits(1)
     _WORKER["extractor"] = FeatureExtractor(
@@ -96,8 +100,23 @@ def worker_extractor() -> FeatureExtractor:
     return extractor
 
 
-def _feature(kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
-    extractor = worker_extractor()
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """numba and BLAS on one thread inside the block, the caller's settings after it.
+
+    numba's count is the calling thread's own; threadpoolctl's limits are the
+    process's BLAS pools', restored on exit.
+    """
+    previous = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        numba.set_num_threads(previous)
+
+
+def _feature(extractor: FeatureExtractor, kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
     path, _label = item
     if kind == "rgbd":
         crop = read_rgbd_crop(path)
@@ -106,11 +125,11 @@ def _feature(kind: str, item: tuple[str, str]) -> NDArray[np.float32]:
 
 
 def _feature_rgbd(item: tuple[str, str]) -> NDArray[np.float32]:
-    return _feature("rgbd", item)
+    return _feature(worker_extractor(), "rgbd", item)
 
 
 def _feature_lidar(item: tuple[str, str]) -> NDArray[np.float32]:
-    return _feature("lidar", item)
+    return _feature(worker_extractor(), "lidar", item)
 
 
 def compute_features(
@@ -122,14 +141,17 @@ def compute_features(
     resolution_deg: float = 0.2,
     progress: Callable[[int], None] | None = None,
 ) -> Path:
-    """Write ``out`` (.npz): ``X`` (n × d float32), ``y`` (labels), ``source`` (files)."""
+    """Write ``out`` (.npz): ``X`` (n × d float32), ``y`` (labels), ``source`` (files).
+
+    ``workers`` spawned single-threaded processes compute the rows; with ``workers <= 1``
+    this process does, on one numba and BLAS thread for the duration of the call only.
+    """
     out = Path(out)
     n = len(folder)
     if n == 0:
         raise InvalidInputError(f"{folder.path}: no objects")
     probe = FeatureExtractor(dictionaries)
     dim = probe.rgbd_dim if folder.kind == "rgbd" else probe.lidar_dim
-    fn = _feature_rgbd if folder.kind == "rgbd" else _feature_lidar
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         dict_path = str(Path(tmp) / "dictionaries.npz")
         dictionaries.save(dict_path)
@@ -137,13 +159,17 @@ def compute_features(
             Path(tmp) / "X.npy", mode="w+", dtype=np.float32, shape=(n, dim)
         )
         if workers <= 1:
-            init_worker(dict_path, resolution_deg)
-            rows = map(fn, folder.items)
-            for i, row in enumerate(rows):
-                X[i] = row
-                if progress:
-                    progress(i + 1)
+            # The dictionaries as a worker has them (the file stores float32).
+            extractor = FeatureExtractor(
+                HMPDictionaries.load(dict_path), resolution_deg=resolution_deg
+            )
+            with _one_thread():
+                for i, item in enumerate(folder.items):
+                    X[i] = _feature(extractor, folder.kind, item)
+                    if progress:
+                        progress(i + 1)
         else:
+            fn = _feature_rgbd if folder.kind == "rgbd" else _feature_lidar
             ctx = get_context("spawn")
             with ProcessPoolExecutor(
                 workers,

@@ -1,10 +1,14 @@
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import warnings
 
 import numpy as np
 import pytest
 from sklearn.linear_model import orthogonal_mp_gram
+from threadpoolctl import threadpool_limits
 
 from oscl_core.exceptions import (
     DimensionMismatchError,
@@ -12,7 +16,7 @@ from oscl_core.exceptions import (
     InvalidParameterError,
     NonFiniteInputError,
 )
-from oscl_core.omp import SparseCodes, batch_omp, omp_gram, sparse_code, warm_up
+from oscl_core.omp import SparseCodes, batch_omp, omp_gram, sparse_code
 
 
 def unit_dictionary(rng: np.random.Generator, m: int, K: int) -> np.ndarray:
@@ -119,9 +123,18 @@ def test_chunks_and_a_given_gram_change_nothing(
 ) -> None:
     D = unit_dictionary(rng, 25, 75)
     X = rng.normal(size=(500, 25))
-    whole = batch_omp(D, X, 5)
+    whole = sparse_code(D, X, 5)
+    with threadpool_limits(1):
+        whole_one_thread = batch_omp(D, X, 5)
     monkeypatch.setattr("oscl_core.omp._CHUNK_VALUES", 75 * 64)
-    np.testing.assert_array_equal(batch_omp(D, X, 5, gram=D.T @ D), whole)
+    # Multithreaded OpenBLAS splits a product by its shape, so Dᵀx of a row can round
+    # differently in a 64-row chunk than in one 500-row call: same atoms, ulps apart.
+    chunked = sparse_code(D, X, 5, gram=D.T @ D)
+    np.testing.assert_array_equal(chunked.support, whole.support)
+    np.testing.assert_allclose(chunked.coef, whole.coef, rtol=1e-13, atol=1e-15)
+    # On one BLAS thread (as feature workers run) every row is computed alike: bit-equal.
+    with threadpool_limits(1):
+        np.testing.assert_array_equal(batch_omp(D, X, 5, gram=D.T @ D), whole_one_thread)
 
 
 def test_omp_gram_is_the_same_computation(rng: np.random.Generator) -> None:
@@ -224,5 +237,20 @@ def test_bad_inputs_raise(rng: np.random.Generator) -> None:
         omp_gram(D.T @ D, X @ D[:, :70], 5)
 
 
-def test_warm_up_runs() -> None:
-    warm_up()
+def test_warm_up_compiles_both_precisions_serial_and_parallel() -> None:
+    # In a fresh interpreter: in this one other tests may have compiled the kernels already.
+    probe = """
+import json
+from oscl_core import omp
+def dtypes(kernel):  # of DtX, the second argument
+    return sorted(str(sig[1].dtype) for sig in kernel.signatures)
+before = [dtypes(omp._omp_serial), dtypes(omp._omp_parallel)]
+omp.warm_up()
+print(json.dumps([before, [dtypes(omp._omp_serial), dtypes(omp._omp_parallel)]]))
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=300
+    )
+    before, after = json.loads(done.stdout)
+    assert before == [[], []]
+    assert after == [["float32", "float64"]] * 2
