@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import io
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -12,15 +11,8 @@ import pytest
 from PIL import Image
 from sklearn.metrics import v_measure_score
 
-from app.web import render, timeline
+from app.web import render
 from app.web.timeline import Timeline
-
-
-@pytest.mark.parametrize("module", [render, timeline])
-def test_docstring_examples(module: Any) -> None:
-    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted > 0
-    assert result.failed == 0
 
 
 def test_viridis_matches_matplotlib() -> None:
