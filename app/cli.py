@@ -406,31 +406,40 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.dev:
         extra["dev"] = True
     settings = _service_settings(args, **extra)
-    # A store that cannot take writes (full, read-only, unreachable) stops the start-up
-    # here with one line naming the fault, not with a traceback from the lifespan.
+    # A store that another oscl serve owns, or that cannot take writes (full, read-only,
+    # unreachable), stops the start-up here with one line naming the cause, not with a
+    # traceback from the lifespan. The ownership is held until the process exits.
     from app.db.engine import check_store
+    from app.db.ownership import Ownership
     from app.errors import Unavailable
 
+    ownership = Ownership(settings.url)
     try:
+        ownership.acquire()
         check_store(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
     except Unavailable as exc:
+        ownership.release()
         print(f"oscl: error: cannot serve: {exc}", file=sys.stderr)
         return 1
-    app = create_app(settings)
+    app = create_app(settings, ownership)
     print(
         f"oscl serving on http://{args.host}:{args.port} (store: {settings.url})", file=sys.stderr
     )
-    # One process: the clusterer of a stream has one writer (see app.services.writer).
+    # One process: the clusterer of a stream has one writer (see app.services.writer),
+    # and the store one owner (app.db.ownership).
     # A long keep-alive: a robot posting every few seconds keeps its connection, and the
     # race of a client reusing a connection the server is closing becomes rare.
-    uvicorn.run(
-        app,
-        host=args.host,
-        port=args.port,
-        log_level="warning",
-        access_log=False,
-        timeout_keep_alive=75,
-    )
+    try:
+        uvicorn.run(
+            app,
+            host=args.host,
+            port=args.port,
+            log_level="warning",
+            access_log=False,
+            timeout_keep_alive=75,
+        )
+    finally:
+        ownership.release()
     return 0
 
 

@@ -7,6 +7,7 @@ __all__ = [
     "Conflict",
     "Forbidden",
     "NotFound",
+    "NotOwner",
     "PayloadTooLarge",
     "ServiceError",
     "Unavailable",
@@ -46,3 +47,14 @@ class Unavailable(ServiceError):
     def __init__(self, message: str, retry_after: int = 1) -> None:
         super().__init__(message)
         self.retry_after = retry_after
+
+
+class NotOwner(Unavailable):
+    """Another process owns the store (``app.db.ownership``): this one may not write it.
+
+    Raised when a second ``oscl serve`` starts on a store already served, and when a
+    group commit finds that another writer took the store over (a newer epoch).
+    """
+
+    def __init__(self, message: str, retry_after: int = 5) -> None:
+        super().__init__(message, retry_after)

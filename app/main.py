@@ -25,6 +25,7 @@ from .api.docs import install_docs
 from .api.errors import install_error_handlers
 from .api.routes import admin, auth, events, objects, queries, stats, views
 from .db.engine import Checkpointer, make_engine, migrate
+from .db.ownership import Ownership
 from .db.repository import Repository
 from .logs import configure_logging
 from .services.auth import AuthService
@@ -122,12 +123,27 @@ class AccessLog:
                 )
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, ownership: Ownership | None = None) -> FastAPI:
+    """The application; its lifespan owns the store (``ownership``: one taken already,
+    which ``oscl serve`` does to refuse a second server with one line)."""
     settings = settings or get_settings()
     configure_logging(settings.log_level, settings.log_format)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # The store is this process's before it is migrated or loaded: a second
+        # server on it stops here (NotOwner), and one that was taken over is fenced.
+        owner = ownership or Ownership(settings.url)
+        owner.acquire()
+        try:
+            async with _serving(app, owner):
+                yield
+        finally:
+            if ownership is None:
+                owner.release()
+
+    @asynccontextmanager
+    async def _serving(app: FastAPI, owner: Ownership) -> AsyncIterator[None]:
         engine = make_engine(
             settings.url, sqlite_synchronous=settings.sqlite_synchronous, auto_checkpoint=False
         )
@@ -135,7 +151,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         checkpointer = Checkpointer(engine) if settings.is_sqlite else None
         if checkpointer is not None:
             checkpointer.start()
-        repo = Repository(engine)
+        repo = Repository(engine, epoch=owner.claim(engine))
         auth_service = AuthService(repo, settings)
         if settings.dev:
             log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")

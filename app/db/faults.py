@@ -8,6 +8,7 @@ kinds::
     read-only     SQLITE_READONLY*, PostgreSQL 25006, EROFS / EACCES
     unreachable   a connection that failed or was cut (PostgreSQL 08xxx, 57P01-57P03)
     busy          SQLITE_BUSY / SQLITE_LOCKED, a pool timeout
+    taken-over    another writer owns the store now (``NotOwner``, ``app.db.ownership``)
     io-error      another SQLITE_IOERR / SQLITE_CANTOPEN
     other         anything else (a refusal the store chose, or a bug)
 
@@ -37,6 +38,8 @@ from typing import Any
 from sqlalchemy import Engine
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
+from ..errors import NotOwner
+
 __all__ = ["StoreFault", "StoreHealth", "classify", "sqlite_folder"]
 
 _REASON = {
@@ -44,12 +47,18 @@ _REASON = {
     "read-only": "read-only",
     "unreachable": "unreachable",
     "busy": "busy",
+    "taken-over": "taken over by another writer",
     "io-error": "I/O error",
     "other": "",
 }
 # The storage faults: an operator has to act, so a robot need not retry every second.
 _OPERATOR_S = 5
-_RETRY_AFTER_S = {"disk-full": _OPERATOR_S, "read-only": _OPERATOR_S, "unreachable": _OPERATOR_S}
+_RETRY_AFTER_S = {
+    "disk-full": _OPERATOR_S,
+    "read-only": _OPERATOR_S,
+    "unreachable": _OPERATOR_S,
+    "taken-over": _OPERATOR_S,
+}
 _ERRNO_KIND = {
     errno.ENOSPC: "disk-full",
     errno.EDQUOT: "disk-full",
@@ -109,6 +118,8 @@ def classify(exc: BaseException, folder: Path | None = None) -> StoreFault:
 
     ``folder``: the SQLite file's folder, probed when SQLite only says "I/O error".
     """
+    if isinstance(exc, NotOwner):
+        return StoreFault("taken-over", _first_line(exc))
     orig = getattr(exc, "orig", None) or exc
     cause = _first_line(orig)
     if isinstance(orig, sqlite3.Error):

@@ -39,6 +39,7 @@ __all__ = [
     "Stream",
     "Token",
     "User",
+    "WriterLease",
 ]
 
 # BIGINT on PostgreSQL, INTEGER (the rowid alias) on SQLite.
@@ -193,3 +194,20 @@ class Event(Base):
     type: Mapped[str] = mapped_column(String(32))
     data: Mapped[str] = mapped_column(Text)  # JSON
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class WriterLease(Base):
+    """Who may write the store (one row, ``id = 1``): the fence of ``app.db.ownership``.
+
+    Each process that takes the store increments ``epoch``; each of its group commits
+    updates the row ``WHERE epoch = <its own>`` in the commit's transaction and sets
+    ``last_batch``, the marker by which recovery tells a stored batch from a lost one.
+    """
+
+    __tablename__ = "writer_lease"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    owner: Mapped[str | None] = mapped_column(String(200))  # "oscl serve pid … on host"
+    epoch: Mapped[int] = mapped_column(BigInteger)
+    last_batch: Mapped[str | None] = mapped_column(String(64))
+    acquired_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

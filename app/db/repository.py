@@ -8,6 +8,7 @@ single writer thread with everything one group commit changes.
 from __future__ import annotations
 
 import json
+import secrets
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -31,8 +32,21 @@ from sqlalchemy.exc import IntegrityError
 
 from oscl_core import RowStore
 
-from ..errors import Conflict
-from .models import Answer, ApiKey, Event, Feature, Media, Object, Query, Stream, Token, User
+from ..errors import Conflict, NotOwner
+from .models import (
+    Answer,
+    ApiKey,
+    Event,
+    Feature,
+    Media,
+    Object,
+    Query,
+    Stream,
+    Token,
+    User,
+    WriterLease,
+)
+from .ownership import LEASE_ID
 
 __all__ = ["GraphRows", "Repository", "WriteSet", "utcnow"]
 
@@ -46,6 +60,7 @@ streams_t: Table = Stream.__table__  # type: ignore[assignment]
 users_t: Table = User.__table__  # type: ignore[assignment]
 keys_t: Table = ApiKey.__table__  # type: ignore[assignment]
 tokens_t: Table = Token.__table__  # type: ignore[assignment]
+lease_t: Table = WriterLease.__table__  # type: ignore[assignment]
 
 
 def utcnow() -> datetime:
@@ -79,6 +94,9 @@ class WriteSet:
     events: list[dict[str, Any]] = field(default_factory=list)
     # The same events as they are pushed (not written: ``events`` holds their rows).
     pushed: list[dict[str, Any]] = field(default_factory=list)
+    # The batch's marker, written in its own transaction (``writer_lease.last_batch``):
+    # after a commit reported failed, :meth:`Repository.committed` says if it was stored.
+    marker: str = field(default_factory=lambda: secrets.token_hex(16))
 
     def update_object(self, object_id: int, **values: Any) -> None:
         self.object_updates.setdefault(object_id, {}).update(values)
@@ -129,22 +147,65 @@ def _bulk_update(conn: Connection, table: Table, rows: Mapping[int, Mapping[str,
 
 
 class Repository:
-    """The SQL of the service over one SQLAlchemy engine."""
+    """The SQL of the service over one SQLAlchemy engine.
 
-    def __init__(self, engine: Engine) -> None:
+    ``epoch``: the writer epoch this process claimed (``app.db.ownership``); every
+    group commit and write probe is refused with :class:`~app.errors.NotOwner` once
+    the store's epoch is another. ``None`` (tools, tests): commits are not fenced.
+    """
+
+    def __init__(self, engine: Engine, epoch: int | None = None) -> None:
         self.engine = engine
+        self.epoch = epoch
         # Bumped on every revocation, so that caches of credentials know to drop entries.
         self.revocations = 0
 
     # ------------------------------------------------------------ the writer
     def probe_write(self) -> None:
-        """Commit an update that changes nothing: raises if the store takes no writes now."""
+        """Commit an update that changes nothing: raises if the store takes no writes now.
+
+        With an ``epoch``, the update is the owner's heartbeat, refused if it is not ours.
+        """
         with self.engine.begin() as conn:
-            conn.execute(text("UPDATE alembic_version SET version_num = version_num"))
+            if self.epoch is None:
+                conn.execute(text("UPDATE alembic_version SET version_num = version_num"))
+            else:
+                self._fence(conn, {"heartbeat_at": utcnow()})
+
+    def _fence(self, conn: Connection, values: dict[str, Any]) -> None:
+        """Update the lease row ``WHERE epoch = self.epoch``: it must match, or NotOwner.
+
+        On PostgreSQL the update holds the row until the commit, so a takeover
+        (:meth:`Ownership.claim`) waits for this transaction, or this one sees its
+        new epoch and matches nothing: a commit of a fenced writer cannot slip through.
+        """
+        cond = [lease_t.c.id == LEASE_ID]
+        if self.epoch is not None:
+            cond.append(lease_t.c.epoch == self.epoch)
+        if conn.execute(update(lease_t).where(*cond).values(values)).rowcount == 1:
+            return
+        row = conn.execute(
+            select(lease_t.c.epoch, lease_t.c.owner).where(lease_t.c.id == LEASE_ID)
+        ).first()
+        now = "no lease row" if row is None else f"epoch {row[0]} is {row[1] or 'nobody'}'s"
+        raise NotOwner(f"writer epoch {self.epoch} is no longer the store's: {now}")
+
+    def committed(self, marker: str) -> bool:
+        """Whether the group commit that wrote ``marker`` is stored (its own row says so)."""
+        with self.engine.connect() as conn:
+            last = conn.execute(
+                select(lease_t.c.last_batch).where(lease_t.c.id == LEASE_ID)
+            ).scalar_one_or_none()
+        return last == marker
 
     def write(self, ws: WriteSet) -> None:
-        """Write one group commit in one transaction (all or nothing)."""
+        """Write one group commit in one transaction (all or nothing).
+
+        The lease row is updated first (epoch check, marker, heartbeat): the
+        transaction fails before it writes anything if another writer owns the store.
+        """
         with self.engine.begin() as conn:
+            self._fence(conn, {"last_batch": ws.marker, "heartbeat_at": utcnow()})
             if ws.streams:
                 conn.execute(insert(streams_t), ws.streams)
             if ws.stream_updates:

@@ -140,6 +140,9 @@ class Writer:
         self._folder = sqlite_folder(repo.engine)
         # Set while memory may differ from the store (a failed reload): the error to answer.
         self._stale: Unavailable | None = None
+        # Set once another writer took the store over (app.db.ownership): every later
+        # command fails with it, and /healthz reports the writer down.
+        self.fenced: Unavailable | None = None
         self.probe_s = PROBE_EVERY_S
 
     # ------------------------------------------------------------ lifecycle
@@ -297,6 +300,9 @@ class Writer:
             self.health.succeeded()
 
     def _apply_batch(self, batch: list[_Command]) -> None:
+        if self.fenced is not None:
+            self._fail(batch, self.fenced)
+            return
         if self._stale is not None and not self._reload():
             self._fail(batch, self._stale)
             return
@@ -322,7 +328,14 @@ class Writer:
                 fault = classify(exc, self._folder)
                 self.health.failed(fault)
                 error = Unavailable(fault.describe(), retry_after=fault.retry_after)
-                if not self._recover(batch, error, ws.events[0]["id"] if ws.events else None):
+                if fault.kind == "taken-over":
+                    # Fenced: nothing of the batch is stored, and no later one may be.
+                    self.fenced = Unavailable(
+                        f"{fault.describe()}; this server takes no more writes",
+                        retry_after=fault.retry_after,
+                    )
+                    error = self.fenced
+                if not self._recover(batch, error, ws.marker):
                     return
                 log.warning(
                     "a group commit of %d commands reported failure but the store holds it; "
@@ -344,19 +357,26 @@ class Writer:
                 log.exception("publishing events failed")
 
     def _recover(
-        self, batch: list[_Command], error: Unavailable, first_event: int | None = None
+        self, batch: list[_Command], error: Unavailable, marker: str | None = None
     ) -> bool:
         """After a failed batch, make memory equal to the store; fail the batch unless it is there.
 
         The futures fail only once the reload is done: a caller that sees the error
         (and retries, or reads the state) finds memory equal to the store again. A
         commit may fail after the database made it durable (the connection cut while
-        COMMIT was answered): if the reloaded store holds ``first_event``, the batch's
-        first event, it holds the whole transaction, and the batch succeeded (True).
+        COMMIT was answered): if the store holds ``marker``, which the batch wrote in
+        its own transaction, it holds the whole transaction, and the batch succeeded
+        (True). Counts prove nothing: another writer's rows advance them too. A marker
+        that cannot be read leaves the outcome unknown, and the batch fails.
         """
         self._stale = error
-        if self._reload() and first_event is not None and self._next["events"] > first_event:
-            return True
+        if self._reload() and marker is not None:
+            try:
+                if self.repo.committed(marker):
+                    return True
+            except Exception as exc:
+                log.debug("reading the commit marker failed", exc_info=True)
+                self.health.failed(classify(exc, self._folder))
         self._fail(batch, error)
         return False
 

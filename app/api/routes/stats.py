@@ -25,18 +25,22 @@ def healthz(svc: Services) -> JSONResponse:
     and says so in ``store``: ``{"status": "failing", "problem": ..., "since": ...,
     "failures": ...}`` from the first refused commit to the next one that succeeds.
     On SQLite, ``wal_checkpoints`` reports the background WAL checkpoints the same
-    way: while they fail (a full disk) the WAL file only grows.
+    way: while they fail (a full disk) the WAL file only grows. A writer that another
+    took the store over from (``app.db.ownership``) takes no more writes: ``down``
+    (503), ``writer`` is ``fenced``.
     """
     running = svc.writer.running
+    fenced = svc.writer.fenced is not None
+    up = running and not fenced
     body: dict[str, Any] = {
-        "status": "ok" if running else "down",
-        "writer": "running" if running else "stopped",
+        "status": "ok" if up else "down",
+        "writer": "fenced" if fenced else "running" if running else "stopped",
         "writer_backlog": svc.writer.backlog,
         "store": svc.writer.health.public(),
     }
     if svc.checkpointer is not None:
         body["wal_checkpoints"] = svc.checkpointer.health.public()
-    return JSONResponse(body, status_code=200 if running else 503)
+    return JSONResponse(body, status_code=200 if up else 503)
 
 
 @router.get("/api/v1/stats")
