@@ -11,7 +11,7 @@ COPY static static
 # Editable, so that the Alembic scripts in ./migrations sit next to the package.
 RUN pip install --no-cache-dir -e '.[postgres]' \
  && python -c "import oscl_core; oscl_core.warm_up()" \
- && python -c "from app.cli import load_dictionaries; load_dictionaries(None, quiet=True)"
+ && python -c "from app.services.dictionaries import load_dictionaries; from app.settings import Settings; load_dictionaries(None, Settings().cache_dir)"
 RUN useradd --system --home /srv/oscl oscl && mkdir -p /srv/oscl/data && chown -R oscl /srv/oscl
 USER oscl
 EXPOSE 8000

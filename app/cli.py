@@ -8,7 +8,6 @@ robot would), ``users`` and ``keys`` (accounts and robot keys, straight in the s
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
@@ -79,7 +78,7 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
     folder = open_folder(args.data)
     out.mkdir(parents=True, exist_ok=True)
     target = out / "features.npz"
-    dictionaries = load_dictionaries(args.dictionaries, args.quiet)
+    dictionaries = _dictionaries(args)
     bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
         compute_features(
@@ -160,37 +159,24 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
     return 0
 
 
-def default_dictionaries_path() -> Path:
-    """Where the generic default dictionaries are cached (``$XDG_CACHE_HOME/oscl``)."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "oscl" / "hmp-default-v1.npz"
+def _dictionaries(args: argparse.Namespace) -> Any:
+    """``--dictionaries``, or the default set cached in the settings' ``cache_dir``."""
+    from app.services.dictionaries import load_dictionaries
+    from app.settings import Settings
 
+    def say(message: str) -> None:
+        print(message, file=sys.stderr)
 
-def load_dictionaries(path: str | None, quiet: bool = False) -> Any:
-    """The dictionaries at ``path``, or the default set (learned once, then cached)."""
-    from oscl_core.dictionaries import default_dictionaries
-    from oscl_core.hmp import HMPDictionaries
-
-    if path:
-        return HMPDictionaries.load(path)
-    cached = default_dictionaries_path()
-    if cached.exists():
-        return HMPDictionaries.load(cached)
-    if not quiet:
-        print(f"learning the default HMP dictionaries once (cached in {cached}) …", file=sys.stderr)
-    d = default_dictionaries(progress=None if quiet else lambda m: print(f"  {m}", file=sys.stderr))
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cached.with_suffix(".tmp.npz")
-    d.save(tmp)
-    tmp.replace(cached)
-    return d
+    return load_dictionaries(
+        args.dictionaries, Settings().cache_dir, progress=None if args.quiet else say
+    )
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
     from oscl_core.extraction import compute_features, open_folder
 
     folder = open_folder(args.data)
-    dictionaries = load_dictionaries(args.dictionaries, args.quiet)
+    dictionaries = _dictionaries(args)
     bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
         compute_features(

@@ -22,6 +22,7 @@ from oscl_core.extraction import init_worker, worker_extractor
 from oscl_core.features import FeatureExtractor
 
 from ..settings import Settings
+from .dictionaries import default_dictionaries_path, load_dictionaries
 
 __all__ = ["FeatureService"]
 
@@ -48,11 +49,9 @@ class FeatureService:
 
     def _dictionaries_path(self) -> Path:
         if self._path is None:
-            from ..cli import default_dictionaries_path, load_dictionaries
-
-            path = self.settings.dictionaries
-            d = load_dictionaries(str(path) if path else None, quiet=True)
-            self._path = path if path else default_dictionaries_path()
+            path, cache = self.settings.dictionaries, self.settings.cache_dir
+            d = load_dictionaries(path, cache)
+            self._path = path if path else default_dictionaries_path(cache)
             probe = FeatureExtractor(d)
             self._dims = (probe.rgbd_dim, probe.lidar_dim)
         return self._path

@@ -173,6 +173,7 @@ def test_rgbd_tree_features(tmp_path: Path, rgbd_folder: Path) -> None:
 def test_default_dictionaries_are_learned_once_and_cached(
     tmp_path: Path, kitti_folder: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.delenv("OSCL_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     out = tmp_path / "f.npz"
     assert (

@@ -71,3 +71,15 @@ def test_without_an_affinity_mask_the_cpu_count_is_used(
     assert usable_cpus() == 6
     monkeypatch.setattr("os.cpu_count", lambda: None)
     assert usable_cpus() == 1
+
+
+def test_the_cache_dir_follows_xdg_unless_set(
+    tmp_path: Path, clean_env: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert Settings(data_dir=tmp_path).cache_dir == tmp_path / "xdg" / "oscl"
+    monkeypatch.setenv("XDG_CACHE_HOME", "")  # empty is unset (XDG base directories)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert Settings(data_dir=tmp_path).cache_dir == tmp_path / "home" / ".cache" / "oscl"
+    monkeypatch.setenv("OSCL_CACHE_DIR", str(tmp_path / "mine"))
+    assert Settings(data_dir=tmp_path).cache_dir == tmp_path / "mine"
