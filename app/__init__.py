@@ -1,1 +1,6 @@
-"""oscl's application layer: the command line (and, with the service issue, the web service)."""
+"""oscl's application layer: the labelling service and the ``oscl`` command line.
+
+``main.create_app`` builds the service: the HTTP and WebSocket routes (``api``) and the
+browser pages (``web``) over the services (``services``) and the store (``db``).
+``cli`` is the command line and ``push`` the robot-side client behind ``oscl push``.
+"""

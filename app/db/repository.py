@@ -83,7 +83,6 @@ class WriteSet:
     """
 
     streams: list[dict[str, Any]] = field(default_factory=list)
-    stream_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
     objects: list[dict[str, Any]] = field(default_factory=list)
     features: list[dict[str, Any]] = field(default_factory=list)
     media: list[dict[str, Any]] = field(default_factory=list)
@@ -108,7 +107,6 @@ class WriteSet:
         return any(
             (
                 self.streams,
-                self.stream_updates,
                 self.objects,
                 self.object_updates,
                 self.queries,
@@ -208,8 +206,6 @@ class Repository:
             self._fence(conn, {"last_batch": ws.marker, "heartbeat_at": utcnow()})
             if ws.streams:
                 conn.execute(insert(streams_t), ws.streams)
-            if ws.stream_updates:
-                _bulk_update(conn, streams_t, ws.stream_updates)
             if ws.objects:
                 conn.execute(insert(objects_t), ws.objects)
                 conn.execute(insert(features_t), ws.features)
