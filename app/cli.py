@@ -96,6 +96,9 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     tau_q = args.tau if args.tau is not None else args.tau_q
     config = ExperimentConfig(
         method=args.method,
+        budget=args.budget,
+        k=args.k,
+        uncertainty=args.uncertainty,
         kernel=args.kernel,
         xi=args.xi,
         sigma=args.sigma,
@@ -270,7 +273,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_dictionaries(p)
     _add_resolution(p)
-    p.add_argument("--method", choices=("exemplar", "osc", "osc-lp"), default="exemplar")
+    p.add_argument(
+        "--method",
+        choices=("active", "exemplar", "osc", "osc-lp"),  # oscl_core.experiment.METHODS
+        default="active",
+        help="active (the default learner), or the paper's exemplar, osc, osc-lp",
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=0.1,
+        help="active: the share of the stream to ask about (0 < b <= 1)",
+    )
+    p.add_argument("--k", type=int, default=3, help="active: answered neighbours that vote")
+    p.add_argument(
+        "--uncertainty",
+        type=float,
+        default=0.1,
+        help="active: share of the budget for objects between two labels",
+    )
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=0, help="seed of --shuffle")
     p.add_argument("--shuffle", action="store_true", help="shuffle the stream (seeded)")
@@ -423,6 +444,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             log_level="warning",
             access_log=False,
             timeout_keep_alive=75,
+            # Forwarded headers are believed only from OSCL_TRUSTED_PROXIES (app.main),
+            # not from uvicorn's default of 127.0.0.1.
+            proxy_headers=False,
         )
     finally:
         ownership.release()
@@ -438,9 +462,18 @@ def _cmd_users_add(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    import re
+
+    from app.api.schemas import NAME_PATTERN
+    from app.security import password_problem
+
+    if not re.fullmatch(NAME_PATTERN, args.name):
+        print("oscl: error: a user name has only letters, digits and . _ @ -", file=sys.stderr)
+        return 2
     password = sys.stdin.readline().rstrip("\r\n")
-    if len(password) < 8 and not args.allow_short:
-        print("oscl: error: the password needs at least 8 characters", file=sys.stderr)
+    problem = password_problem(password, args.name)
+    if problem is not None and not args.allow_short:
+        print(f"oscl: error: {problem}", file=sys.stderr)
         return 2
     try:
         user_id = _auth_service(args).add_user(args.name, args.role, password)
@@ -455,6 +488,26 @@ def _cmd_users_list(args: argparse.Namespace) -> int:
     for u in _auth_service(args).repo.list_users():
         state = "disabled" if u["disabled"] else "active"
         print(f"{u['id']}\t{u['name']}\t{u['role']}\t{state}")
+    return 0
+
+
+def _cmd_users_set_disabled(args: argparse.Namespace) -> int:
+    """``users disable NAME`` / ``users enable NAME`` (the last admin stays enabled)."""
+    from app.errors import ServiceError
+
+    disable = args.users_command == "disable"
+    repo = _auth_service(args).repo
+    user = repo.user_by_name(args.name)
+    if user is None:
+        print(f"oscl: error: no user {args.name!r}", file=sys.stderr)
+        return 1
+    try:
+        repo.set_user_disabled(int(user["id"]), disable)
+    except ServiceError as exc:
+        print(f"oscl: error: {exc}", file=sys.stderr)
+        return 1
+    # A running server closes the account's open WebSockets at its next re-check.
+    print(f"user {args.name} {'disabled (signed out everywhere)' if disable else 'enabled'}")
     return 0
 
 
@@ -523,6 +576,14 @@ def _add_service_commands(sub: Any) -> None:
     p = users.add_parser("list", help="list accounts")
     data_dir(p)
     p.set_defaults(func=_cmd_users_list)
+    for action, what in (
+        ("disable", "disable an account and sign it out everywhere"),
+        ("enable", "enable a disabled account again"),
+    ):
+        p = users.add_parser(action, help=what)
+        p.add_argument("name")
+        data_dir(p)
+        p.set_defaults(func=_cmd_users_set_disabled)
 
     keys = sub.add_parser("keys", help="robot API keys").add_subparsers(
         dest="keys_command", required=True, metavar="ACTION"

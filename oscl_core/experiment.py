@@ -9,16 +9,20 @@ per vertex (Fig. 5), cumulative label queries (Fig. 6, left) and insertion time
 
 Methods
 -------
+``active``    the default learner (:class:`~oscl_core.active.ActiveLearner`): asks by
+              novelty under the label ``budget``, labels every object from its
+              nearest human answers; its clusters are the paper's exemplar clustering;
 ``exemplar``  the paper's online exemplar clustering with center-label copy;
 ``osc``       Online Star Clustering with center-label copy (what the authors'
               archived "OSC+LP" numbers actually used, REFERENCE.md §2.4);
 ``osc-lp``    Online Star Clustering + label propagation (Eqs. 5–6) over G_ϑ.
 
 ``accuracy`` is the paper's definition for ``exemplar`` and ``osc`` (center-label
-copy over the current partition, centers correct, REFERENCE.md §1.7) and the
-label-propagation prediction for ``osc-lp``. ``learner_accuracy`` is what the
-learner reports (human labels kept, pending counted wrong); ``prequential_accuracy``
-is the label a robot got back at the moment it posted the object.
+copy over the current partition, centers correct, REFERENCE.md §1.7), the
+label-propagation prediction for ``osc-lp`` and the learner's own labels for
+``active``. ``learner_accuracy`` is what the learner reports (human labels kept,
+pending counted wrong); ``prequential_accuracy`` is the label a robot got back at the
+moment it posted the object.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from numpy.typing import NDArray
 
 from ._graph import StreamGraph
 from ._validation import Options, Param, validate_params
+from .active import ActiveLearner
 from .datasets import Dataset
 from .exemplar import ExemplarClusterer
 from .learner import CenterCopy, GraphPropagation, Learner, Propagation
@@ -48,14 +53,18 @@ from .star import OnlineStarClustering
 
 __all__ = ["ExperimentConfig", "ExperimentResult", "run_experiment"]
 
-METHODS = ("exemplar", "osc", "osc-lp")
+METHODS = ("active", "exemplar", "osc", "osc-lp")
+AnyLearner = Learner | ActiveLearner
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Every knob of a run, with the paper's defaults (DESIGN.md names)."""
 
-    method: str = "exemplar"
+    method: str = "active"
+    budget: float = 0.1  # active: share of the stream asked about
+    k: int = 3  # active: answered neighbours voting on a label
+    uncertainty: float = 0.1  # active: share of the budget spent between two labels
     kernel: str = "icb"
     xi: float = 1e-6
     sigma: float = 1.0
@@ -77,6 +86,7 @@ class ExperimentConfig:
 
     _table: ClassVar[dict[str, Param | Options]] = {
         "method": Options(METHODS),
+        **{name: ActiveLearner._parameter_table[name] for name in ("budget", "k", "uncertainty")},
         "every": Param(int, 0),
         "answer_delay": Param(int, 0),
         "limit": Param(int, 0),
@@ -89,7 +99,7 @@ class ExperimentConfig:
     def checkpoint_every(self, n: int) -> int:
         return self.every if self.every > 0 else (50 if n <= 5000 else 200)
 
-    def build(self, n: int) -> Learner:
+    def build(self, n: int) -> AnyLearner:
         """The learner this configuration describes, sized for ``n`` vectors."""
         common: dict[str, Any] = {
             "kernel": self.kernel,
@@ -100,10 +110,14 @@ class ExperimentConfig:
         }
         clusterer: StreamGraph
         propagation: Propagation = CenterCopy()
-        if self.method == "exemplar":
+        if self.method in ("exemplar", "active"):
             clusterer = ExemplarClusterer(
                 self.omega, self.q, self.tau_omega, self.tau_q, selection=self.selection, **common
             )
+            if self.method == "active":
+                return ActiveLearner(
+                    clusterer, budget=self.budget, k=self.k, uncertainty=self.uncertainty
+                )
         else:
             clusterer = OnlineStarClustering(self.theta, **common)
         if self.method == "osc-lp":
@@ -136,8 +150,8 @@ class ExperimentResult:
     at_insertion: list[str | None] = field(default_factory=list)
 
 
-def _accuracy_now(learner: Learner, method: str, truth: NDArray[np.str_]) -> float:
-    if method == "osc-lp":
+def _accuracy_now(learner: AnyLearner, method: str, truth: NDArray[np.str_]) -> float:
+    if method in ("osc-lp", "active"):
         return accuracy(np.array([lab.value for lab in learner.labels()], dtype=object), truth)
     return transductive_accuracy(learner.clusterer.partition(), truth)
 
@@ -204,8 +218,8 @@ def run_experiment(
         "n": n,
         "d": int(stream.X.shape[1]),
         "n_classes": n_classes,
-        "queries": learner.clusterer.n_queries,
-        "query_fraction": learner.clusterer.n_queries / n,
+        "queries": learner.n_queries,
+        "query_fraction": learner.n_queries / n,
         "clusters": len(learner.clusterer.centers()),
         "accuracy": final["accuracy"],
         "learner_accuracy": final["learner_accuracy"],
@@ -231,14 +245,14 @@ def run_experiment(
         centers=part,
         predicted=[lab.value for lab in labels],
         truth=truth,
-        queried=learner.clusterer.queried(),
+        queried=learner.queried(),
         insert_seconds=seconds,
         at_insertion=at_insertion,
     )
 
 
 def _checkpoint(
-    learner: Learner,
+    learner: AnyLearner,
     method: str,
     truth: NDArray[np.str_],
     n: int,
@@ -258,7 +272,7 @@ def _checkpoint(
         **quality,
         "clusters": float(len(learner.clusterer.centers())),
         "clusters_per_vertex": clusters_per_vertex(part),
-        "queries": float(learner.clusterer.n_queries),
+        "queries": float(learner.n_queries),
         "block_mean_ms": float(block.mean() * 1e3) if block.size else 0.0,
         "block_max_ms": float(block.max() * 1e3) if block.size else 0.0,
     }

@@ -29,7 +29,7 @@ Example
 >>> lr.insert(np.array([0.0])).ask, lr.insert(np.array([0.1])).ask
 (True, False)
 >>> lr.label(1)
-Label(value=None, source='pending')
+Label(value=None, source='pending', confidence=None)
 >>> [(c.vertex, c.new.value, c.new.source) for c in lr.answer(0, "mug")]
 [(0, 'mug', 'human'), (1, 'mug', 'propagated')]
 """
@@ -52,6 +52,7 @@ from .propagation import LabelPropagation, affinity_from_edges
 from .star import OnlineStarClustering
 
 __all__ = [
+    "PENDING",
     "CenterCopy",
     "GraphPropagation",
     "Insertion",
@@ -59,9 +60,10 @@ __all__ = [
     "LabelChange",
     "Learner",
     "Propagation",
+    "check_label",
 ]
 
-Source = Literal["human", "propagated", "pending"]
+Source = Literal["human", "propagated", "predicted", "pending"]
 MAX_LABEL_LENGTH = 200
 _CLUSTERERS: dict[str, type[StreamGraph]] = {
     "ExemplarClusterer": ExemplarClusterer,
@@ -71,10 +73,16 @@ _CLUSTERERS: dict[str, type[StreamGraph]] = {
 
 @dataclass(frozen=True, slots=True)
 class Label:
-    """A vertex's current label; ``value`` is None exactly when ``source == "pending"``."""
+    """A vertex's current label; ``value`` is None exactly when ``source == "pending"``.
+
+    ``confidence`` (0–1) is the learner's estimate that the label is right, where it
+    has one (:class:`~oscl_core.active.ActiveLearner`); the paper's center copy and
+    label propagation make no such claim and leave it None.
+    """
 
     value: str | None
     source: Source
+    confidence: float | None = None
 
 
 PENDING = Label(None, "pending")
@@ -267,7 +275,8 @@ class GraphPropagation:
         return self._pick(w @ self._scores[ids])
 
 
-def _check_label(label: Any) -> str:
+def check_label(label: Any) -> str:
+    """``label`` if it is a usable label, else :class:`InvalidInputError`."""
     if not isinstance(label, str) or not label.strip():
         raise InvalidInputError(f"a label must be a non-empty string, got {label!r}")
     if len(label) > MAX_LABEL_LENGTH:
@@ -320,6 +329,14 @@ class Learner:
     def human_labels(self) -> dict[int, str]:
         return dict(self._human)
 
+    def queried(self) -> NDArray[np.bool_]:
+        """``queried()[v]`` is True if a label query was ever raised for vertex ``v``."""
+        return self.clusterer.queried()
+
+    @property
+    def n_queries(self) -> int:
+        return self.clusterer.n_queries
+
     def unanswered(self) -> list[int]:
         """Vertices a label was asked for that no human has labelled yet, ascending."""
         asked = np.flatnonzero(self.clusterer.queried()).tolist()
@@ -359,7 +376,7 @@ class Learner:
         (call :meth:`refresh` for the changes, it re-runs the propagation once).
         """
         v = self.clusterer.check_vertex(vertex)
-        value = _check_label(label)
+        value = check_label(label)
         return self._set_human(v, value)
 
     def forget(self, vertex: int) -> tuple[LabelChange, ...]:

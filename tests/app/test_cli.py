@@ -41,7 +41,7 @@ def stream_npz(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("method", ["exemplar", "osc", "osc-lp"])
+@pytest.mark.parametrize("method", ["active", "exemplar", "osc", "osc-lp"])
 def test_experiment_writes_every_output(tmp_path: Path, stream_npz: Path, method: str) -> None:
     out = tmp_path / method
     assert (
@@ -123,6 +123,8 @@ def test_experiment_reproduces_the_cpp_partition_from_the_command_line(tmp_path:
                     Path(__file__).resolve().parents[2].parent
                     / "shared/conformance/stream_d100.npz"
                 ),
+                "--method",
+                "exemplar",
                 "--out",
                 str(out),
                 "--dtype",
@@ -148,6 +150,8 @@ def test_answer_delay_keeps_labels_pending_for_a_while(tmp_path: Path, stream_np
             "experiment",
             "--data",
             str(stream_npz),
+            "--method",
+            "exemplar",
             "--out",
             str(out),
             "--omega",
@@ -164,6 +168,8 @@ def test_answer_delay_keeps_labels_pending_for_a_while(tmp_path: Path, stream_np
             "experiment",
             "--data",
             str(stream_npz),
+            "--method",
+            "exemplar",
             "--out",
             str(tmp_path / "now"),
             "--omega",
