@@ -15,11 +15,11 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
-from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
+from .api.bodies import BodyLimit
 from .api.deps import ServiceState
 from .api.docs import install_docs
 from .api.errors import install_error_handlers
@@ -39,50 +39,6 @@ from .web.headers import SecurityHeaders
 __all__ = ["create_app"]
 
 log = logging.getLogger("oscl.app")
-
-
-class BodyLimit:
-    """Refuse request bodies over ``limit`` bytes with 413, before reading them whole."""
-
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app = app
-        self.limit = limit
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        declared = dict(scope["headers"]).get(b"content-length")
-        if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
-            await self._refuse(scope, receive, send)
-            return
-        seen = 0
-
-        async def counted() -> Message:
-            nonlocal seen
-            msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge(self.limit)
-            return msg
-
-        try:
-            await self.app(scope, counted, send)
-        except _TooLarge:
-            await self._refuse(scope, receive, send)
-
-    async def _refuse(self, scope: Scope, receive: Receive, send: Send) -> None:
-        response = JSONResponse({"detail": _TooLarge(self.limit).detail}, status_code=413)
-        await response(scope, receive, send)
-
-
-class _TooLarge(StarletteHTTPException):
-    """Raised while the body streams in. An HTTP exception, so that FastAPI, which turns
-    any other error raised while it reads a declared body into a 400, passes it on."""
-
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"request body over the limit of {limit} bytes")
 
 
 class AccessLog:
@@ -184,6 +140,9 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         lifespan=lifespan,
         docs_url=None,  # served by install_docs with local assets
         redoc_url=None,
+        # Starlette's own redirect names the request's Host header in Location; the
+        # error handlers redirect a path's slash twin with a relative Location instead.
+        redirect_slashes=False,
     )
     install_docs(app)
     install_error_handlers(app)
@@ -194,8 +153,13 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
 
     app.add_middleware(SecurityHeaders)
 
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(BodyLimit, large=settings.max_body_bytes, small=settings.small_body_bytes)
     app.add_middleware(AccessLog)
+    if settings.proxies:
+        # Outermost: the client address and scheme are the proxy's word only when the
+        # connection comes from one of the trusted proxies (`oscl serve` turns uvicorn's
+        # own handling off, which would trust 127.0.0.1 by default).
+        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.proxies)
     return app
 
 

@@ -22,6 +22,7 @@ __all__ = [
     "hash_password",
     "new_api_key",
     "new_token",
+    "password_problem",
     "same_digest",
     "verify_password",
 ]
@@ -29,6 +30,8 @@ __all__ = [
 Role = Literal["admin", "supervisor", "robot"]
 API_KEY_PREFIX = "oscl_"
 _hasher = PasswordHasher()
+MIN_PASSWORD = 12
+MAX_PASSWORD = 1000
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,30 @@ def verify_password(password_hash: str, password: str) -> bool:
         return _hasher.verify(password_hash, password)
     except (VerificationError, InvalidHashError):
         return False
+
+
+def password_problem(password: str, name: str | None = None) -> str | None:
+    """Why ``password`` may not be set for a new account (``name``), or None.
+
+    At least 12 characters, not only whitespace, not one character repeated, not the
+    account's name, and no control characters.
+
+    >>> password_problem("        "), password_problem("correct horse battery")
+    ('a password needs at least 12 characters', None)
+    """
+    if len(password) < MIN_PASSWORD:
+        return f"a password needs at least {MIN_PASSWORD} characters"
+    if len(password) > MAX_PASSWORD:
+        return f"a password has at most {MAX_PASSWORD} characters"
+    if not password.strip():
+        return "a password cannot be only whitespace"
+    if len(set(password)) == 1:
+        return "a password cannot be one character repeated"
+    if name is not None and password.casefold() == name.casefold():
+        return "a password cannot be the account's name"
+    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in password):
+        return "a password cannot hold control characters"
+    return None
 
 
 def new_api_key() -> str:

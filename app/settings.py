@@ -66,7 +66,20 @@ class Settings(BaseSettings):
     max_points: int = Field(500_000, ge=1)
 
     # Limits and timing.
-    max_body_bytes: int = Field(64 * 2**20, ge=1024)
+    max_body_bytes: int = Field(
+        64 * 2**20, ge=1024, description="largest body of a robot's POST /objects[/batch]"
+    )
+    small_body_bytes: int = Field(
+        16 * 2**10,
+        ge=1024,
+        description="largest body of every other route (answers, labels, accounts, sign-in)",
+    )
+    max_json_values: int = Field(
+        3_000_000,
+        ge=1000,
+        description="most JSON values (numbers, strings, lists…) in one robot body, counted "
+        "while it streams in: what parsing it may cost (~32 bytes of memory each)",
+    )
     max_batch: int = Field(256, ge=1, description="objects per POST /objects/batch")
     max_dim: int = Field(200_000, ge=1, description="longest accepted feature vector")
     lease_s: float = Field(120.0, gt=0, description="how long a claimed query stays leased")
@@ -84,7 +97,32 @@ class Settings(BaseSettings):
         "FULL", description="FULL survives power loss; NORMAL only process crashes"
     )
     ws_queue: int = Field(1000, ge=1, description="events buffered per WebSocket client")
-    cookie_secure: bool = Field(False, description="mark the session cookie Secure (HTTPS)")
+    cookie_secure: bool = Field(
+        False,
+        description="always mark the session cookie Secure (it is anyway on a request that "
+        "came over HTTPS, directly or from a trusted proxy)",
+    )
+    trusted_proxies: str = Field(
+        "",
+        description="comma-separated addresses (or networks) of reverse proxies whose "
+        "X-Forwarded-For / X-Forwarded-Proto are believed; none by default",
+    )
+    sign_in_concurrency: int = Field(
+        2, ge=1, description="password checks at once (Argon2id: 64 MiB each); more get 503"
+    )
+    sign_in_failures: int = Field(
+        10, ge=1, description="failed sign-ins per account name per window, then 429"
+    )
+    sign_in_failures_per_address: int = Field(
+        100, ge=1, description="failed sign-ins per client address per window, then 429"
+    )
+    sign_in_window_s: float = Field(300.0, gt=0, description="window of the sign-in throttle")
+    ws_recheck_s: float = Field(
+        15.0,
+        gt=0,
+        description="how often an open WebSocket's credential is checked again (expiry, "
+        "changes made by another process); revocations made here close it at once",
+    )
 
     log_level: str = "INFO"
     log_format: Literal["json", "text"] = "json"
@@ -99,6 +137,11 @@ class Settings(BaseSettings):
     def url(self) -> str:
         assert self.database_url is not None  # set by the validator
         return self.database_url
+
+    @property
+    def proxies(self) -> list[str]:
+        """``trusted_proxies`` as a list."""
+        return [p.strip() for p in self.trusted_proxies.split(",") if p.strip()]
 
     @property
     def is_sqlite(self) -> bool:

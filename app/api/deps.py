@@ -5,19 +5,21 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
+from urllib.parse import urlsplit
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, Path, Query, Request
 from starlette.requests import HTTPConnection
 
 from ..db.engine import Checkpointer
 from ..db.repository import Repository
 from ..errors import AuthError, Forbidden
-from ..security import Principal, same_digest
+from ..security import Principal, digest, same_digest
 from ..services.auth import AuthService
 from ..services.features import FeatureService
 from ..services.notifier import Hub
 from ..services.writer import Writer
 from ..settings import Settings
+from .schemas import STREAM_PATTERN
 
 __all__ = [
     "INT64_MAX",
@@ -27,9 +29,14 @@ __all__ = [
     "Robot",
     "Services",
     "SignedIn",
+    "StreamFilter",
     "Supervisor",
     "authenticate",
+    "client_address",
+    "credential_digest",
+    "from_this_site",
     "get_services",
+    "is_https",
     "sign_in_check",
 ]
 
@@ -43,6 +50,11 @@ _SAFE = {"GET", "HEAD", "OPTIONS"}
 # OverflowError, a 500), so it is refused at the door with a 422.
 INT64_MAX = 2**63 - 1
 PathId = Annotated[int, Path(ge=-INT64_MAX - 1, le=INT64_MAX)]
+# A stream filter is a stream name or nothing: a NUL or any other odd character is a 422
+# naming the parameter (PostgreSQL cannot even bind a NUL: a 500 before).
+StreamFilter = Annotated[
+    str | None, Query(pattern=STREAM_PATTERN, description="only this stream's")
+]
 
 
 @dataclass
@@ -66,11 +78,51 @@ def get_services(conn: HTTPConnection) -> ServiceState:
 Services = Annotated[ServiceState, Depends(get_services)]
 
 
+def client_address(conn: HTTPConnection) -> str | None:
+    """The caller's address (a trusted proxy's ``X-Forwarded-For`` is applied in app.main)."""
+    return conn.client.host if conn.client else None
+
+
+def is_https(conn: HTTPConnection) -> bool:
+    """Whether the request came over TLS (to us, or to a trusted proxy that says so)."""
+    return conn.url.scheme in ("https", "wss")
+
+
+def from_this_site(conn: HTTPConnection) -> bool:
+    """Whether a browser says the request comes from one of our own pages.
+
+    ``Sec-Fetch-Site`` when the browser sends it (``same-origin``, or ``none`` for what
+    the user typed), else ``Origin`` against ``Host``: a page of another site — or of
+    this host on another port, which may read our cookies — is refused. A request with
+    neither header is not from a modern browser's page and is let through.
+    """
+    site = conn.headers.get("sec-fetch-site")
+    if site is not None:
+        return site in ("same-origin", "none")
+    origin = conn.headers.get("origin")
+    if origin is None:
+        return True
+    return urlsplit(origin).netloc == conn.headers.get("host", "")
+
+
+def credential_digest(conn: HTTPConnection) -> str | None:
+    """The digest of the token or session this request signed in with (None for a key)."""
+    if conn.headers.get("x-api-key"):
+        return None
+    scheme, _, token = (conn.headers.get("authorization") or "").partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return digest(token.strip())
+    session = conn.cookies.get(SESSION_COOKIE)
+    return digest(session) if session else None
+
+
 def authenticate(conn: HTTPConnection, method: str) -> Principal:
     """The caller of a request or WebSocket handshake; raises :class:`AuthError`.
 
     Robots send ``X-API-Key``; supervisors ``Authorization: Bearer``; browsers the
-    session cookie, with the CSRF token in ``X-CSRF-Token`` on unsafe methods.
+    session cookie, with the CSRF token in ``X-CSRF-Token`` on unsafe methods (only
+    there: never from a form field, which a page of a neighbouring port could post),
+    from one of our own pages (:func:`from_this_site`).
     """
     svc = get_services(conn)
     key = conn.headers.get("x-api-key")
@@ -86,6 +138,8 @@ def authenticate(conn: HTTPConnection, method: str) -> Principal:
     if session:
         principal, csrf_hash = svc.auth.user(session, "session")
         if method not in _SAFE:
+            if not from_this_site(conn):
+                raise Forbidden("a cookie-authenticated request from another site's page")
             sent = conn.headers.get(CSRF_HEADER) or ""
             if not csrf_hash or not sent or not same_digest(sent, csrf_hash):
                 raise Forbidden("missing or wrong X-CSRF-Token for a cookie-authenticated request")

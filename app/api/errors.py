@@ -10,15 +10,17 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from urllib.parse import quote
 
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, RedirectResponse, Response
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from oscl_core.exceptions import (
     InvalidInputError,
@@ -68,6 +70,23 @@ def status_of(exc: Exception) -> int:
         if isinstance(exc, cls):
             return code
     return 400
+
+
+def _slash_twin(request: Request) -> str | None:
+    """The same path with its trailing slash added or removed, if a route has it.
+
+    Relative (path and query only): Starlette's own redirect builds an absolute URL
+    from the request's ``Host`` header, which a client can set to any site.
+    """
+    path = request.url.path
+    if path == "/":
+        return None
+    twin = path.rstrip("/") if path.endswith("/") else path + "/"
+    scope = {**request.scope, "path": twin}
+    if not any(r.matches(scope)[0] is not Match.NONE for r in request.app.router.routes):
+        return None
+    query = request.url.query
+    return quote(twin) + (f"?{query}" if query else "")
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -137,6 +156,10 @@ def install_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: Exception) -> Response:
         # FastAPI's 400 for a body it cannot read (a broken form) comes this way.
         assert isinstance(exc, StarletteHTTPException)
+        if exc.status_code == 404 and "route" not in request.scope:
+            twin = _slash_twin(request)
+            if twin is not None:
+                return RedirectResponse(twin, status_code=307)
         if exc.status_code == 400:
             refused = await refused_caller(request)
             if refused is not None:

@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from ..security import MAX_PASSWORD, password_problem
 
 __all__ = [
+    "NAME_PATTERN",
+    "STREAM_PATTERN",
     "AnswerCreate",
     "AnswerPublic",
     "KeyCreate",
@@ -26,12 +40,43 @@ __all__ = [
     "UserPublic",
 ]
 
+STREAM_PATTERN = r"^[A-Za-z0-9_.:-]{1,100}$"
+NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,100}$"
+# Control characters (C0, DEL, C1): a NUL cannot even be stored by PostgreSQL (its
+# refusal failed a whole group commit), and none belongs in a label or a name. The
+# JSON Schema carries the pattern; the check itself says which rule was broken.
+_CONTROL = r"\x00-\x1f\x7f-\x9f"
+_PRINTABLE_PATTERN = f"^[^{_CONTROL}]*$"
+_CONTROL_RE = re.compile(f"[{_CONTROL}]")
+
+
+def _printable(text: object) -> object:
+    # Before any stripping: "mug\n" is refused as the schema's pattern says, not trimmed.
+    if not isinstance(text, str):
+        return text
+    bad = _CONTROL_RE.search(text)
+    if bad is not None:
+        raise ValueError(
+            f"control characters are not allowed (found U+{ord(bad.group()):04X} at {bad.start()})"
+        )
+    return text
+
+
+Printable = BeforeValidator(_printable)
+_PRINTABLE_SCHEMA = Field(json_schema_extra={"pattern": _PRINTABLE_PATTERN})
+
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 NonNegative = Annotated[int, Field(ge=0, le=100_000)]
-LabelText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
-StreamName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.:-]{1,100}$")]
-Ref = Annotated[str, StringConstraints(max_length=200)]
+LabelText = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=200),
+    Printable,
+    _PRINTABLE_SCHEMA,
+]
+StreamName = Annotated[str, StringConstraints(pattern=STREAM_PATTERN)]
+Ref = Annotated[str, StringConstraints(max_length=200), Printable, _PRINTABLE_SCHEMA]
 Base64 = Annotated[str, StringConstraints(min_length=1)]
+AccountName = Annotated[str, StringConstraints(pattern=NAME_PATTERN)]
 
 
 class _Strict(BaseModel):
@@ -211,9 +256,25 @@ class TokenPublic(BaseModel):
 
 
 class UserCreate(_Strict):
-    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.@-]{1,100}$")]
+    name: AccountName
     role: Literal["admin", "supervisor"]
-    password: Annotated[str, StringConstraints(min_length=8, max_length=1000)]
+    password: Annotated[
+        str,
+        StringConstraints(min_length=12, max_length=MAX_PASSWORD),
+        Printable,
+        _PRINTABLE_SCHEMA,
+    ] = Field(
+        description="at least 12 characters, not only whitespace, not one character "
+        "repeated, not the account's name"
+    )
+
+    @field_validator("password")
+    @classmethod
+    def _policy(cls, password: str, info: ValidationInfo) -> str:
+        problem = password_problem(password, info.data.get("name"))
+        if problem is not None:
+            raise ValueError(problem)
+        return password
 
 
 class UserPublic(BaseModel):
@@ -225,7 +286,7 @@ class UserPublic(BaseModel):
 
 
 class KeyCreate(_Strict):
-    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9_.@-]{1,100}$")]
+    name: AccountName
 
 
 class KeyPublic(BaseModel):

@@ -560,10 +560,30 @@ class Repository:
             return [dict(r) for r in rows]
 
     def set_user_disabled(self, user_id: int, disabled: bool) -> bool:
+        """Disable (signing out every token) or enable an account; False if there is none.
+
+        Disabling the last enabled admin raises :class:`Conflict`: the check and the
+        update are one statement (SQLite) under a lock on the admins' rows (PostgreSQL),
+        so two admins disabling each other at once cannot both succeed.
+        """
+        u = users_t
         with self.engine.begin() as conn:
-            res = conn.execute(
-                update(users_t).where(users_t.c.id == user_id).values(disabled=disabled)
-            )
+            stmt = update(u).where(u.c.id == user_id).values(disabled=disabled)
+            if disabled:
+                admins = select(u.c.id).where(u.c.role == "admin", u.c.disabled.is_(False))
+                if conn.dialect.name == "postgresql":
+                    conn.execute(admins.with_for_update())
+                others = (
+                    select(func.count())
+                    .select_from(u)
+                    .where(u.c.role == "admin", u.c.disabled.is_(False), u.c.id != user_id)
+                    .scalar_subquery()
+                )
+                stmt = stmt.where((u.c.role != "admin") | (others > 0))
+            res = conn.execute(stmt)
+            exists = select(u.c.id).where(u.c.id == user_id)
+            if disabled and not res.rowcount and conn.execute(exists).first() is not None:
+                raise Conflict("the last enabled admin cannot be disabled")
             if disabled:
                 conn.execute(
                     update(tokens_t)

@@ -2,11 +2,18 @@
 
 Roles: ``admin`` (everything, and accounts), ``supervisor`` (the queue, answers,
 labels), ``robot`` (posting objects, reading labels and events). Only hashes are
-stored (``app.security``). Failed logins are throttled per account name.
+stored (``app.security``).
+
+Signing in is bounded three ways: an attempt is counted against its account name and
+its client address *before* the password is checked (429 past the limits); at most
+``OSCL_SIGN_IN_CONCURRENCY`` checks run at once (each Argon2id check takes 64 MiB; one
+more is a fast 503 with ``Retry-After``); and a refused sign-in takes as long as a
+checked password, so that a throttled or unknown name does not answer sooner.
 """
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import threading
 import time
@@ -14,8 +21,10 @@ from collections import deque
 from datetime import datetime, timedelta
 from typing import Literal
 
+from starlette.concurrency import run_in_threadpool
+
 from ..db.repository import Repository, aware, utcnow
-from ..errors import AuthError, Conflict
+from ..errors import AuthError, Conflict, Unavailable
 from ..security import (
     Principal,
     digest,
@@ -30,6 +39,7 @@ __all__ = ["DEV_KEY", "DEV_PASSWORD", "DEV_USER", "AuthService", "TooManyAttempt
 
 DEV_USER, DEV_PASSWORD, DEV_KEY = "dev", "dev", "oscl-dev-key"
 USER_ROLES = ("admin", "supervisor")
+_pause = asyncio.sleep  # how a refused sign-in waits (tests record it)
 
 
 @functools.cache
@@ -38,7 +48,7 @@ def _dummy_hash() -> str:
 
 
 class TooManyAttempts(AuthError):
-    """Too many failed logins for one account in a short time."""
+    """Too many failed logins for one account, or from one address, in a short time."""
 
     def __init__(self, message: str, retry_after: int) -> None:
         super().__init__(message)
@@ -46,36 +56,48 @@ class TooManyAttempts(AuthError):
 
 
 class _Throttle:
-    """At most ``limit`` failures per name within ``window`` seconds."""
+    """At most ``limit`` attempts per key within ``window`` seconds that did not succeed.
 
-    def __init__(self, limit: int = 10, window: float = 300.0) -> None:
-        self.limit, self.window = limit, window
+    An attempt is reserved *before* its password is checked (:meth:`reserve`) and stays
+    counted unless it succeeds or is never checked: concurrent attempts cannot all pass
+    the check while the first ones are still hashing.
+    """
+
+    def __init__(self, limit: int = 10, window: float = 300.0, what: str = "account") -> None:
+        self.limit, self.window, self.what = limit, window, what
         self._fails: dict[str, deque[float]] = {}
         self._lock = threading.Lock()
 
-    def check(self, name: str) -> None:
+    def reserve(self, key: str) -> float:
+        """Count one attempt for ``key`` now (raises when over the limit); its stamp."""
         now = time.monotonic()
         with self._lock:
-            q = self._fails.get(name)
-            while q and now - q[0] > self.window:
-                q.popleft()
-            if q and len(q) >= self.limit:
-                wait = int(self.window - (now - q[0])) + 1
-                raise TooManyAttempts(
-                    f"too many failed logins for {name!r}; retry in {wait} s", retry_after=wait
-                )
-
-    def fail(self, name: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if len(self._fails) > 10_000:  # forget names whose failures have all aged out
+            if len(self._fails) > 10_000:  # forget keys whose attempts have all aged out
                 for k in [k for k, q in self._fails.items() if not q or now - q[-1] > self.window]:
                     del self._fails[k]
-            self._fails.setdefault(name, deque()).append(now)
+            q = self._fails.setdefault(key, deque())
+            while q and now - q[0] > self.window:
+                q.popleft()
+            if len(q) >= self.limit:
+                wait = int(self.window - (now - q[0])) + 1
+                shown = key if len(key) <= 40 else key[:40] + "…"
+                raise TooManyAttempts(
+                    f"too many failed logins for this {self.what} ({shown!r}); retry in {wait} s",
+                    retry_after=wait,
+                )
+            q.append(now)
+            return now
 
-    def clear(self, name: str) -> None:
+    def release(self, key: str, stamp: float) -> None:
+        """Forget one reserved attempt (it was not checked, or it succeeded)."""
         with self._lock:
-            self._fails.pop(name, None)
+            q = self._fails.get(key)
+            if q is not None and stamp in q:
+                q.remove(stamp)
+
+    def clear(self, key: str) -> None:
+        with self._lock:
+            self._fails.pop(key, None)
 
 
 class AuthService:
@@ -87,7 +109,12 @@ class AuthService:
     def __init__(self, repo: Repository, settings: Settings) -> None:
         self.repo = repo
         self.settings = settings
-        self.throttle = _Throttle()
+        self.throttle = _Throttle(settings.sign_in_failures, settings.sign_in_window_s)
+        self.address_throttle = _Throttle(
+            settings.sign_in_failures_per_address, settings.sign_in_window_s, "address"
+        )
+        self._checks = threading.BoundedSemaphore(settings.sign_in_concurrency)
+        self.check_s = 0.0  # a moving average of how long one password check takes
         self._keys: dict[str, tuple[float, Principal]] = {}
         self._generation = repo.revocations
 
@@ -113,17 +140,43 @@ class AuthService:
 
     # ------------------------------------------------------------ login
     def login(
-        self, name: str, password: str, kind: Literal["bearer", "session"]
+        self,
+        name: str,
+        password: str,
+        kind: Literal["bearer", "session"],
+        address: str | None = None,
     ) -> tuple[str, datetime, str | None]:
-        """Check a password; returns (token, expiry, CSRF token for a session or None)."""
-        self.throttle.check(name)
-        user = self.repo.user_by_name(name)
-        # An unknown name costs a hash check too, so timing does not tell which names exist.
-        stored = _dummy_hash() if user is None else user["password_hash"]
-        if not verify_password(stored, password) or user is None or user["disabled"]:
-            self.throttle.fail(name)
+        """Check a password; returns (token, expiry, CSRF token for a session or None).
+
+        Raises :class:`TooManyAttempts` (throttled), :class:`Unavailable` (every check
+        slot busy) or :class:`AuthError` (wrong name or password, disabled account).
+        """
+        stamp = self.throttle.reserve(name)
+        try:
+            at = self.address_throttle.reserve(address) if address is not None else None
+        except TooManyAttempts:
+            self.throttle.release(name, stamp)
+            raise
+        if not self._checks.acquire(blocking=False):
+            self.throttle.release(name, stamp)
+            if address is not None and at is not None:
+                self.address_throttle.release(address, at)
+            raise Unavailable("too many sign-ins at once; retry in a second", retry_after=1)
+        try:
+            user = self.repo.user_by_name(name)
+            # An unknown name costs a hash check too, so timing does not tell which names exist.
+            stored = _dummy_hash() if user is None else user["password_hash"]
+            t0 = time.perf_counter()
+            good = verify_password(stored, password)
+            took = time.perf_counter() - t0
+            self.check_s = took if not self.check_s else 0.8 * self.check_s + 0.2 * took
+        finally:
+            self._checks.release()
+        if not good or user is None or user["disabled"]:
             raise AuthError("wrong user name or password")
         self.throttle.clear(name)
+        if address is not None and at is not None:
+            self.address_throttle.release(address, at)
         token = new_token()
         csrf = new_token() if kind == "session" else None
         expires = utcnow() + timedelta(seconds=self.settings.token_ttl_s)
@@ -131,6 +184,27 @@ class AuthService:
             user["id"], digest(token), kind, expires, None if csrf is None else digest(csrf)
         )
         return token, expires, csrf
+
+    async def sign_in(
+        self,
+        name: str,
+        password: str,
+        kind: Literal["bearer", "session"],
+        address: str | None = None,
+    ) -> tuple[str, datetime, str | None]:
+        """:meth:`login` in a worker thread; a refusal is answered no sooner than a check.
+
+        Throttled, unknown and wrong names all take about one password check (the
+        moving average), waited on the event loop (no thread, no memory held).
+        """
+        t0 = time.perf_counter()
+        try:
+            return await run_in_threadpool(self.login, name, password, kind, address)
+        except AuthError:
+            rest = self.check_s - (time.perf_counter() - t0)
+            if rest > 0:
+                await _pause(rest)
+            raise
 
     def logout(self, token: str) -> None:
         self.repo.revoke_token(digest(token))

@@ -10,19 +10,30 @@ valid session is redirected to ``/login?next=<page>``; pages need the role
 from __future__ import annotations
 
 import os
+import re
 from typing import Annotated, Any
 from urllib.parse import quote
 
 from fastapi import APIRouter, Form, Request, Response
 from fastapi.responses import RedirectResponse
 from fastapi.templating import Jinja2Templates
-from starlette.concurrency import run_in_threadpool
 
-from ..api.deps import CSRF_COOKIE, SESSION_COOKIE, ServiceState, authenticate, get_services
+from ..api.deps import (
+    CSRF_COOKIE,
+    INT64_MAX,
+    SESSION_COOKIE,
+    ServiceState,
+    authenticate,
+    client_address,
+    from_this_site,
+    get_services,
+)
+from ..api.routes.auth import set_session_cookies
 from ..api.routes.views import object_views
+from ..api.schemas import NAME_PATTERN
 from ..db.repository import aware
-from ..errors import AuthError, ServiceError
-from ..security import Principal, same_digest
+from ..errors import AuthError, ServiceError, Unavailable
+from ..security import Principal, digest, same_digest
 from ..services.auth import TooManyAttempts
 from . import STATIC, TEMPLATES
 
@@ -36,6 +47,9 @@ SORTS = {"size": "largest first", "pending": "most unlabelled first", "recent": 
 SOURCES = {"human": "labelled by a human", "pending": "waiting for an answer"}
 CLUSTERS_PER_PAGE = 50
 MEMBERS_PER_PAGE = 100
+# The last page whose offset is still a 64-bit integer (the stores' OFFSET).
+MAX_PAGE = INT64_MAX // CLUSTERS_PER_PAGE
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
 def static_url(path: str) -> str:
@@ -61,6 +75,8 @@ templates.env.filters["iso"] = _iso
 def _safe_next(target: str | None) -> str:
     """Only a path on this site (no open redirect through ``next``)."""
     if not target or not target.startswith("/") or target.startswith(("//", "/\\")):
+        return "/"
+    if _CONTROL.search(target):
         return "/"
     return target
 
@@ -133,21 +149,44 @@ async def login(
     """Check the password, set the session and CSRF cookies, go where the user was going."""
     svc: ServiceState = get_services(request)
     target = _safe_next(next)
+    if not from_this_site(request):
+        # Login CSRF: another site's page would sign this browser in as its own account.
+        return _page(
+            request,
+            "error.html",
+            None,
+            status_code=403,
+            title="Could not sign in",
+            message="The form was not sent by this site. Open the sign-in page and try again.",
+        )
+    problem = None
     if not username.strip() or not password:
+        problem = "Enter your user name and password."
+    elif not re.fullmatch(NAME_PATTERN, username):
+        problem = "A user name has only letters, digits and . _ @ - (user name)."
+    elif _CONTROL.search(password):
+        problem = "A password cannot hold control characters (password)."
+    if problem is not None:
         return _page(
             request,
             "login.html",
             None,
             status_code=422,
             next=target,
-            username=username,
-            error="Enter your user name and password.",
+            username="" if _CONTROL.search(username) else username,
+            error=problem,
         )
     try:
-        tok, _, csrf = await run_in_threadpool(svc.auth.login, username, password, "session")
+        tok, _, csrf = await svc.auth.sign_in(
+            username, password, "session", client_address(request)
+        )
     except TooManyAttempts as exc:
         return _page(
             request, "login.html", None, 429, next=target, username=username, error=str(exc)
+        )
+    except Unavailable as exc:
+        return _page(
+            request, "login.html", None, 503, next=target, username=username, error=str(exc)
         )
     except AuthError:
         return _page(
@@ -160,12 +199,7 @@ async def login(
             error="Wrong user name or password.",
         )
     response = RedirectResponse(target, status_code=303)
-    # The same cookies as POST /api/v1/auth/session.
-    secure, max_age = svc.settings.cookie_secure, int(svc.settings.token_ttl_s)
-    response.set_cookie(
-        SESSION_COOKIE, tok, max_age=max_age, httponly=True, samesite="strict", secure=secure
-    )
-    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
+    set_session_cookies(request, response, tok, csrf, svc)  # as POST /api/v1/auth/session
     return response
 
 
@@ -180,8 +214,23 @@ def logout_form(request: Request) -> Response:
 
 @router.post("/logout")
 def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") -> Response:
+    """Sign out: the form's CSRF token, from one of our own pages.
+
+    The token alone is not enough: a page of this host on another port can read the
+    ``oscl_csrf`` cookie (cookies do not keep ports apart) and post it as a form field,
+    so the browser's ``Sec-Fetch-Site`` / ``Origin`` must say the form is ours.
+    """
     svc = get_services(request)
     token = request.cookies.get(SESSION_COOKIE)
+    if token and not from_this_site(request):
+        return _page(
+            request,
+            "error.html",
+            None,
+            status_code=403,
+            title="Could not sign out",
+            message="The form was not sent by this site. Reload and try again.",
+        )
     if token:
         try:
             _, csrf_hash = svc.auth.user(token, "session")
@@ -198,6 +247,7 @@ def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") ->
                     message="The form was stale or not sent by this site. Reload and try again.",
                 )
             svc.auth.logout(token)
+            svc.hub.end("signed out", credential=digest(token))
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(SESSION_COOKIE)
     response.delete_cookie(CSRF_COOKIE)
@@ -241,7 +291,7 @@ def clusters_page(
     source = label_source if label_source in SOURCES else None
     streams = [s["name"] for s in svc.repo.streams()]
     chosen = stream if stream in streams else None
-    page = max(page, 1)
+    page = min(max(page, 1), MAX_PAGE)  # a page beyond the last shows none
     rows, total = svc.repo.list_clusters(
         stream=chosen,
         label_source=source,

@@ -203,7 +203,8 @@ def test_bad_point_clouds_are_refused(world: World, points: Any, needle: str) ->
 def test_too_many_points_or_features_are_refused(make_service: ServiceFactory) -> None:
     w = _seed(make_service(max_points=10, max_dim=8))
     before = w.snapshot()
-    w.refused(_post(w, {"points": [[5.0, 0.0, 0.0]] * 11, "stream": "lidar"}), 413, "11 points")
+    # 11 rows: refused while the body streams in (the list is longer than any limit)
+    w.refused(_post(w, {"points": [[5.0, 0.0, 0.0]] * 11, "stream": "lidar"}), 413, "limit is 10")
     w.refused(_post(w, {"features": [0.0] * 9, "stream": "wide"}), 413, "9 features")
     assert w.snapshot() == before
 
@@ -234,7 +235,7 @@ def test_a_batch_over_the_limit_is_refused(make_service: ServiceFactory) -> None
     w = _seed(make_service(max_batch=3))
     before = w.snapshot()
     body = {"objects": [{"features": vec("A")}] * 4}
-    w.refused(_post(w, body, "/api/v1/objects/batch"), 413, "4 objects", "limit is 3")
+    w.refused(_post(w, body, "/api/v1/objects/batch"), 413, "more than 3 objects", "limit is 3")
     ok = _post(w, {"objects": [{"features": vec("A")}] * 3}, "/api/v1/objects/batch")
     assert ok.status_code == 201
     assert w.snapshot()[0]["objects"] == before[0]["objects"] + 3
@@ -366,7 +367,7 @@ def test_malformed_sign_ins_are_refused(world: World, form: dict[str, str]) -> N
 @pytest.mark.parametrize(
     ("body", "needle"),
     [
-        ({"name": "eve", "role": "supervisor", "password": "short"}, "at least 8"),
+        ({"name": "eve", "role": "supervisor", "password": "short"}, "at least 12"),
         ({"name": "e ve", "role": "supervisor", "password": "long enough"}, "pattern"),
         ({"name": "eve", "role": "robot", "password": "long enough"}, "admin"),
         ({"name": "eve", "role": "supervisor"}, "missing"),

@@ -10,7 +10,9 @@ from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.main import create_app
-from tests.app.conftest import PASSWORD, make_settings, vec
+from tests.app.conftest import make_settings, vec
+
+PASSWORD = "a long password"  # the CLI holds new accounts to the password policy
 
 
 @pytest.fixture
@@ -70,7 +72,7 @@ def test_users_add_refuses_a_short_password(
 ) -> None:
     monkeypatch.setattr("sys.stdin", io.StringIO("short\n"))
     assert _users_add(data_dir, "bob", "--password-stdin") == 2
-    assert "at least 8 characters" in capsys.readouterr().err
+    assert "at least 12 characters" in capsys.readouterr().err
 
 
 def test_a_duplicate_user_is_refused(

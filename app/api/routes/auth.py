@@ -5,50 +5,76 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Form, Request, Response
-from starlette.concurrency import run_in_threadpool
 
-from ..deps import CSRF_COOKIE, SESSION_COOKIE, Services, SignedIn
-from ..schemas import TokenPublic
+from ...errors import Forbidden
+from ...security import digest
+from ..deps import (
+    CSRF_COOKIE,
+    SESSION_COOKIE,
+    Services,
+    SignedIn,
+    client_address,
+    from_this_site,
+    is_https,
+)
+from ..schemas import NAME_PATTERN, TokenPublic
 
-__all__ = ["router"]
+__all__ = ["router", "set_session_cookies"]
 
 router = APIRouter(prefix="/api/v1/auth", tags=["auth"])
 
-Username = Annotated[str, Form(min_length=1, max_length=100)]
-Password = Annotated[str, Form(min_length=1, max_length=1000)]
+# An account name is what ``POST /users`` accepts; a password has no control characters.
+Username = Annotated[str, Form(min_length=1, max_length=100, pattern=NAME_PATTERN)]
+Password = Annotated[str, Form(min_length=1, max_length=1000, pattern=r"^[^\x00-\x1f\x7f-\x9f]*$")]
+
+
+def set_session_cookies(
+    request: Request, response: Response, token: str, csrf: str | None, svc: Any
+) -> None:
+    """The HttpOnly session cookie and the CSRF cookie, ``Secure`` over HTTPS."""
+    secure = svc.settings.cookie_secure or is_https(request)
+    max_age = int(svc.settings.token_ttl_s)
+    response.set_cookie(
+        SESSION_COOKIE, token, max_age=max_age, httponly=True, samesite="strict", secure=secure
+    )
+    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
 
 
 @router.post("/token")
-async def token(username: Username, password: Password, svc: Services) -> TokenPublic:
+async def token(
+    request: Request, username: Username, password: Password, svc: Services
+) -> TokenPublic:
     """Exchange a supervisor's user name and password for a bearer token."""
-    tok, expires, _ = await run_in_threadpool(svc.auth.login, username, password, "bearer")
+    tok, expires, _ = await svc.auth.sign_in(username, password, "bearer", client_address(request))
     return TokenPublic(access_token=tok, expires_at=expires.isoformat())
 
 
 @router.delete("/token", status_code=204)
 def revoke_token(request: Request, svc: Services, who: SignedIn) -> Response:
-    """Sign out a bearer token (the one sent with this request)."""
+    """Sign out a bearer token (the one sent with this request); its WebSockets close."""
     authz = request.headers.get("authorization", "")
     if authz.lower().startswith("bearer "):
-        svc.auth.logout(authz[7:].strip())
+        tok = authz[7:].strip()
+        svc.auth.logout(tok)
+        svc.hub.end("signed out", credential=digest(tok))
     return Response(status_code=204)
 
 
 @router.post("/session")
 async def session(
-    username: Username, password: Password, svc: Services, response: Response
+    request: Request, username: Username, password: Password, svc: Services, response: Response
 ) -> dict[str, Any]:
     """Sign a browser in: sets the HttpOnly session cookie and the CSRF cookie.
 
     Unsafe requests made with the cookie must echo the CSRF token in ``X-CSRF-Token``.
+    A sign-in posted by another site's page is refused (no login CSRF).
     """
-    tok, expires, csrf = await run_in_threadpool(svc.auth.login, username, password, "session")
-    secure = svc.settings.cookie_secure
-    max_age = int(svc.settings.token_ttl_s)
-    response.set_cookie(
-        SESSION_COOKIE, tok, max_age=max_age, httponly=True, samesite="strict", secure=secure
+    if not from_this_site(request):
+        raise Forbidden("a sign-in from another site's page")
+    tok, expires, csrf = await svc.auth.sign_in(
+        username, password, "session", client_address(request)
     )
-    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
+    set_session_cookies(request, response, tok, csrf, svc)
     return {"csrf_token": csrf, "expires_at": expires.isoformat()}
 
 
@@ -57,6 +83,7 @@ def end_session(request: Request, svc: Services, who: SignedIn) -> Response:
     tok = request.cookies.get(SESSION_COOKIE)
     if tok:
         svc.auth.logout(tok)
+        svc.hub.end("signed out", credential=digest(tok))
     response = Response(status_code=204)
     response.delete_cookie(SESSION_COOKIE)
     response.delete_cookie(CSRF_COOKIE)

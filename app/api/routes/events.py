@@ -6,6 +6,11 @@ events; ids only grow, so a client that keeps the last id it saw and reconnects
 with it misses nothing and sees nothing twice. An ``after`` beyond the newest logged
 event (the store was reset or restored) gets ``"reset": true`` in ``ready``, with our
 newest id: the client must reload its state rather than trust what it holds.
+
+A socket lives no longer than its credential: revoking its key, disabling its user or
+signing its token or session out closes it at once (close code 1008, the reason in
+words), and its credential is checked again every ``OSCL_WS_RECHECK_S`` seconds, which
+catches an expiry and a change made by another process (``oscl keys revoke``).
 """
 
 from __future__ import annotations
@@ -13,14 +18,21 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-from typing import Any
-from urllib.parse import urlsplit
+from typing import Any, Literal
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from starlette.concurrency import run_in_threadpool
 
 from ...errors import ServiceError
-from ..deps import INT64_MAX, authenticate, get_services
+from ...services.notifier import Subscription
+from ..deps import (
+    INT64_MAX,
+    StreamFilter,
+    authenticate,
+    credential_digest,
+    from_this_site,
+    get_services,
+)
 
 __all__ = ["router"]
 
@@ -30,12 +42,7 @@ REPLAY_PAGE = 1000
 SEND_TIMEOUT_S = 10.0
 
 
-def _same_origin(ws: WebSocket) -> bool:
-    """A cookie-authenticated socket must come from our own pages (no cross-site hijack)."""
-    origin = ws.headers.get("origin")
-    if origin is None:
-        return True
-    return urlsplit(origin).netloc == ws.headers.get("host")
+CLOSED_CREDENTIAL = 1008  # policy violation: the credential is no longer valid
 
 
 async def _send(ws: WebSocket, event: dict[str, Any]) -> None:
@@ -49,7 +56,7 @@ async def events(
     after: int | None = Query(
         None, ge=0, le=INT64_MAX, description="replay logged events after this id"
     ),
-    stream: str | None = Query(None, description="only this stream's events"),
+    stream: StreamFilter = None,
 ) -> None:
     svc = get_services(ws)
     try:
@@ -57,11 +64,14 @@ async def events(
     except ServiceError as exc:
         await ws.close(code=1008, reason=str(exc)[:120])
         return
-    if who.via == "cookie" and not _same_origin(ws):
+    if who.via == "cookie" and not from_this_site(ws):
+        # A cookie-authenticated socket must come from our own pages (no cross-site hijack).
         await ws.close(code=1008, reason="cross-origin WebSocket refused")
         return
     await ws.accept()
-    sub = svc.hub.subscribe(stream)
+    kind: Literal["robot", "user"] = "robot" if who.kind == "robot" else "user"
+    sub = svc.hub.subscribe(stream, holder=(kind, who.id), credential=credential_digest(ws))
+    recheck = asyncio.create_task(_recheck(ws, sub, svc.settings.ws_recheck_s))
     last = -1
     try:
         if after is not None:
@@ -85,12 +95,17 @@ async def events(
         await ws.send_json(ready)
         closed = asyncio.create_task(_until_closed(ws))
         overflow = asyncio.create_task(sub.overflowed.wait())
+        ended = asyncio.create_task(sub.ended.wait())
         try:
             while True:
                 get = asyncio.create_task(sub.queue.get())
                 done, _ = await asyncio.wait(
-                    {get, closed, overflow}, return_when=asyncio.FIRST_COMPLETED
+                    {get, closed, overflow, ended}, return_when=asyncio.FIRST_COMPLETED
                 )
+                if ended in done:
+                    get.cancel()
+                    await ws.close(code=CLOSED_CREDENTIAL, reason=sub.reason[:120])
+                    return
                 if get not in done:
                     get.cancel()
                     if overflow in done:
@@ -103,10 +118,26 @@ async def events(
         finally:
             closed.cancel()
             overflow.cancel()
+            ended.cancel()
     except (WebSocketDisconnect, TimeoutError, RuntimeError):
         return
     finally:
+        recheck.cancel()
         svc.hub.unsubscribe(sub)
+
+
+async def _recheck(ws: WebSocket, sub: Subscription, every_s: float) -> None:
+    """Check the socket's credential again every ``every_s``; end it once it is refused."""
+    while not sub.ended.is_set():
+        await asyncio.sleep(every_s)
+        try:
+            await run_in_threadpool(authenticate, ws, "GET")
+        except ServiceError as exc:
+            sub.reason = str(exc)
+            sub.ended.set()
+            return
+        except Exception:  # the store is unreachable: that is no reason to cut a client off
+            log.debug("could not re-check a socket's credential", exc_info=True)
 
 
 async def _until_closed(ws: WebSocket) -> None:

@@ -10,13 +10,11 @@ import io
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Query, Request, Response
-from fastapi.exceptions import RequestValidationError
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from numpy.typing import NDArray
-from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from oscl_core.exceptions import InvalidInputError, OsclError
@@ -25,7 +23,17 @@ from oscl_core.readers import read_rgbd_arrays
 from ...db.repository import aware
 from ...errors import NotFound, PayloadTooLarge, ServiceError, Unavailable
 from ...services.writer import NewObject
-from ..deps import INT64_MAX, PathId, Robot, Services, ServiceState, SignedIn, Supervisor
+from ..bodies import JsonBounds, json_body, large_body, parse, read_json, request_body
+from ..deps import (
+    INT64_MAX,
+    PathId,
+    Robot,
+    Services,
+    ServiceState,
+    SignedIn,
+    StreamFilter,
+    Supervisor,
+)
 from ..schemas import (
     LabelCreate,
     LabelPublic,
@@ -213,11 +221,23 @@ async def _ready(decoded: list[_Decoded]) -> list[NewObject]:
     return [d.obj for d in decoded]
 
 
-def _parse(model: type[Any], raw: bytes) -> Any:
-    try:
-        return model.model_validate_json(raw)
-    except ValidationError as exc:
-        raise RequestValidationError(exc.errors(include_url=False, include_input=False)) from exc
+# Members of one object's JSON (its fields, with room for a client's repeats), and the
+# values of a point's row (3 or 4; more is refused by the schema, after parsing).
+_FIELDS, _ROW = 32, 8
+
+
+def _bounds(s: Any, batch: bool) -> JsonBounds:
+    """What a robot's body may hold, depth by depth, before it is parsed at all."""
+    longest = max(s.max_dim, s.max_points)
+    one = (_FIELDS, longest, _ROW)
+    names = ("fields in an object", "values in one list", "values in one point")
+    if not batch:
+        return JsonBounds(one, s.max_json_values, names)
+    return JsonBounds(
+        (_FIELDS, s.max_batch, *one),
+        s.max_json_values,
+        ("fields in the body", "objects in one batch", *names),
+    )
 
 
 async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, Any]]:
@@ -226,20 +246,22 @@ async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, A
 
 
 @router.post("", status_code=201, openapi_extra={"requestBody": _ONE})
+@large_body
 async def create_object(request: Request, svc: Services, robot: Robot) -> ObjectPublic:
     """Ingest one object; answered once it is durably stored, with its label if known."""
-    raw = await request.body()
-    body = await run_in_threadpool(_parse, ObjectCreate, raw)
+    raw = await read_json(request, _bounds(svc.settings, batch=False))
+    body = await run_in_threadpool(parse, ObjectCreate, raw)
     [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
     [rec] = await _insert(svc, [item])
     return ObjectPublic(**rec, media=[m[0] for m in item.media], ground_truth=body.ground_truth)
 
 
 @router.post("/batch", status_code=201, openapi_extra={"requestBody": _MANY})
+@large_body
 async def create_objects(request: Request, svc: Services, robot: Robot) -> ObjectsPublic:
     """Ingest many objects in order, all or none (at most ``OSCL_MAX_BATCH``)."""
-    raw = await request.body()
-    body: ObjectBatchCreate = await run_in_threadpool(_parse, ObjectBatchCreate, raw)
+    raw = await read_json(request, _bounds(svc.settings, batch=True))
+    body: ObjectBatchCreate = await run_in_threadpool(parse, ObjectBatchCreate, raw)
     if len(body.objects) > svc.settings.max_batch:
         raise PayloadTooLarge(
             f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
@@ -260,7 +282,7 @@ async def create_objects(request: Request, svc: Services, robot: Robot) -> Objec
 def list_objects(
     svc: Services,
     who: SignedIn,
-    stream: str | None = None,
+    stream: StreamFilter = None,
     after: int = Query(0, ge=0, le=INT64_MAX, description="return objects with a larger id"),
     limit: int = Query(100, ge=1, le=1000),
     label_source: str | None = Query(None, pattern="^(human|propagated|pending)$"),
@@ -297,8 +319,11 @@ def get_cluster(
     return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))
 
 
+MediaName = Annotated[str, Path(pattern=r"^[a-z0-9_]{1,40}$", description="rgb, depth, …")]
+
+
 @router.get("/{object_id}/media/{name}")
-def get_media(object_id: PathId, name: str, svc: Services, who: SignedIn) -> Response:
+def get_media(object_id: PathId, name: MediaName, svc: Services, who: SignedIn) -> Response:
     """What the robot sent: ``rgb``, ``depth``, ``mask`` (PNG) or ``points`` (.npy)."""
     found = svc.repo.get_media(object_id, name)
     if found is None:
@@ -306,9 +331,12 @@ def get_media(object_id: PathId, name: str, svc: Services, who: SignedIn) -> Res
     return Response(found[1], media_type=found[0], headers={"Cache-Control": "max-age=86400"})
 
 
-@router.post("/{object_id}/label")
+@router.post("/{object_id}/label", openapi_extra=request_body(LabelCreate))
 async def relabel(
-    object_id: PathId, body: LabelCreate, svc: Services, who: Supervisor
+    object_id: PathId,
+    svc: Services,
+    who: Supervisor,
+    body: Annotated[LabelCreate, Depends(json_body(LabelCreate))],
 ) -> LabelPublic:
     """A human label for any object (a correction); its satellites follow if it is a center."""
     result = await asyncio.wrap_future(svc.writer.set_label(object_id, body.label, who.id))

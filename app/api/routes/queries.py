@@ -5,11 +5,12 @@ from __future__ import annotations
 import asyncio
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Depends, Query, Response
 
 from ...db.repository import aware, utcnow
 from ...errors import NotFound
-from ..deps import INT64_MAX, PathId, Services, Supervisor
+from ..bodies import json_body, request_body
+from ..deps import INT64_MAX, PathId, Services, StreamFilter, Supervisor
 from ..schemas import AnswerCreate, AnswerPublic, QueriesPublic, QueryPublic
 
 __all__ = ["query_public", "router"]
@@ -58,7 +59,7 @@ def list_queries(
     svc: Services,
     who: Supervisor,
     status: Literal["pending", "answered", "withdrawn"] | None = "pending",
-    stream: str | None = None,
+    stream: StreamFilter = None,
     limit: int = Query(50, ge=1, le=1000),
     offset: int = Query(0, ge=0, le=INT64_MAX),
 ) -> QueriesPublic:
@@ -76,7 +77,7 @@ def get_query(query_id: PathId, svc: Services, who: Supervisor) -> QueryPublic:
 async def next_query(
     svc: Services,
     who: Supervisor,
-    stream: str | None = None,
+    stream: StreamFilter = None,
     skip: Annotated[list[int] | None, Query(description="query ids to pass over")] = None,
 ) -> Any:
     """Lease the most valuable free query to the caller (``OSCL_LEASE_S`` seconds)."""
@@ -100,9 +101,12 @@ async def release_query(query_id: PathId, svc: Services, who: Supervisor) -> Que
     return _query(svc, query_id)
 
 
-@router.post("/{query_id}/answer")
+@router.post("/{query_id}/answer", openapi_extra=request_body(AnswerCreate))
 async def answer_query(
-    query_id: PathId, body: AnswerCreate, svc: Services, who: Supervisor
+    query_id: PathId,
+    svc: Services,
+    who: Supervisor,
+    body: Annotated[AnswerCreate, Depends(json_body(AnswerCreate))],
 ) -> AnswerPublic:
     """Label the query's center; the label propagates to its satellites at once."""
     result = await asyncio.wrap_future(svc.writer.answer(query_id, body.label, who.id))

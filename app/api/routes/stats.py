@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from ..deps import Services, SignedIn
+from ..deps import Services, SignedIn, StreamFilter
 from ..schemas import StatsPublic
 
 __all__ = ["router"]
@@ -16,7 +16,7 @@ router = APIRouter(tags=["operations"])
 
 
 @router.get("/healthz")
-def healthz(svc: Services) -> JSONResponse:
+async def healthz(svc: Services) -> JSONResponse:
     """Liveness, and how writes to the store go.
 
     ``status`` is ``ok`` (200) while the process answers and its writer thread runs,
@@ -52,7 +52,7 @@ def stats(svc: Services, who: SignedIn) -> StatsPublic:
 
 
 @router.get("/api/v1/labels")
-def labels(svc: Services, who: SignedIn, stream: str | None = None) -> dict[str, Any]:
+def labels(svc: Services, who: SignedIn, stream: StreamFilter = None) -> dict[str, Any]:
     """Human labels in use, most frequent first (the UI offers them as shortcuts)."""
     known = svc.repo.known_labels(stream)
     return {"data": [{"label": lab, "count": n} for lab, n in known], "count": len(known)}

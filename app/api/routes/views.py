@@ -28,7 +28,15 @@ from ...db.repository import aware
 from ...errors import NotFound
 from ...web import render
 from ...web.timeline import Timeline
-from ..deps import INT64_MAX, PathId, Services, ServiceState, SignedIn, Supervisor
+from ..deps import (
+    INT64_MAX,
+    PathId,
+    Services,
+    ServiceState,
+    SignedIn,
+    StreamFilter,
+    Supervisor,
+)
 from ..schemas import ObjectPublic, QueryPublic
 from .objects import object_public
 from .queries import query_public
@@ -317,7 +325,7 @@ def list_clusters(
     label_source: Annotated[
         str | None, Query(pattern="^(human|propagated|pending)$", description="the center's")
     ] = None,
-    stream: str | None = None,
+    stream: StreamFilter = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
 ) -> ClustersPublic:
