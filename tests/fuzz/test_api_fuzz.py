@@ -577,7 +577,8 @@ def test_deeply_nested_json_is_refused(
         content=body.encode(),
         headers={**svc.headers(role), "Content-Type": "application/json"},
     )
-    assert r.status_code in (400, 422), (r.status_code, r.text[:300])
+    # A small route's body (an answer, a label, an account, a key) over its 16 KiB cap: 413.
+    assert r.status_code in (400, 413, 422), (r.status_code, r.text[:300])
     assert r.json()["detail"]
 
 
@@ -621,7 +622,8 @@ def test_ids_beyond_64_bits_are_refused(
         ("supervisor", f"?after={2**63}", 1008),  # beyond 64 bits: refused, not a crash
         ("supervisor", "?after=-1", 1008),
         ("supervisor", "?after=abc", 1008),
-        ("supervisor", "?after=0&stream=%00%FF", None),  # an unknown stream: nothing to replay
+        ("supervisor", "?after=0&stream=%00%FF", 1008),  # not a stream name (NUL)
+        ("supervisor", "?after=0&stream=nowhere", None),  # an unknown stream: nothing to replay
         ("supervisor", f"?after={2**63 - 1}", None),
     ],
 )
@@ -641,6 +643,106 @@ def test_event_socket_parameters(
         return
     with svc.client.websocket_connect(url, headers=svc.headers(role)) as ws:
         assert ws.receive_json()["type"] == "ready"
+
+
+# Every string a client sends, with a control character in it.
+CONTROL = ["\x00", "\x01", "\x1b[31m", "\x7f", "\x85", "\u009f"]
+STRING_FIELDS = [
+    ("robot", "/api/v1/objects", lambda bad: {"features": [0.0] * 8, "source_ref": bad}),
+    ("robot", "/api/v1/objects", lambda bad: {"features": [0.0] * 8, "ground_truth": bad}),
+    ("robot", "/api/v1/objects", lambda bad: {"features": [0.0] * 8, "stream": bad}),
+    (
+        "robot",
+        "/api/v1/objects/batch",
+        lambda bad: {"objects": [{"features": [0.0] * 8, "source_ref": bad}]},
+    ),
+    ("supervisor", "/api/v1/queries/1/answer", lambda bad: {"label": f"mug{bad}"}),
+    ("supervisor", "/api/v1/objects/1/label", lambda bad: {"label": f"{bad}mug"}),
+    (
+        "admin",
+        "/api/v1/users",
+        lambda bad: {"name": f"n{bad}", "role": "supervisor", "password": "a long password"},
+    ),
+    (
+        "admin",
+        "/api/v1/users",
+        lambda bad: {"name": "nul", "role": "supervisor", "password": f"a long {bad} password"},
+    ),
+    ("admin", "/api/v1/keys", lambda bad: {"name": f"k{bad}"}),
+]
+
+
+@pytest.mark.parametrize("bad", CONTROL, ids=[repr(c) for c in CONTROL])
+@pytest.mark.parametrize(("role", "path", "body"), STRING_FIELDS)
+def test_control_characters_in_strings_are_refused(
+    unchanged: FuzzService, role: str, path: str, body: Any, bad: str
+) -> None:
+    """A NUL failed a whole group commit on PostgreSQL; none is stored, on either store."""
+    svc = unchanged
+    r = svc.client.post(path, json=body(bad), headers=svc.headers(role))
+    assert r.status_code == 422, (r.status_code, r.text[:300])
+
+
+@pytest.mark.parametrize("bad", ["%00", "%01", "%7F", "%C2%85"])
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("GET", "/api/v1/objects?stream={}"),
+        ("GET", "/api/v1/queries?stream={}"),
+        ("POST", "/api/v1/queries/next?stream={}"),
+        ("GET", "/api/v1/labels?stream={}"),
+        ("GET", "/api/v1/clusters?stream={}"),
+        ("GET", "/api/v1/objects/1/media/rgb{}"),
+    ],
+)
+def test_control_characters_in_parameters_are_refused(
+    unchanged: FuzzService, method: str, path: str, bad: str
+) -> None:
+    svc = unchanged
+    r = svc.client.request(method, path.format(bad), headers=svc.headers("supervisor"))
+    assert r.status_code == 422, (r.status_code, r.text[:300])
+
+
+@pytest.mark.parametrize("bad", ["\x00", "\x1f"])
+def test_control_characters_in_a_sign_in_are_refused(unchanged: FuzzService, bad: str) -> None:
+    svc = unchanged
+    for form in ({"username": f"sup{bad}", "password": "x"}, {"username": "sup", "password": bad}):
+        r = svc.client.post("/api/v1/auth/token", data=form)
+        assert r.status_code == 422, (r.status_code, r.text[:300])
+
+
+def _oversized(head: bytes, item: bytes, tail: bytes, total: int = 60 * 2**20) -> Iterator[bytes]:
+    block = item * (65_536 // len(item))
+    yield head
+    for _ in range(total // len(block)):
+        yield block
+    yield tail
+
+
+@pytest.mark.parametrize(
+    ("path", "head", "item", "tail"),
+    [
+        ("/api/v1/objects", b'{"features": [', b"0,", b"0]}"),
+        ("/api/v1/objects", b'{"features": [', b"[],", b"[]]}"),
+        ("/api/v1/objects", b'{"points": [', b"[0.5,0.5,0.5],", b"[0.5,0.5,0.5]]}"),
+        ("/api/v1/objects", b'{"source_ref": "a", "points": [[', b"1,", b"1]]}"),
+        ("/api/v1/objects/batch", b'{"objects": [', b"{},", b"{}]}"),
+        ("/api/v1/objects/batch", b'{"objects": [{"features": [', b"0,", b"0]}]}"),
+    ],
+    ids=["features", "empty-lists", "points", "one-row", "tiny-objects", "batch-features"],
+)
+def test_oversized_arrays_are_refused_before_they_are_parsed(
+    unchanged: FuzzService, path: str, head: bytes, item: bytes, tail: bytes
+) -> None:
+    """60 MiB of one long list (within the 64 MiB of a default body): a 413 after a few MiB."""
+    svc = unchanged
+    headers = [(b"content-type", b"application/json"), (b"x-api-key", svc.robot_key.encode())]
+    with PeakMemory() as memory:
+        out = _raw_asgi(svc, path, headers, _oversized(head, item, tail))
+    assert out["status"] == 413, out
+    assert b"the limit is" in out["body"]
+    assert out["read"] < 4 * 2**20, f"read {out['read'] / 2**20:.1f} MiB"
+    assert memory.rise_mb < 100, f"+{memory.rise_mb:.0f} MB"
 
 
 def test_a_5_mb_source_ref_is_refused(unchanged: FuzzService) -> None:
