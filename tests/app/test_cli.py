@@ -111,6 +111,7 @@ def test_same_seed_same_results(tmp_path: Path, stream_npz: Path) -> None:
     assert a[1] != c[1]  # another shuffle, another stream order
 
 
+@pytest.mark.slow  # ~30 s; tests/core/test_conformance.py checks the same partitions
 def test_experiment_reproduces_the_cpp_partition_from_the_command_line(tmp_path: Path) -> None:
     z = conformance_stream("stream_d100")
     out = tmp_path / "conf"

@@ -170,6 +170,7 @@ def test_rgbd_tree_features(tmp_path: Path, rgbd_folder: Path) -> None:
         assert sorted(set(z["y"].tolist())) == ["bowl", "mug"]
 
 
+@pytest.mark.slow  # learns the paper-sized default set (test_dictionaries.py: a small one)
 def test_default_dictionaries_are_learned_once_and_cached(
     tmp_path: Path, kitti_folder: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
