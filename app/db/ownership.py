@@ -179,6 +179,7 @@ class Ownership:
         try:
             # Autocommit: the session holds the lock, not an idle open transaction.
             conn = engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+            got, holder = _try_pg_lock(conn)
         except DBAPIError as exc:
             engine.dispose()
             fault = classify(exc)
@@ -186,16 +187,7 @@ class Ownership:
                 fault.describe(f"the store at {self._shown} cannot take writes"),
                 retry_after=fault.retry_after,
             ) from exc
-        deadline = time.monotonic() + PG_LOCK_WAIT_S
-        while True:
-            got = conn.execute(
-                text("SELECT pg_try_advisory_lock(:k)"), {"k": PG_LOCK_KEY}
-            ).scalar_one()
-            if got or time.monotonic() >= deadline:
-                break
-            time.sleep(0.1)
         if not got:
-            holder = _pg_holder(conn)
             conn.close()
             engine.dispose()
             raise self._refused(holder)
@@ -229,6 +221,18 @@ class Ownership:
             epoch = conn.execute(select(lease.c.epoch).where(lease.c.id == LEASE_ID)).scalar_one()
         self._epoch = int(epoch)
         return self._epoch
+
+
+def _try_pg_lock(conn: Connection) -> tuple[bool, str | None]:
+    """Take the advisory lock, waiting up to ``PG_LOCK_WAIT_S``; else name its holder."""
+    deadline = time.monotonic() + PG_LOCK_WAIT_S
+    while True:
+        got = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": PG_LOCK_KEY}).scalar_one()
+        if got:
+            return True, None
+        if time.monotonic() >= deadline:
+            return False, _pg_holder(conn)
+        time.sleep(0.1)
 
 
 def _pg_holder(conn: Connection) -> str | None:

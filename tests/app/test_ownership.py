@@ -27,6 +27,7 @@ from app.db.repository import Repository, WriteSet
 from app.errors import NotOwner, Unavailable
 from app.services.writer import NewObject, Writer
 from tests.app.conftest import ServiceFactory, make_settings, vec, writer_opener
+from tests.live import free_port
 
 D = 8
 WAIT_S = 30.0
@@ -71,6 +72,17 @@ def test_claim_increments_the_epoch_and_names_the_owner(tmp_path: Path) -> None:
         assert (row["id"], row["epoch"], row["owner"]) == (1, 2, "b")
     finally:
         engine.dispose()
+
+
+def test_an_unreachable_postgresql_store_is_named_not_taken_for_owned() -> None:
+    url = f"postgresql+psycopg://postgres:secret@127.0.0.1:{free_port()}/x"
+    with pytest.raises(Unavailable) as caught:
+        Ownership(url).acquire()
+    assert not isinstance(caught.value, NotOwner)
+    text = str(caught.value)
+    assert text.startswith("the store at postgresql+psycopg://postgres:***@127.0.0.1:")
+    assert "cannot take writes: unreachable (" in text
+    assert "secret" not in text
 
 
 # ------------------------------------------------------------------ fencing
