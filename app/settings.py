@@ -39,7 +39,14 @@ class Settings(BaseSettings):
         "'oscl-dev-key' on start-up. Never use it on a network.",
     )
 
-    # Learning (the paper's parameter names and defaults).
+    # Learning. New streams get ``learner``: "active", the default learner (asks by
+    # novelty within ``budget``, labels from the nearest answers), or "exemplar", the
+    # paper's method; a stream keeps the learner and parameters it was created with.
+    learner: Literal["active", "exemplar"] = "active"
+    budget: float = Field(
+        0.1, gt=0, le=1, description="active: the share of a stream's objects to ask about"
+    )
+    # The clusterer (the paper's parameter names and defaults).
     kernel: Literal["icb", "cosine", "gaussian"] = "icb"
     xi: float = Field(1e-6, ge=0)
     sigma: float = Field(1.0, gt=0)
@@ -108,7 +115,10 @@ class Settings(BaseSettings):
         "X-Forwarded-For / X-Forwarded-Proto are believed; none by default",
     )
     sign_in_concurrency: int = Field(
-        2, ge=1, description="password checks at once (Argon2id: 64 MiB each); more get 503"
+        1,
+        ge=1,
+        description="password checks at once (Argon2id: 64 MiB and ~0.5 s of a core each); "
+        "a sign-in that finds them all busy gets 503 with Retry-After at once",
     )
     sign_in_failures: int = Field(
         10, ge=1, description="failed sign-ins per account name per window, then 429"

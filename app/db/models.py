@@ -64,7 +64,9 @@ class Stream(Base):
     __tablename__ = "streams"
     id: Mapped[int] = mapped_column(Id, primary_key=True)
     name: Mapped[str] = mapped_column(String(100), unique=True)
-    params: Mapped[str] = mapped_column(Text)  # JSON: the clusterer's get_params()
+    # JSON: the clusterer's get_params(), and under "learner" the learner's kind and params.
+    params: Mapped[str] = mapped_column(Text)
+    learner_state: Mapped[str | None] = mapped_column(Text)  # JSON: e.g. the query controller
     dim: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
 
@@ -125,6 +127,7 @@ class Query(Base):
     object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), index=True)
     status: Mapped[str] = mapped_column(String(16))  # pending | answered | withdrawn
     cluster_size: Mapped[int] = mapped_column(Integer)
+    priority: Mapped[float | None] = mapped_column(Float)  # expected gain; NULL: cluster_size
     suggested_label: Mapped[str | None] = mapped_column(String(200))
     suggested_similarity: Mapped[float | None] = mapped_column(Float(precision=53))
     suggested_from: Mapped[int | None] = mapped_column(Id)  # object id of that center

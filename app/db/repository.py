@@ -87,6 +87,7 @@ class WriteSet:
     features: list[dict[str, Any]] = field(default_factory=list)
     media: list[dict[str, Any]] = field(default_factory=list)
     object_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
+    stream_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
     queries: list[dict[str, Any]] = field(default_factory=list)
     query_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
     answers: list[dict[str, Any]] = field(default_factory=list)
@@ -103,12 +104,16 @@ class WriteSet:
     def update_query(self, query_id: int, **values: Any) -> None:
         self.query_updates.setdefault(query_id, {}).update(values)
 
+    def update_stream(self, stream_id: int, **values: Any) -> None:
+        self.stream_updates.setdefault(stream_id, {}).update(values)
+
     def __bool__(self) -> bool:
         return any(
             (
                 self.streams,
                 self.objects,
                 self.object_updates,
+                self.stream_updates,
                 self.queries,
                 self.query_updates,
                 self.answers,
@@ -213,6 +218,8 @@ class Repository:
                 conn.execute(insert(media_t), ws.media)
             if ws.object_updates:
                 _bulk_update(conn, objects_t, ws.object_updates)
+            if ws.stream_updates:
+                _bulk_update(conn, streams_t, ws.stream_updates)
             if ws.queries:
                 conn.execute(insert(queries_t), ws.queries)
             if ws.query_updates:
@@ -419,7 +426,7 @@ class Repository:
             .outerjoin(lessee, lessee.c.id == q.c.leased_by)
             .outerjoin(answerer, answerer.c.id == q.c.answered_by)
             .where(*conds)
-            .order_by(q.c.cluster_size.desc(), q.c.id)
+            .order_by(func.coalesce(q.c.priority, q.c.cluster_size).desc(), q.c.id)
             .limit(limit)
             .offset(offset)
         )

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from oscl_core.active import ActiveLearner
 from oscl_core.events import InsertEvent, Role
 from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, OsclError
 from oscl_core.exemplar import ExemplarClusterer
@@ -84,13 +85,14 @@ class _Query:
     suggestion: _Suggestion | None = None
     leased_by: int | None = None
     lease_expires: datetime | None = None
+    priority: float | None = None  # expected gain (active streams); None: cluster_size
 
 
 @dataclass
 class _Stream:
     id: int
     name: str
-    learner: Learner
+    learner: Learner | ActiveLearner
     ids: list[int]  # vertex → object id
     queries: dict[int, _Query] = field(default_factory=dict)  # query id → query
     open_query: dict[int, int] = field(default_factory=dict)  # center vertex → pending query id
@@ -101,6 +103,12 @@ class _Stream:
         c = self.learner.clusterer
         assert isinstance(c, ExemplarClusterer)
         return c
+
+    @property
+    def active(self) -> ActiveLearner | None:
+        """The default learner's extra rules apply (queries about any object, kept
+        when clusters change, ordered by expected gain), or None for the paper's."""
+        return self.learner if isinstance(self.learner, ActiveLearner) else None
 
 
 @dataclass
@@ -160,6 +168,7 @@ class Writer:
 
     def _load_stream(self, row: dict[str, Any]) -> _Stream:
         params = json.loads(row["params"])
+        learner_params = params.pop("learner", None)  # absent: a stream of the paper's method
         g = self.repo.load_graph(row["id"], row["dim"], params.get("dtype", FEATURE_DTYPE))
         vertex = {int(oid): v for v, oid in enumerate(g.ids.tolist())}
         center = np.array([vertex[int(c)] for c in g.center_ids.tolist()], dtype=np.int64)
@@ -176,11 +185,25 @@ class Writer:
             "learner.human_label": np.array([g.human[int(g.ids[v])] for v in human_v], dtype=str),
             "learner.propagation": np.array(json.dumps({"propagation": "center-copy"})),
         }
-        st = _Stream(row["id"], row["name"], Learner.from_state(state), g.ids.tolist())
+        learner: Learner | ActiveLearner
+        if learner_params is not None and learner_params.pop("kind") == ActiveLearner.name:
+            sub = {k.split(".", 1)[1]: v for k, v in state.items() if k.startswith("clusterer.")}
+            human = {v: g.human[int(g.ids[v])] for v in human_v}
+            learner = ActiveLearner.restore(
+                ExemplarClusterer.from_state(sub),
+                human,
+                g.queried,
+                row.get("learner_state"),
+                **learner_params,
+            )
+        else:
+            learner = Learner.from_state(state)
+        st = _Stream(row["id"], row["name"], learner, g.ids.tolist())
         for v, oid in enumerate(st.ids):
             self._where[oid] = (st, v)
         for q in self.repo.load_queries(row["id"]):
             qs = _Query(int(q["id"]), vertex[int(q["object_id"])], q["status"], q["cluster_size"])
+            qs.priority = q.get("priority")
             if q["suggested_label"] is not None and q["suggested_from"] in vertex:
                 qs.suggestion = _Suggestion(
                     q["suggested_label"], q["suggested_similarity"], vertex[q["suggested_from"]]
@@ -459,12 +482,20 @@ class Writer:
             sigma=s.sigma,
             dtype=FEATURE_DTYPE,
         )
-        st = _Stream(self._alloc("streams"), name, Learner(clusterer), [])
+        params: dict[str, Any] = clusterer.get_params()
+        learner: Learner | ActiveLearner
+        if s.learner == ActiveLearner.name:
+            learner = ActiveLearner(clusterer, budget=s.budget)
+            params["learner"] = {"kind": learner.name, **learner.get_params()}
+        else:
+            learner = Learner(clusterer)
+        st = _Stream(self._alloc("streams"), name, learner, [])
         ws.streams.append(
             {
                 "id": st.id,
                 "name": name,
-                "params": json.dumps(clusterer.get_params(), sort_keys=True),
+                "params": json.dumps(params, sort_keys=True),
+                "learner_state": None,
                 "dim": dim,
                 "created_at": utcnow(),
             }
@@ -534,6 +565,7 @@ class Writer:
                 "queried": v in ev.queries,
                 "label": ins.label.value,
                 "label_source": ins.label.source,
+                "label_confidence": ins.label.confidence,
                 "labelled_by": None,
                 "source_ref": o.source_ref,
                 "ground_truth": o.ground_truth,
@@ -554,6 +586,8 @@ class Writer:
             if qv != v:
                 ws.update_object(st.ids[qv], queried=True)
         self._changed_labels(ws, st, [c for c in ins.changes if c.vertex != v], "insert", None)
+        if st.active is not None:
+            ws.update_stream(st.id, learner_state=st.active.controller_state())
         public = self._public_object(st, v, oid, o, now, query_id)
         self._event(ws, st, "object.created", public, event_id=created_id, at=slot)
         return public
@@ -574,6 +608,8 @@ class Writer:
                 stored_delta=cl.stored_delta(d.center),
             )
             affected.add(d.target)
+            if st.active is not None:
+                continue  # its questions are about objects, not clusters: they stay
             qid = st.open_query.pop(d.center, None)
             if qid is not None:
                 q = st.queries[qid]
@@ -585,7 +621,7 @@ class Writer:
                     "query.withdrawn",
                     {"query_id": qid, "object_id": ids[d.center], "cluster": ids[d.target]},
                 )
-            if st.answered_query.get(d.center) is not None:
+            if st.answered_query.get(d.center) is not None:  # (paper's method only)
                 # An answered center is no longer a center: suggestions drawn from it go.
                 self._resuggest_from(ws, st, d.center)
         sizes = self._resize(ws, st, affected - {-1})
@@ -610,20 +646,24 @@ class Writer:
                 },
             )
 
-    def _unlabelled(self, st: _Stream, center: int) -> int:
-        """Members of a cluster without a human label: what answering its center labels."""
+    def _unlabelled(self, st: _Stream, vertex: int) -> int:
+        """Members of a vertex's cluster without a human label: what answering a
+        center labels (for the default learner, an estimate of what an answer reaches)."""
         human = st.learner.human_labels()
+        center = st.clusterer.center_of(vertex)
         members = [*st.clusterer.satellites(center), center]
         return sum(1 for u in members if u not in human)
 
     def _resize(self, ws: WriteSet, st: _Stream, centers: set[int]) -> list[dict[str, int]]:
         sizes = []
-        for c in sorted(centers):
-            qid = st.open_query.get(c)
-            if qid is None:
-                continue
+        if st.active is not None:  # queries about any member of these clusters
+            members = sorted(v for v in st.open_query if st.clusterer.center_of(v) in centers)
+            qids = [st.open_query[v] for v in members]
+        else:
+            qids = [st.open_query[c] for c in sorted(centers) if c in st.open_query]
+        for qid in qids:
             q = st.queries[qid]
-            size = self._unlabelled(st, c)
+            size = self._unlabelled(st, q.center)
             if size != q.cluster_size:
                 q.cluster_size = size
                 ws.update_query(qid, cluster_size=size)
@@ -633,6 +673,8 @@ class Writer:
     def _open_query(self, ws: WriteSet, st: _Stream, center: int) -> _Query:
         q = _Query(self._alloc("queries"), center, "pending", self._unlabelled(st, center))
         q.suggestion = self._best_answered(st, center)
+        if st.active is not None:
+            q.priority = st.active.value(center)
         st.queries[q.id] = q
         st.open_query[center] = q.id
         self._query_stream[q.id] = st
@@ -643,6 +685,7 @@ class Writer:
                 "object_id": st.ids[center],
                 "status": "pending",
                 "cluster_size": q.cluster_size,
+                "priority": q.priority,
                 **self._suggestion_columns(st, q.suggestion),
                 "created_at": utcnow(),
             }
@@ -652,7 +695,11 @@ class Writer:
 
     # ------------------------------------------------------- suggestions
     def _answered_centers(self, st: _Stream) -> list[int]:
+        """Where suggestions come from: answered centers (every answer, for the default
+        learner, which labels from the nearest answers wherever they are)."""
         cl = st.clusterer
+        if st.active is not None:
+            return sorted(st.learner.human_labels())
         return [v for v in st.learner.human_labels() if cl.center_of(v) == v]
 
     def _best_answered(self, st: _Stream, center: int) -> _Suggestion | None:
@@ -715,6 +762,7 @@ class Writer:
                 st.ids[c.vertex],
                 label=c.new.value,
                 label_source=c.new.source,
+                label_confidence=c.new.confidence,
                 labelled_by=user_id if c.new.source == "human" else None,
             )
         self._event(
@@ -725,7 +773,12 @@ class Writer:
                 "cause": cause,
                 "query_id": query_id,
                 "changes": [
-                    {"object_id": st.ids[c.vertex], "label": c.new.value, "source": c.new.source}
+                    {
+                        "object_id": st.ids[c.vertex],
+                        "label": c.new.value,
+                        "source": c.new.source,
+                        "confidence": c.new.confidence,
+                    }
                     for c in changes
                 ],
             },
@@ -827,11 +880,13 @@ class Writer:
             }
         )
         is_center = cl.center_of(v) == v
-        if label is None and v in st.answered_query and is_center:
+        if label is None and v in st.answered_query and (is_center or st.active is not None):
             # Undoing a center's answer puts its question back in the queue.
             aq = st.queries[st.answered_query.pop(v)]
             aq.status, aq.cluster_size = "pending", self._unlabelled(st, v)
             aq.suggestion = self._best_answered(st, v)
+            if st.active is not None:
+                aq.priority = st.active.value(v)
             st.open_query[v] = aq.id
             ws.update_query(
                 aq.id,
@@ -840,6 +895,7 @@ class Writer:
                 answered_by=None,
                 answered_at=None,
                 cluster_size=aq.cluster_size,
+                priority=aq.priority,
                 **self._suggestion_columns(st, aq.suggestion),
             )
             self._event(ws, st, "query.reopened", self._public_query(st, aq))
@@ -851,7 +907,7 @@ class Writer:
         corrected = st.answered_query.get(v) if relabelled else None
         cause = "undo" if label is None else "relabel"
         self._changed_labels(ws, st, changes, cause, corrected, user_id)
-        if is_center:
+        if is_center or st.active is not None:
             if label is None:
                 self._resuggest_from(ws, st, v)
             else:
@@ -868,7 +924,7 @@ class Writer:
         if stream is not None and stream not in self._streams:
             return None  # nothing to lease there; keep the caller's current lease
         streams = [self._streams[stream]] if stream is not None else list(self._streams.values())
-        best: tuple[int, int, _Stream, _Query] | None = None
+        best: tuple[float, int, _Stream, _Query] | None = None
         for st in streams:
             for qid in st.open_query.values():
                 q = st.queries[qid]
@@ -876,9 +932,9 @@ class Writer:
                     continue
                 if q.leased_by not in (None, user_id) and q.lease_expires and q.lease_expires > now:
                     continue
-                key = (q.cluster_size, -q.id)
-                if best is None or key > best[:2]:
-                    best = (q.cluster_size, -q.id, st, q)
+                gain = self._gain(ws, st, q)
+                if best is None or (gain, -q.id) > (best[0], best[1]):
+                    best = (gain, -q.id, st, q)
         # One lease per supervisor: claiming the next query releases the previous one.
         for st in self._streams.values():
             for qid in st.open_query.values():
@@ -893,6 +949,17 @@ class Writer:
         q.lease_expires = now + timedelta(seconds=self.settings.lease_s)
         ws.update_query(q.id, leased_by=user_id, lease_expires_at=q.lease_expires)
         return self._public_query(st, q)
+
+    def _gain(self, ws: WriteSet, st: _Stream, q: _Query) -> float:
+        """The queue's order: the expected gain of an answer, as of now (the default
+        learner's :meth:`~oscl_core.active.ActiveLearner.value`), else the cluster size."""
+        if st.active is None:
+            return float(q.cluster_size)
+        gain = st.active.value(q.center)
+        if q.priority is None or abs(gain - q.priority) > 1e-3 * max(1.0, q.priority):
+            q.priority = gain
+            ws.update_query(q.id, priority=gain)
+        return gain
 
     def _do_lease(self, ws: WriteSet, query_id: int, user_id: int) -> dict[str, Any]:
         st = self._query_stream.get(query_id)
@@ -933,6 +1000,7 @@ class Writer:
             "object_id": st.ids[q.center],
             "status": q.status,
             "cluster_size": q.cluster_size,
+            "priority": q.priority if q.priority is not None else float(q.cluster_size),
             "suggested": None
             if s is None
             else {
@@ -974,6 +1042,7 @@ class Writer:
             "cluster": st.ids[center],
             "label": lab.value,
             "label_source": lab.source,
+            "label_confidence": lab.confidence,
             "suggested": suggested,
             "query_id": query_id,
             "source_ref": o.source_ref,
@@ -993,6 +1062,7 @@ class Writer:
             "cluster": st.ids[cl.center_of(v)],
             "label": lab.value,
             "label_source": lab.source,
+            "label_confidence": lab.confidence,
         }
 
     # ---------------------------------------------- for tests and benchmarks

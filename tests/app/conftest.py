@@ -76,8 +76,11 @@ def rgbd_crop(seed: int = 0, size: tuple[int, int] = (40, 40)) -> tuple[bytes, b
 
 
 def make_settings(data_dir: Path, **overrides: Any) -> Settings:
-    """Test settings: a real SQLite file under ``data_dir``, quiet logs, no dev mode, ω = 2."""
+    """Test settings: a real SQLite file under ``data_dir``, quiet logs, no dev mode, ω = 2,
+    streams of the paper's method (whose queries these tests script; the default learner
+    has its own tests, ``learner="active"``)."""
     base: dict[str, Any] = {
+        "learner": "exemplar",
         "data_dir": data_dir,
         "log_format": "text",
         "log_level": "WARNING",

@@ -69,7 +69,11 @@ def test_experiment_writes_every_output(tmp_path: Path, stream_npz: Path, method
     assert summary["n"] == 600
     assert summary["n_classes"] == 4
     assert 0.0 <= summary["accuracy"] <= 1.0
-    assert summary["queries"] >= summary["clusters"] > 0
+    if method == "active":  # asks within its budget (10 %), not once per center
+        assert 0 < summary["queries"] <= 0.15 * 600
+        assert summary["clusters"] > 0
+    else:
+        assert summary["queries"] >= summary["clusters"] > 0
     rows = list(csv.DictReader((out / "assignments.csv").read_text().splitlines()))
     assert len(rows) == 600
     assert {"index", "role", "center", "label", "queried"} <= rows[0].keys()

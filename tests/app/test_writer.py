@@ -389,7 +389,7 @@ def test_a_correction_names_the_query_whose_answer_it_changes(
 
     [fixed] = relabel(center, "cup")
     assert (fixed["cause"], fixed["query_id"]) == ("relabel", qid)
-    assert {"object_id": center, "label": "cup", "source": "human"} in fixed["changes"]
+    assert {"object_id": center, "label": "cup", "source": "human", "confidence": None} in fixed["changes"]
     assert repo.get_query(qid)["answer"] == "cup"
     assert relabel(center, "cup") == []  # the same label again: nothing changes
     [other] = relabel(satellite, "spoon")  # no query of its own

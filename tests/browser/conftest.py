@@ -149,6 +149,7 @@ def start_server(
         "OSCL_LOG_FORMAT": "text",
         "OSCL_LOG_LEVEL": "WARNING",
         "OSCL_FEATURE_WORKERS": "1",
+        "OSCL_LEARNER": "exemplar",  # the labelling flows below script the paper's queries
         **settings,
     }
     for name, role in users:

@@ -191,7 +191,10 @@ class LiveServer:
         self.data_dir = data_dir
         self.data_dir.mkdir(parents=True, exist_ok=True)
         base = {k: v for k, v in os.environ.items() if not k.startswith("OSCL_")}
-        self.env = {**base, "OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING", **env}
+        # Streams of the paper's method unless a test asks for the default learner
+        # (OSCL_LEARNER=active): these tests script its queries.
+        quiet = {"OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING", "OSCL_LEARNER": "exemplar"}
+        self.env = {**base, **quiet, **env}
         self.port: int | None = None
         self.proc: subprocess.Popen[bytes] | None = None
         self.starts = 0
