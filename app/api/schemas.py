@@ -185,7 +185,15 @@ class ObjectPublic(BaseModel):
     role: Literal["center", "satellite"]
     cluster: int = Field(description="object id of its center")
     label: str | None
-    label_source: Literal["human", "propagated", "pending"]
+    label_source: Literal["human", "propagated", "predicted", "pending"] = Field(
+        description="human: a person said so; propagated: its center's answer (the paper's "
+        "method); predicted: the default learner's vote of the nearest answers; pending"
+    )
+    label_confidence: float | None = Field(
+        None,
+        description="how sure the learner is of the label, 0–1 (1 for a human label); "
+        "null where the learner makes no such estimate (the paper's methods)",
+    )
     suggested: Suggestion | None = None
     query_id: int | None = Field(None, description="the label query this object raised")
     source_ref: str | None = None
@@ -202,9 +210,14 @@ class ObjectsPublic(BaseModel):
 class QueryPublic(BaseModel):
     id: int
     stream: str
-    object_id: int = Field(description="the center this query asks about")
+    object_id: int = Field(description="the object this query asks about")
     status: Literal["pending", "answered", "withdrawn"]
-    cluster_size: int = Field(description="members without a human label (the query's value)")
+    cluster_size: int = Field(description="members of its cluster without a human label")
+    priority: float | None = Field(
+        None,
+        description="the queue's order, highest first: the expected gain of an answer "
+        "(default learner: unlabelled cluster mass × uncertainty; else cluster_size)",
+    )
     suggested: Suggestion | None = None
     leased_by: str | None = None
     lease_expires_at: str | None = None

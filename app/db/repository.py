@@ -48,7 +48,10 @@ from .models import (
 )
 from .ownership import LEASE_ID
 
-__all__ = ["GraphRows", "Repository", "WriteSet", "utcnow"]
+__all__ = ["SOURCES", "GraphRows", "Repository", "WriteSet", "utcnow"]
+
+# Where a label comes from (oscl_core.learner.Label.source), in the order pages show them.
+SOURCES = ("human", "propagated", "predicted", "pending")
 
 objects_t: Table = Object.__table__  # type: ignore[assignment]
 features_t: Table = Feature.__table__  # type: ignore[assignment]
@@ -465,7 +468,7 @@ class Repository:
                 "pending": pending,
                 "withdrawn": withdrawn,
             },
-            "labels": {k: int(by_source.get(k, 0)) for k in ("human", "propagated", "pending")},
+            "labels": {k: int(by_source.get(k, 0)) for k in SOURCES},
             "last_event_id": last_event,
         }
 
@@ -748,6 +751,7 @@ class Repository:
         o, s, q = objects_t, streams_t, queries_t
         is_human = case((o.c.label_source == "human", 1), else_=0)
         is_prop = case((o.c.label_source == "propagated", 1), else_=0)
+        is_pred = case((o.c.label_source == "predicted", 1), else_=0)
         is_pending = case((o.c.label_source == "pending", 1), else_=0)
         members = (
             select(
@@ -755,6 +759,7 @@ class Repository:
                 func.count().label("size"),
                 func.sum(is_human).label("human"),
                 func.sum(is_prop).label("propagated"),
+                func.sum(is_pred).label("predicted"),
                 func.sum(is_pending).label("pending"),
                 func.max(o.c.id).label("newest"),
             )
@@ -789,6 +794,7 @@ class Repository:
                 members.c.size,
                 members.c.human,
                 members.c.propagated,
+                members.c.predicted,
                 members.c.pending,
                 members.c.newest,
                 open_q.c.query_id,
@@ -831,4 +837,4 @@ class Repository:
                 .group_by(o.c.label_source)
             ).all()
         found = {str(r[0]): int(r[1]) for r in rows}
-        return {k: found.get(k, 0) for k in ("human", "propagated", "pending")}
+        return {k: found.get(k, 0) for k in SOURCES}

@@ -88,6 +88,7 @@ def object_public(row: dict[str, Any], media: list[str] | None = None) -> Object
         cluster=row["center_id"],
         label=row["label"],
         label_source=row["label_source"],
+        label_confidence=row.get("label_confidence"),
         suggested=suggested,
         query_id=row.get("query_id"),
         source_ref=row["source_ref"],
@@ -285,7 +286,7 @@ def list_objects(
     stream: StreamFilter = None,
     after: int = Query(0, ge=0, le=INT64_MAX, description="return objects with a larger id"),
     limit: int = Query(100, ge=1, le=1000),
-    label_source: str | None = Query(None, pattern="^(human|propagated|pending)$"),
+    label_source: str | None = Query(None, pattern="^(human|propagated|predicted|pending)$"),
 ) -> ObjectsPublic:
     rows = svc.repo.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
     return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))

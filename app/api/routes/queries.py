@@ -37,6 +37,7 @@ def query_public(row: dict[str, Any]) -> QueryPublic:
         object_id=row["object_id"],
         status=row["status"],
         cluster_size=row["cluster_size"],
+        priority=row["priority"] if row.get("priority") is not None else row["cluster_size"],
         suggested=suggested,
         leased_by=row["leased_by_name"] if leased else None,
         lease_expires_at=_iso(row["lease_expires_at"]) if leased else None,
