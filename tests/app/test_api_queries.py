@@ -195,7 +195,7 @@ def test_an_answer_propagates_to_the_satellites(
     for o in c["B"]:
         assert svc.obj(sup, o["id"])["label_source"] == "pending"
     stats = svc.get(sup, "/api/v1/stats")
-    assert stats["labels"] == {"human": 1, "propagated": 3, "pending": 2}
+    assert stats["labels"] == {"human": 1, "propagated": 3, "predicted": 0, "pending": 2}
     assert stats["queries"]["answered"] == 1
     assert stats["queries"]["pending"] == 1
     assert [q["id"] for q in svc.queries(sup, status="answered")] == [center["query_id"]]
@@ -294,7 +294,7 @@ def test_undoing_an_answer_reopens_the_query(
     sources = {o["id"]: svc.obj(sup, o["id"])["label_source"] for o in c["A"]}
     assert sources == {o["id"]: "human" if o is kept else "pending" for o in c["A"]}
     stats = svc.get(sup, "/api/v1/stats")
-    assert stats["labels"] == {"human": 1, "propagated": 0, "pending": 3}
+    assert stats["labels"] == {"human": 1, "propagated": 0, "predicted": 0, "pending": 3}
     assert stats["queries"]["pending"] == 1
     # It can be answered again.
     assert svc.answer(sup, center["query_id"], "bowl")["changed"] == 3

@@ -63,7 +63,7 @@ def test_answers_propagate_to_every_satellite(live: Live) -> None:
     sup = server.supervisor("sup")
     s = stats(sup)
     assert s["objects"] == 60
-    assert s["labels"] == {"human": 0, "propagated": 0, "pending": 60}
+    assert s["labels"] == {"human": 0, "propagated": 0, "predicted": 0, "pending": 60}
     pending = all_queries(sup, "pending")
     objs = all_objects(sup)
     centers = {o["id"] for o in objs if o["role"] == "center"}
