@@ -11,6 +11,8 @@ from oscl_core.metrics import cluster_quality, transductive_accuracy
 from tests.conftest import conformance_stream
 
 CASES = [("toy2d", [250], 0.2), ("stream_d100", [1000, 2000, 5000], 0.009)]
+# The baseline on 5,000 objects takes ~25 s: scripts/test --fast checks it on toy2d only.
+OSC_CASES = [CASES[0], pytest.param(*CASES[1], marks=pytest.mark.slow)]
 # Cluster counts, label queries, accuracy and V-measure the C++ printed (conformance/README.md).
 PRINTED = {
     ("stream_d100", "nn", 1000): (118, 199, 1.000, 0.654),
@@ -43,7 +45,7 @@ def test_exemplar_reproduces_every_cpp_partition(
             assert cluster_quality(oc.partition(), y)["v_measure"] == pytest.approx(v, abs=5.01e-4)
 
 
-@pytest.mark.parametrize(("name", "checkpoints", "theta"), CASES)
+@pytest.mark.parametrize(("name", "checkpoints", "theta"), OSC_CASES)
 def test_online_star_clustering_matches_the_cpp(
     name: str, checkpoints: list[int], theta: float
 ) -> None:
