@@ -1,8 +1,9 @@
 """oscl_core — the algorithms of oscl, free of web and database code.
 
 Online exemplar clustering (Tao, Triebel, Cremers, IROS 2015), its Online Star
-Clustering baseline, label propagation, the labelling learner, metrics and the
-experiment runner. Imports numpy, scipy, scikit-learn and numba only (matplotlib
+Clustering baseline, label propagation, the paper's labelling learner and the
+default one (:class:`ActiveLearner`: novelty queries under a label budget, labels
+from the nearest answers), metrics and the experiment runner. Imports numpy, scipy, scikit-learn and numba only (matplotlib
 lazily, for plots).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 from . import exemplar as _exemplar
 from . import kernels as _kernels
 from ._store import RowStore
+from .active import ActiveLearner
 from .events import Dissolved, InsertEvent, Move, Promoted, Role
 from .exceptions import (
     ConvergenceWarning,
@@ -30,6 +32,7 @@ from .propagation import LabelPropagation, affinity_from_edges
 from .star import OnlineStarClustering
 
 __all__ = [
+    "ActiveLearner",
     "CenterCopy",
     "ConvergenceWarning",
     "Cosine",

@@ -185,7 +185,7 @@ class ActiveLearner:
         members = [c, *self.clusterer.satellites(c)]
         mass = sum(1 for u in members if u not in self._human)
         lab = self._label(v)
-        unsure = 1.0 if lab.confidence is None or lab.source == "human" else 1 - lab.confidence
+        unsure = 1.0 if lab.confidence is None else 1.0 - lab.confidence  # human: 0
         return float(max(mass, 1)) * max(unsure, 0.01)
 
     # --------------------------------------------------------------- mutate

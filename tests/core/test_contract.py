@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from oscl_core import (
+    ActiveLearner,
     DimensionMismatchError,
     ExemplarClusterer,
     GraphPropagation,
@@ -21,7 +22,8 @@ from oscl_core import (
 )
 from oscl_core.synthetic import make_stream
 
-FACTORIES: dict[str, Callable[[], Learner]] = {
+FACTORIES: dict[str, Callable[[], Learner | ActiveLearner]] = {
+    "active": lambda: ActiveLearner(ExemplarClusterer(omega=3), budget=0.2),
     "exemplar": lambda: Learner(ExemplarClusterer(omega=3)),
     "exemplar-fraction": lambda: Learner(ExemplarClusterer(omega=3, selection="fraction")),
     "exemplar-cosine": lambda: Learner(ExemplarClusterer(omega=3, kernel="cosine")),
@@ -31,7 +33,7 @@ FACTORIES: dict[str, Callable[[], Learner]] = {
 
 
 @pytest.fixture(params=sorted(FACTORIES))
-def learner_factory(request: pytest.FixtureRequest) -> Callable[[], Learner]:
+def learner_factory(request: pytest.FixtureRequest) -> Callable[[], Learner | ActiveLearner]:
     return FACTORIES[request.param]
 
 
@@ -41,14 +43,14 @@ def stream() -> tuple[np.ndarray, np.ndarray]:
     return X, y
 
 
-def fill(lr: Learner, X: np.ndarray, y: np.ndarray) -> None:
+def fill(lr: Learner | ActiveLearner, X: np.ndarray, y: np.ndarray) -> None:
     for x in X:
         ins = lr.insert(x)
         for v in ins.queries:
             lr.answer(v, f"c{y[v]}")
 
 
-def snapshot(lr: Learner) -> dict[str, np.ndarray]:
+def snapshot(lr: Learner | ActiveLearner) -> dict[str, np.ndarray]:
     return {k: np.array(v, copy=True) for k, v in lr.get_state().items()}
 
 
@@ -119,7 +121,7 @@ def test_state_round_trips_exactly(learner_factory, stream) -> None:
     X, y = stream
     lr = learner_factory()
     fill(lr, X[:80], y[:80])
-    loaded = Learner.from_state(lr.get_state())
+    loaded = type(lr).from_state(lr.get_state())
     assert_same_state(snapshot(lr), snapshot(loaded))
     assert lr.labels() == loaded.labels()
     assert lr.labels() == [lr.label(v) for v in range(len(lr))]
