@@ -3,8 +3,8 @@
 Online exemplar clustering (Tao, Triebel, Cremers, IROS 2015), its Online Star
 Clustering baseline, label propagation, the paper's labelling learner and the
 default one (:class:`ActiveLearner`: novelty queries under a label budget, labels
-from the nearest answers), metrics and the experiment runner. Imports numpy, scipy, scikit-learn and numba only (matplotlib
-lazily, for plots).
+from the nearest answers), metrics and the experiment runner. Imports numpy, scipy,
+scikit-learn and numba only (matplotlib lazily, for plots).
 """
 
 from __future__ import annotations
