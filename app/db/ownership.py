@@ -137,20 +137,22 @@ class Ownership:
     def _lock_file(self, path: Path) -> None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            writable = True
+        except OSError as exc:
+            # A read-only file system still lets an existing lock file be locked, so
+            # that the store check that follows names the fault as it always did.
             try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-                writable = True
-            except OSError:
-                # A read-only file system still lets an existing lock file be locked,
-                # so that the store check that follows names the fault (read-only).
                 fd = os.open(path, os.O_RDONLY)
                 writable = False
-        except OSError as exc:
-            fault = classify(exc)
-            raise Unavailable(
-                fault.describe(f"the store at {self._shown} cannot take writes"),
-                retry_after=fault.retry_after,
-            ) from exc
+            except OSError:
+                fd = -1
+            if fd < 0:
+                fault = classify(exc)
+                raise Unavailable(
+                    fault.describe(f"the store at {self._shown} cannot take writes"),
+                    retry_after=fault.retry_after,
+                ) from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
