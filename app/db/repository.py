@@ -398,7 +398,7 @@ class Repository:
     def list_queries(
         self, *, status: str | None, stream: str | None, limit: int, offset: int
     ) -> tuple[list[dict[str, Any]], int]:
-        """Queries, most valuable first (largest unlabelled cluster, then oldest)."""
+        """Queries, most valuable first (priority, else the unlabelled cluster; then oldest)."""
         q = queries_t
         conds = []
         if status is not None:
@@ -789,6 +789,7 @@ class Repository:
                 c.c.kind,
                 c.c.label,
                 c.c.label_source,
+                c.c.label_confidence,
                 c.c.created_at,
                 s.c.name.label("stream"),
                 members.c.size,

@@ -1076,6 +1076,8 @@ class Writer:
             "stored": [cl.stored_delta(v) for v in range(len(cl))],
             "human": {st.ids[v]: lab for v, lab in st.learner.human_labels().items()},
             "open": {st.ids[c]: q for c, q in st.open_query.items()},
+            "labels": [(lab.value, lab.source, lab.confidence) for lab in st.learner.labels()],
+            "learner": None if st.active is None else st.active.controller_state(),
         }
 
 

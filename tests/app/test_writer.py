@@ -172,12 +172,13 @@ def _copy_db(src: Path, dst: Path) -> None:
             shutil.copyfile(f"{src}{suffix}", f"{dst}{suffix}")
 
 
+@pytest.mark.parametrize("learner", ["exemplar", "active"])
 def test_a_reloaded_writer_has_the_same_graph_and_continues_identically(
-    tmp_path: Path, open_writer: Opener
+    tmp_path: Path, open_writer: Opener, learner: str
 ) -> None:
     db1, db2 = tmp_path / "one.db", tmp_path / "two.db"
     gate1 = Gate()
-    w1, repo1 = open_writer(db1, publish=gate1)
+    w1, repo1 = open_writer(db1, publish=gate1, learner=learner, budget=0.15)
     xs = _vectors(80, seed=1)
     for i in range(0, 40):
         _insert(w1, xs[i])
@@ -197,8 +198,9 @@ def test_a_reloaded_writer_has_the_same_graph_and_continues_identically(
     w_check, _ = open_writer(db1, start=False)
     assert _canon(w_check.snapshot(STREAM)) == snap
     gate2 = Gate()
-    # Other settings for new streams: the stored stream keeps its own parameters.
-    w2, repo2 = open_writer(db2, publish=gate2, omega=25, tau=2e-4, q=0.5)
+    # Other settings for new streams: the stored stream keeps its own learner and parameters.
+    other = "exemplar" if learner == "active" else "active"
+    w2, repo2 = open_writer(db2, publish=gate2, omega=25, tau=2e-4, q=0.5, learner=other)
     assert _canon(w2.snapshot(STREAM)) == snap
 
     # The same next 20 vectors on the original (never reloaded) and on the reloaded one.
@@ -389,7 +391,9 @@ def test_a_correction_names_the_query_whose_answer_it_changes(
 
     [fixed] = relabel(center, "cup")
     assert (fixed["cause"], fixed["query_id"]) == ("relabel", qid)
-    assert {"object_id": center, "label": "cup", "source": "human", "confidence": None} in fixed["changes"]
+    assert {"object_id": center, "label": "cup", "source": "human", "confidence": None} in fixed[
+        "changes"
+    ]
     assert repo.get_query(qid)["answer"] == "cup"
     assert relabel(center, "cup") == []  # the same label again: nothing changes
     [other] = relabel(satellite, "spoon")  # no query of its own
@@ -466,3 +470,35 @@ def test_stored_labels_and_queue_sizes_follow_the_graph(
     withdrawn, n = repo.list_queries(status="withdrawn", stream=STREAM, limit=1000, offset=0)
     assert n > 0
     assert all(center_of[q["object_id"]] != q["object_id"] for q in withdrawn)
+
+
+def test_an_active_stream_predicts_with_confidence_and_keeps_its_questions(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "a.db", publish=gate, learner="active", budget=0.2)
+    xs = _vectors(60, seed=5)
+    for i in range(0, 60, 4):
+        _insert(w, *xs[i : i + 4])
+    created = [e for e in gate.events if e["type"] == "query.created"]
+    assert 5 <= len(created) <= 20  # about 20 % of 60, steered
+    assert not [e for e in gate.events if e["type"] == "query.withdrawn"]
+    user = repo.add_user("sup", "supervisor", "not-a-real-hash")
+    # The queue hands out the most valuable question first.
+    first = w.claim(STREAM, user).result(WAIT_S)
+    rows, _ = repo.list_queries(status="pending", stream=STREAM, limit=100, offset=0)
+    assert first["priority"] == max(r["priority"] for r in rows)
+    gate.events.clear()
+    w.answer(first["id"], "mug", user).result(WAIT_S)
+    [changed] = [e for e in gate.events if e["type"] == "labels.changed"]
+    sources = {c["source"] for c in changed["data"]["changes"]}
+    assert sources == {"human", "predicted"}
+    for c in changed["data"]["changes"]:
+        assert c["label"] == "mug"
+        assert (c["confidence"] == 1.0) if c["source"] == "human" else 0 < c["confidence"] <= 1
+        stored = repo.get_object(c["object_id"])
+        assert stored is not None
+        assert (stored["label_source"], stored["label_confidence"]) == (
+            c["source"],
+            c["confidence"],
+        )
