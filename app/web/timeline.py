@@ -8,6 +8,12 @@ into time buckets — per bucket the objects posted and queries asked, answered 
 withdrawn, and at its end the labels by source, the pending queries, the clusters
 and, over the objects that carry a ground truth, the accuracy and V-measure.
 
+Beside the time buckets it keeps the accuracy against the human answers given
+(the label efficiency of the learner): one point per answer, the accuracy over the
+objects with a ground truth just before the next answer (the state those answers
+bought), and the accuracy now for the answers so far. An answer is a query answered
+or a label a supervisor set on an object (a correction); an undo is not one.
+
 Each event is read once: the timeline keeps the last id it applied and only
 reads newer events (O(events) over the service's life). Buckets start at 10 s;
 when there would be more than :attr:`Timeline.max_buckets`, neighbours merge
@@ -27,6 +33,8 @@ Example
 >>> s = t.series()
 >>> s["buckets"][0]["objects"], s["buckets"][0]["pending"], s["buckets"][0]["accuracy"]
 (1, 1, 0.0)
+>>> s["by_answers"]
+[{'answers': 0, 'accuracy': 0.0}]
 """
 
 from __future__ import annotations
@@ -41,9 +49,10 @@ import numpy as np
 from numpy.typing import NDArray
 from sklearn.metrics import v_measure_score
 
+from ..db.repository import SOURCES
+
 __all__ = ["Timeline"]
 
-SOURCES = ("human", "propagated", "pending")
 _CODE = {s: i for i, s in enumerate(SOURCES)}
 _NONE = -1
 
@@ -102,11 +111,14 @@ class Timeline:
     ----------
     base_s : width of a bucket before any merge, in seconds.
     max_buckets : the most buckets kept; beyond it, pairs merge and the width doubles.
+    max_points : the most points of the accuracy-against-answers curve returned
+        (evenly thinned beyond it; all are kept).
     """
 
-    def __init__(self, base_s: float = 10.0, max_buckets: int = 240) -> None:
+    def __init__(self, base_s: float = 10.0, max_buckets: int = 240, max_points: int = 300) -> None:
         self.base_s = base_s
         self.max_buckets = max_buckets
+        self.max_points = max_points
         self.width = base_s
         self.origin: float | None = None
         self.last_id = 0
@@ -121,12 +133,16 @@ class Timeline:
         self._codes: dict[str, int] = {}
         self._gt_ids: list[int] = []
         self._max_object = 0
-        self._labels = [0, 0, 0]
+        self._labels = [0] * len(SOURCES)
         self._objects = 0
         self._clusters = 0
         self._pending = 0
         self._correct = 0
         self._labelled_gt = 0
+        # Human answers so far; the accuracy (None: no ground truth yet) as each came.
+        self._answers = 0
+        self._by_answers: list[tuple[int, float | None]] = []
+        self._answered_query: int | None = None  # the query answered by the previous event
         self._cache: tuple[int, dict[str, Any]] | None = None
 
     # ------------------------------------------------------------ replay
@@ -205,7 +221,18 @@ class Timeline:
         self._labelled_gt += int(code != _NONE) - int(before != _NONE)
         self._correct += int(code == truth) - int(before == truth)
 
+    def _accuracy(self) -> float | None:
+        n_gt = len(self._gt_ids)
+        return self._correct / n_gt if n_gt else None
+
+    def _answer(self) -> None:
+        """One more human answer: the accuracy the previous ones led to is a point."""
+        self._by_answers.append((self._answers, self._accuracy()))
+        self._answers += 1
+
     def _apply_one(self, kind: str, data: dict[str, Any], bucket: _Bucket) -> None:
+        # A relabel that answers a pending query logs query.answered, then its labels.
+        answered, self._answered_query = self._answered_query, None
         if kind == "object.created":
             oid = int(data["id"])
             self._max_object = max(self._max_object, oid)
@@ -218,6 +245,10 @@ class Timeline:
                 self._gt_ids.append(oid)
             self._set_label(oid, data.get("label"), data.get("label_source", "pending"))
         elif kind == "labels.changed":
+            if data.get("cause") == "relabel" and (
+                answered is None or data.get("query_id") != answered
+            ):
+                self._answer()
             for c in data.get("changes", ()):
                 if self._source[int(c["object_id"])] != _NONE:
                     self._set_label(int(c["object_id"]), c.get("label"), c.get("source", ""))
@@ -233,6 +264,8 @@ class Timeline:
         elif kind == "query.answered":
             bucket.answered += 1
             self._pending -= 1
+            self._answer()
+            self._answered_query = data.get("query_id")
         elif kind == "query.withdrawn":
             bucket.withdrawn += 1
             self._pending -= 1
@@ -256,10 +289,19 @@ class Timeline:
             "pending": self._pending,
             "clusters": self._clusters,
             "ground_truth": n_gt,
-            "accuracy": self._correct / n_gt if n_gt else None,
+            "accuracy": self._accuracy(),
             "accuracy_labelled": (self._correct / self._labelled_gt if self._labelled_gt else None),
             "v_measure": v_measure,
         }
+
+    def _answers_curve(self) -> list[dict[str, Any]]:
+        """``{answers, accuracy}`` per answer count with a ground truth, thinned evenly."""
+        points = [*self._by_answers, (self._answers, self._accuracy())]
+        known = [(k, a) for k, a in points if a is not None]
+        if len(known) > self.max_points:
+            keep = np.unique(np.rint(np.linspace(0, len(known) - 1, self.max_points)))
+            known = [known[int(i)] for i in keep]
+        return [{"answers": k, "accuracy": a} for k, a in known]
 
     def series(self, now: float | None = None) -> dict[str, Any]:
         """The buckets as plain data (cached until the next event), rates per minute."""
@@ -286,6 +328,8 @@ class Timeline:
                     "origin": None if self.origin is None else _iso(self.origin),
                     "last_event_id": self.last_id,
                     "has_ground_truth": bool(self._gt_ids),
+                    "answers": self._answers,
+                    "by_answers": self._answers_curve(),
                     "now": open_end,
                     "buckets": rows,
                 },

@@ -150,14 +150,20 @@ def test_timeline_replays_labels_clusters_and_quality() -> None:
     assert [b["asked"] for b in s["buckets"]] == [1, 1, 0]
     assert [b["answered"] for b in s["buckets"]] == [0, 0, 1]
     first, _, last = s["buckets"]
-    assert first["labels"] == {"human": 0, "propagated": 0, "pending": 3}
-    assert last["labels"] == {"human": 1, "propagated": 1, "pending": 2}
+    assert first["labels"] == {"human": 0, "propagated": 0, "predicted": 0, "pending": 3}
+    assert last["labels"] == {"human": 1, "propagated": 1, "predicted": 0, "pending": 2}
     assert (first["clusters"], last["clusters"], last["pending"]) == (1, 2, 1)
     assert last["accuracy"] == pytest.approx(2 / 4)
     assert last["accuracy_labelled"] == pytest.approx(1.0)
     truth, centers = ["mug", "mug", "bowl", "bowl"], [1, 1, 4, 4]
     assert last["v_measure"] == pytest.approx(v_measure_score(truth, centers))
     assert first["v_measure"] == pytest.approx(v_measure_score(truth[:3], [1, 1, 1]))
+    # Against answers: nothing right before the one answer, two of four after it.
+    assert s["answers"] == 1
+    assert s["by_answers"] == [
+        {"answers": 0, "accuracy": 0.0},
+        {"answers": 1, "accuracy": pytest.approx(2 / 4)},
+    ]
 
     # Incremental: a relabel later moves one object's label; nothing is replayed twice.
     log.add(
@@ -184,3 +190,74 @@ def test_timeline_merges_buckets_and_keeps_the_totals() -> None:
     assert s["now"]["total_objects"] == 40
     full = s["buckets"][0]
     assert full["objects_per_min"] == pytest.approx(full["objects"] * 60 / s["bucket_s"])
+
+
+def _changes(*items: tuple[int, str | None, str, float | None]) -> list[dict[str, Any]]:
+    return [
+        {"object_id": i, "label": lab, "source": src, "confidence": c} for i, lab, src, c in items
+    ]
+
+
+def test_timeline_counts_predicted_labels_and_accuracy_per_answer() -> None:
+    log = _Log()
+    for oid in (1, 2, 3):
+        log.obj(0, oid, 1, "mug")
+    log.obj(0, 4, 4, None)  # no ground truth: not in the accuracy
+    log.add(1, "query.answered", {"query_id": 1, "object_id": 1, "label": "mug"})
+    log.add(
+        1,
+        "labels.changed",
+        {
+            "cause": "answer",
+            "query_id": 1,
+            "changes": _changes((1, "mug", "human", 1.0), (2, "mug", "predicted", 0.9)),
+        },
+    )
+    # A relabel that answers a pending query is one answer (query.answered, then labels).
+    log.add(2, "query.answered", {"query_id": 2, "object_id": 3, "label": "cup"})
+    log.add(
+        2,
+        "labels.changed",
+        {"cause": "relabel", "query_id": 2, "changes": _changes((3, "cup", "human", 1.0))},
+    )
+    # A correction outside any query is an answer too; an undo is not.
+    log.add(
+        3,
+        "labels.changed",
+        {"cause": "relabel", "query_id": 2, "changes": _changes((3, "mug", "human", 1.0))},
+    )
+    log.add(
+        12,
+        "labels.changed",
+        {"cause": "undo", "query_id": None, "changes": _changes((2, None, "pending", None))},
+    )
+    tl = Timeline()
+    tl.advance(log.after, log.truths)
+    s = tl.series()
+    assert s["now"]["labels"] == {"human": 2, "propagated": 0, "predicted": 0, "pending": 2}
+    assert s["buckets"][0]["labels"]["predicted"] == 1  # the first bucket ends before the undo
+    assert s["answers"] == 3
+    assert [(p["answers"], p["accuracy"]) for p in s["by_answers"]] == [
+        (0, 0.0),
+        (1, pytest.approx(2 / 3)),
+        (2, pytest.approx(2 / 3)),  # after "cup" (wrong) on 3, before the correction
+        (3, pytest.approx(2 / 3)),  # the correction, then the undo of 2
+    ]
+
+
+def test_timeline_accuracy_curve_needs_ground_truth_and_is_thinned() -> None:
+    log = _Log()
+    log.obj(0, 1, 1, None)
+    log.add(1, "query.answered", {"query_id": 1, "object_id": 1, "label": "x"})
+    tl = Timeline(max_points=5)
+    tl.advance(log.after, log.truths)
+    assert tl.series()["by_answers"] == []  # no object with a ground truth: no accuracy
+    assert tl.series()["answers"] == 1
+    log.obj(2, 2, 2, "x")
+    for k in range(2, 30):
+        log.add(3, "query.answered", {"query_id": k, "object_id": 2, "label": "x"})
+    tl.advance(log.after, log.truths)
+    curve = tl.series()["by_answers"]
+    assert len(curve) == 5
+    assert (curve[0]["answers"], curve[-1]["answers"]) == (1, 29)
+    assert [p["answers"] for p in curve] == sorted(p["answers"] for p in curve)

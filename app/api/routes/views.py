@@ -24,7 +24,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import BaseModel, Field
 from starlette.datastructures import State
 
-from ...db.repository import aware
+from ...db.repository import SOURCES, aware
 from ...errors import NotFound
 from ...web import render
 from ...web.timeline import Timeline
@@ -73,6 +73,7 @@ class Member(BaseModel):
     kind: str
     label: str | None
     label_source: str
+    label_confidence: float | None = Field(None, description="as on the object")
     similarity: float | None = Field(None, description="to the center, as the clusterer stored it")
     preview: str
 
@@ -96,8 +97,9 @@ class ClusterPublic(BaseModel):
     kind: str
     label: str | None
     label_source: str
+    label_confidence: float | None = Field(None, description="of the center's label")
     size: int
-    by_source: dict[str, int]
+    by_source: dict[str, int] = Field(description=f"members per label source: {', '.join(SOURCES)}")
     query_id: int | None = Field(None, description="the pending query about its center")
     created_at: str
     preview: str
@@ -230,8 +232,9 @@ def _cluster_public(row: dict[str, Any]) -> ClusterPublic:
         kind=row["kind"],
         label=row["label"],
         label_source=row["label_source"],
+        label_confidence=row.get("label_confidence"),
         size=int(row["size"]),
-        by_source={k: int(row[k] or 0) for k in ("human", "propagated", "pending")},
+        by_source={k: int(row[k] or 0) for k in SOURCES},
         query_id=row["query_id"],
         created_at=aware(row["created_at"]).isoformat(),  # type: ignore[union-attr]
         preview=_url(row["id"], "preview"),
@@ -293,6 +296,7 @@ def query_card(
             kind=rows[oid]["kind"],
             label=rows[oid]["label"],
             label_source=rows[oid]["label_source"],
+            label_confidence=rows[oid].get("label_confidence"),
             similarity=_similarity(delta),
             preview=_url(oid, "preview"),
         )
@@ -323,7 +327,7 @@ def list_clusters(
     who: SignedIn,
     sort: Literal["size", "pending", "recent"] = "size",
     label_source: Annotated[
-        str | None, Query(pattern="^(human|propagated|pending)$", description="the center's")
+        str | None, Query(pattern=f"^({'|'.join(SOURCES)})$", description="the center's")
     ] = None,
     stream: StreamFilter = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
