@@ -11,8 +11,15 @@ from oscl_core.metrics import cluster_quality, transductive_accuracy
 from tests.conftest import conformance_stream
 
 CASES = [("toy2d", [250], 0.2), ("stream_d100", [1000, 2000, 5000], 0.009)]
-# The baseline on 5,000 objects takes ~25 s: scripts/test --fast checks it on toy2d only.
+# Runs on 5,000 objects left to the whole suite (marked slow; ~10-25 s each): the baseline,
+# and the exemplar method without pruning (pruning never changes the graph: test_properties).
 OSC_CASES = [CASES[0], pytest.param(*CASES[1], marks=pytest.mark.slow)]
+EXEMPLAR_CASES = [
+    (*CASES[0], True),
+    (*CASES[0], False),
+    (*CASES[1], True),
+    pytest.param(*CASES[1], False, marks=pytest.mark.slow),
+]
 # Cluster counts, label queries, accuracy and V-measure the C++ printed (conformance/README.md).
 PRINTED = {
     ("stream_d100", "nn", 1000): (118, 199, 1.000, 0.654),
@@ -26,8 +33,7 @@ PRINTED = {
 }
 
 
-@pytest.mark.parametrize(("name", "checkpoints", "theta"), CASES)
-@pytest.mark.parametrize("prune", [True, False])
+@pytest.mark.parametrize(("name", "checkpoints", "theta", "prune"), EXEMPLAR_CASES)
 def test_exemplar_reproduces_every_cpp_partition(
     name: str, checkpoints: list[int], theta: float, prune: bool
 ) -> None:
