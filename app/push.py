@@ -4,8 +4,9 @@ A dataset is an ``.npz`` of feature vectors (``X``, ``y``), a Washington RGB-D
 Object tree or a folder of KITTI object crops with an ``index.csv`` (README.md,
 "Features from RGB-D and LiDAR crops"); each object becomes one ``ObjectCreate``
 payload (``features``, ``rgb`` + ``depth`` PNGs, or ``points_f32``) carrying its
-ground truth and a ``source_ref`` the robot can recognise it by. Objects are read lazily and posted in batches
-(``POST /api/v1/objects/batch``; one at a time with ``batch=1``).
+ground truth and a ``source_ref`` the robot can recognise it by. Objects are read
+lazily and posted in batches (``POST /api/v1/objects/batch``; one at a time with
+``batch=1``).
 
 Requests are strictly sequential: the clusterer's result depends on insertion
 order, and two requests in flight on two connections may reach the server in
