@@ -1,10 +1,13 @@
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from oscl_core import Cosine, DimensionMismatchError, Gaussian, InverseCityBlock, make_kernel
-from oscl_core import kernels as kernels_mod
 from oscl_core.exceptions import InvalidParameterError
 
 
@@ -72,6 +75,20 @@ def test_wrong_shapes_and_parameters_are_refused() -> None:
 
 
 def test_warm_up_compiles_every_variant() -> None:
-    kernels_mod.warm_up()
-    for fn in (kernels_mod._l1_serial, kernels_mod._l1_parallel, kernels_mod._cos_parallel):
-        assert fn.signatures  # compiled (or loaded from the cache)
+    # In a fresh interpreter: in this one other tests may have compiled the kernels already.
+    probe = """
+import json
+from oscl_core import kernels
+names = [f"_{m}_{p}" for m in ("l1", "sq", "cos") for p in ("serial", "parallel")]
+def dtypes():  # of X, the first argument
+    return [sorted(str(s[0].dtype) for s in getattr(kernels, n).signatures) for n in names]
+before = dtypes()
+kernels.warm_up()
+print(json.dumps([before, dtypes()]))
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=300
+    )
+    before, after = json.loads(done.stdout)
+    assert before == [[]] * 6
+    assert after == [["float32", "float64"]] * 6
