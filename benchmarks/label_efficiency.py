@@ -196,10 +196,16 @@ def unlabelled_mass(lr: Learner, center: int) -> int:
 
 
 def match_osc_lp(data: Dataset, n_ans: int) -> dict[str, Any]:
-    """OSC+LP with ϑ bisected to ask about ``n_ans`` objects (more ϑ, more edges, fewer asks)."""
-    lo, hi = 1e-4, 1.0
+    """OSC+LP with ϑ bisected to ask about ``n_ans`` objects (a higher ϑ keeps fewer edges
+    and asks more), between the ICB similarities of the 90th and 1st percentile of
+    the stream's L1 distances (a sample)."""
+    X = data.X
+    rows = np.random.default_rng(0).choice(len(X), size=min(len(X), 200), replace=False)
+    d = np.concatenate([L1.l1(X[i], X, rows.astype(np.int64)) for i in rows[:50]])
+    d = d[d > 0]
+    lo, hi = 1.0 / float(np.quantile(d, 0.9)), 1.0 / float(np.quantile(d, 0.01))
     best: dict[str, Any] | None = None
-    for _ in range(10):
+    for _ in range(8):
         theta = float(np.sqrt(lo * hi))
         r = learner_run(data, "osc-lp", theta=theta)
         if best is None or abs(r["answers"] - n_ans) < abs(best["answers"] - n_ans):
