@@ -1,5 +1,5 @@
 // Plots as inline SVG, drawn with DOM calls (no library, no inline script or style).
-// Colours come from CSS classes (s1…s5 strokes, f1…f3 fills), so the page's CSP holds.
+// Colours come from CSS classes (s1…s5 strokes, f1…f4 fills), so the page's CSP holds.
 
 import { clear, el } from "./dom.js";
 
@@ -129,5 +129,59 @@ export function drawChart(figure, spec) {
       legend.append(el("li", {}, el("span", { class: `key ${key}`, "aria-hidden": "true" }), ser.name));
     }
     body.append(legend);
+  }
+}
+
+/**
+ * Draw y against a count (not time) into `figure`: a line through the points, each marked.
+ * spec: {points: [{x, y}], xTitle, percent?, yMax?, summary, empty: string[] (lines said
+ *        when there are no points)}
+ */
+export function drawXY(figure, spec) {
+  const body = clear(figure.querySelector(".chart-body"));
+  const svg = s("svg", {
+    viewBox: `0 0 ${W} ${H}`,
+    role: "img",
+    "aria-label": spec.summary,
+    preserveAspectRatio: "xMidYMid meet",
+  });
+  body.append(svg);
+  const pts = spec.points;
+  if (!pts.length) {
+    const lines = spec.empty || ["No data yet"];
+    lines.forEach((line, i) => {
+      const yy = H / 2 + (i - (lines.length - 1) / 2) * 20;
+      svg.append(s("text", { x: W / 2, y: yy, "text-anchor": "middle", class: "nodata" }, line));
+    });
+    return;
+  }
+  const bottom = M.bottom + 12; // room for the axis title
+  const pw = W - M.left - M.right;
+  const ph = H - M.top - bottom;
+  let yMax = spec.yMax;
+  if (yMax === undefined) yMax = niceMax(Math.max(...pts.map((p) => p.y)));
+  const xMax = niceMax(Math.max(...pts.map((p) => p.x)));
+  const x = (v) => M.left + pw * (v / xMax);
+  const y = (v) => M.top + ph * (1 - Math.min(Math.max(v / yMax, 0), 1));
+  for (const f of [0, 0.5, 1]) {
+    const yy = y(f * yMax);
+    svg.append(s("line", { x1: M.left, x2: W - M.right, y1: yy, y2: yy, class: f === 0 ? "axis" : "grid" }));
+    svg.append(s("text", { x: M.left - 6, y: yy + 4, "text-anchor": "end", class: "tick" }, fmtNum(f * yMax, spec.percent)));
+  }
+  for (const f of [0, 0.5, 1]) {
+    const v = f * xMax;
+    if (!Number.isInteger(v)) continue; // counts have whole ticks
+    const anchor = f === 0 ? "start" : f === 1 ? "end" : "middle";
+    svg.append(s("text", { x: x(v), y: H - bottom + 16, "text-anchor": anchor, class: "tick" }, fmtNum(v, false)));
+  }
+  svg.append(s("text", { x: M.left + pw / 2, y: H - 4, "text-anchor": "middle", class: "axis-title" }, spec.xTitle));
+  const d = pts.map((p, i) => `${i ? "L" : "M"}${x(p.x).toFixed(1)},${y(p.y).toFixed(1)}`).join("");
+  svg.append(s("path", { d, class: "line s1" }));
+  // Every point marked while they stay apart; a long curve marks its last one only.
+  const marked = pts.length <= 120 ? pts : [pts[pts.length - 1]];
+  for (const p of marked) {
+    const dot = s("circle", { cx: x(p.x).toFixed(1), cy: y(p.y).toFixed(1), r: 3, class: "pt" });
+    dot.append(s("title", {}, `${p.x} answers: ${fmtNum(p.y, spec.percent)}`));
+    svg.append(dot);
   }
 }

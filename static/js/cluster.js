@@ -2,7 +2,7 @@
 
 import { api, describe } from "./api.js";
 import { live } from "./common.js";
-import { $, $$, clear, el, labelText, plural, sourceBadge, throttle } from "./dom.js";
+import { $, $$, clear, el, isUnsure, labelText, plural, sourceBadge, throttle } from "./dom.js";
 
 const data = JSON.parse($("#page-data").textContent);
 const center = data.center;
@@ -26,10 +26,14 @@ async function loadLabels() {
   }
 }
 
-function setMember(li, label, source) {
+// The bar's segments from the left; pending is what is left of it.
+const SEGMENTS = ["human", "propagated", "predicted"];
+
+function setMember(li, label, source, confidence) {
   li.dataset.source = source;
+  li.toggleAttribute("data-unsure", isUnsure(source, confidence));
   clear(li.querySelector(".member-label")).append(labelText(label));
-  clear(li.querySelector(".member-source")).append(sourceBadge(source));
+  clear(li.querySelector(".member-source")).append(sourceBadge(source, confidence));
   li.querySelector(".undo-one").hidden = source !== "human";
   li.classList.remove("changed");
   void li.offsetWidth; // restart the highlight
@@ -40,21 +44,22 @@ const refreshCounts = throttle(async () => {
   try {
     const c = await api.get(`/api/v1/clusters/${center}`);
     $("#cluster-size").textContent = String(c.size);
-    $("#count-human").textContent = String(c.by_source.human);
-    $("#count-propagated").textContent = String(c.by_source.propagated);
-    $("#count-pending").textContent = String(c.by_source.pending);
+    for (const k of [...SEGMENTS, "pending"]) $(`#count-${k}`).textContent = String(c.by_source[k] || 0);
     clear($("#center-label")).append(labelText(c.label));
-    clear($("#center-source")).append(sourceBadge(c.label_source));
+    clear($("#center-source")).append(sourceBadge(c.label_source, c.label_confidence));
     const svg = $("#breakdown svg");
     if (svg && c.size) {
-      const h = (100 * c.by_source.human) / c.size;
-      const p = (100 * c.by_source.propagated) / c.size;
-      svg.querySelector(".seg-human").setAttribute("width", h.toFixed(2));
-      svg.querySelector(".seg-propagated").setAttribute("x", h.toFixed(2));
-      svg.querySelector(".seg-propagated").setAttribute("width", p.toFixed(2));
+      let x = 0;
+      for (const k of SEGMENTS) {
+        const w = (100 * (c.by_source[k] || 0)) / c.size;
+        const seg = svg.querySelector(`.seg-${k}`);
+        seg.setAttribute("x", x.toFixed(2));
+        seg.setAttribute("width", w.toFixed(2));
+        x += w;
+      }
       svg.setAttribute(
         "aria-label",
-        `${c.by_source.human} human, ${c.by_source.propagated} propagated, ${c.by_source.pending} pending`,
+        [...SEGMENTS, "pending"].map((k) => `${c.by_source[k] || 0} ${k}`).join(", "),
       );
     }
   } catch (err) {
@@ -97,7 +102,7 @@ function memberForm(li) {
     if (!label) return;
     try {
       const res = await api.post(`/api/v1/objects/${id}/label`, { label });
-      setMember(li, res.object.label, res.object.label_source);
+      setMember(li, res.object.label, res.object.label_source, res.object.label_confidence);
       say("Object ", `#${id}`, " is now ", el("strong", { class: "label-text" }, label), ".");
       form.remove();
       li.querySelector(".relabel-one").focus();
@@ -130,7 +135,7 @@ members.addEventListener("click", async (ev) => {
     const id = Number(li.dataset.id);
     try {
       const res = await api.del(`/api/v1/objects/${id}/label`);
-      setMember(li, res.object.label, res.object.label_source);
+      setMember(li, res.object.label, res.object.label_source, res.object.label_confidence);
       say(`Removed the human label of object #${id}; it follows its center again.`);
       refreshCounts();
     } catch (err) {
@@ -142,7 +147,12 @@ members.addEventListener("click", async (ev) => {
 function memberItem(m) {
   return el(
     "li",
-    { class: "member", id: `object-${m.id}`, dataset: { id: m.id, source: m.label_source } },
+    {
+      class: "member",
+      id: `object-${m.id}`,
+      dataset: { id: m.id, source: m.label_source },
+      "data-unsure": isUnsure(m.label_source, m.label_confidence),
+    },
     el("img", {
       class: "thumb",
       src: `/api/v1/objects/${m.id}/views/preview.png`,
@@ -156,7 +166,7 @@ function memberItem(m) {
       { class: "member-body" },
       el("span", { class: "member-id" }, `#${m.id}`),
       el("span", { class: "member-label" }, labelText(m.label)),
-      el("span", { class: "member-source" }, sourceBadge(m.label_source)),
+      el("span", { class: "member-source" }, sourceBadge(m.label_source, m.label_confidence)),
       el(
         "div",
         { class: "member-actions" },
@@ -195,7 +205,7 @@ live.on("labels.changed", (e) => {
   for (const c of e.data.changes || []) {
     const li = document.getElementById(`object-${Number(c.object_id)}`);
     if (li && li.classList.contains("member")) {
-      setMember(li, c.label, c.source);
+      setMember(li, c.label, c.source, c.confidence);
       touched = true;
     }
     if (Number(c.object_id) === center) touched = true;

@@ -1,12 +1,25 @@
 // The dashboard: tiles for now, plots over time (GET /metrics/timeline), refreshed live.
 
 import { api } from "./api.js";
-import { drawChart } from "./charts.js";
+import { drawChart, drawXY } from "./charts.js";
 import { live } from "./common.js";
 import { $, throttle } from "./dom.js";
 
 function pct(v) {
   return v === null || v === undefined ? "–" : `${(v * 100).toFixed(1)}%`;
+}
+
+// The label sources, bottom to top of the share plot, and their colour classes (f1…f4).
+const SOURCES = [
+  ["human", 1],
+  ["propagated", 2],
+  ["predicted", 4],
+  ["pending", 3],
+];
+
+function share(labels) {
+  const total = SOURCES.reduce((a, [k]) => a + (labels[k] || 0), 0);
+  return (k) => (total ? (labels[k] || 0) / total : 0);
 }
 
 function recentRate(t) {
@@ -32,10 +45,10 @@ function render(t, stats) {
   $("#t-pending").textContent = String(stats.queries.pending);
   $("#t-withdrawn").textContent = `${stats.queries.withdrawn} withdrawn`;
   const lab = stats.labels;
-  const total = lab.human + lab.propagated + lab.pending || 1;
-  $("#t-human").textContent = `${lab.human} (${Math.round((100 * lab.human) / total)}%)`;
-  $("#t-propagated").textContent = `${lab.propagated} (${Math.round((100 * lab.propagated) / total)}%)`;
-  $("#t-pendinglab").textContent = `${lab.pending} (${Math.round((100 * lab.pending) / total)}%)`;
+  const shareNow = share(lab);
+  const pctOf = (k) => Math.round(100 * shareNow(k));
+  const tiles = { human: "#t-human", propagated: "#t-propagated", predicted: "#t-predicted", pending: "#t-pendinglab" };
+  for (const [k] of SOURCES) $(tiles[k]).textContent = `${lab[k] || 0} (${pctOf(k)}%)`;
 
   const times = t.buckets.map((b) => new Date(b.start));
   const last = t.buckets[t.buckets.length - 1];
@@ -64,15 +77,12 @@ function render(t, stats) {
     kind: "stacked",
     percent: true,
     yMax: 1,
-    series: ["human", "propagated", "pending"].map((k, i) => ({
+    series: SOURCES.map(([k, n]) => ({
       name: k,
-      n: i + 1,
-      values: t.buckets.map((b) => {
-        const sum = b.labels.human + b.labels.propagated + b.labels.pending;
-        return sum ? b.labels[k] / sum : 0;
-      }),
+      n,
+      values: t.buckets.map((b) => share(b.labels)(k)),
     })),
-    summary: `Share of objects by label source now: ${Math.round((100 * lab.human) / total)}% human, ${Math.round((100 * lab.propagated) / total)}% propagated, ${Math.round((100 * lab.pending) / total)}% pending`,
+    summary: `Share of objects by label source now: ${SOURCES.map(([k]) => `${pctOf(k)}% ${k}`).join(", ")}`,
   });
   drawChart($("#chart-clusters"), {
     times,
@@ -80,6 +90,19 @@ function render(t, stats) {
     kind: "line",
     series: [{ name: "clusters", values: t.buckets.map((b) => b.clusters), n: 1 }],
     summary: `Clusters over time; now ${now.clusters}`,
+  });
+
+  const curve = t.by_answers || [];
+  const latest = curve[curve.length - 1];
+  drawXY($("#chart-answers"), {
+    points: curve.map((p) => ({ x: p.answers, y: p.accuracy })),
+    xTitle: "human answers given",
+    yMax: 1,
+    percent: true,
+    summary: latest
+      ? `Accuracy on objects with ground truth (pending counts wrong) against answers given: ${pct(latest.accuracy)} after ${latest.answers} answers`
+      : "Accuracy against answers given: no object has a ground truth",
+    empty: ["No object has a ground truth, so accuracy is unknown.", "Robots may send ground_truth with each object."],
   });
 
   const quality = t.has_ground_truth;

@@ -72,8 +72,32 @@ export function throttle(fn, ms) {
   };
 }
 
-export function sourceBadge(source) {
-  return el("span", { class: `badge src-${source}` }, source);
+const SOURCES = ["human", "propagated", "predicted", "pending"];
+/** Below this confidence a label is flagged as unsure (templates/_macros.html says the same). */
+export const LOW_CONFIDENCE = 0.6;
+
+/** "83 %" for a label a learner made with a confidence, else "" (a human label is sure). */
+export function confidenceText(source, confidence) {
+  if (confidence === null || confidence === undefined) return "";
+  if (source !== "propagated" && source !== "predicted") return "";
+  return `${Math.round(confidence * 100)} %`;
+}
+
+export function isUnsure(source, confidence) {
+  return confidenceText(source, confidence) !== "" && confidence < LOW_CONFIDENCE;
+}
+
+/** The source as a badge ("predicted · 83 %"), flagged when the learner is unsure. */
+export function sourceBadge(source, confidence = null) {
+  const known = SOURCES.includes(source) ? source : "pending";
+  const c = confidenceText(known, confidence);
+  const unsure = isUnsure(known, confidence);
+  const out = document.createDocumentFragment();
+  out.append(
+    el("span", { class: `badge src-${known}`, "data-unsure": unsure }, c ? `${known} · ${c}` : known),
+  );
+  if (unsure) out.append(" ", el("span", { class: "flag-unsure" }, "low confidence"));
+  return out;
 }
 
 /** A label as text, or a muted "no label yet". */

@@ -14,7 +14,7 @@
 
 import { ApiError, api, describe } from "./api.js";
 import { live } from "./common.js";
-import { $, announce, clear, coalesce, el, plural } from "./dom.js";
+import { $, announce, clear, coalesce, confidenceText, el, isUnsure, plural, sourceBadge } from "./dom.js";
 
 const boot = JSON.parse($("#boot").textContent);
 const stream = boot.stream || undefined;
@@ -27,6 +27,7 @@ const MAX_SKIPS = 200;
 const ui = {
   stage: $("#stage"),
   meta: $("#query-meta"),
+  current: $("#current-label"),
   views: $("#views"),
   empty: $("#empty"),
   emptyTitle: $("#empty-title"),
@@ -264,6 +265,8 @@ function renderMembers(card) {
       ? "The center alone: no satellites yet"
       : `The center and ${plural(m.satellites, "satellite")}`;
   if (own > 0 && m.satellites > 0) note += `; ${own} already carry a human label and keep it`;
+  const guessed = m.by_source.predicted || 0;
+  if (guessed > 0 && m.satellites > 0) note += `; ${guessed} predicted by the learner`;
   ui.satNote.textContent = `${note}.`;
   clear(ui.strip);
   m.sample.forEach((s, i) => {
@@ -273,24 +276,21 @@ function renderMembers(card) {
         : m.sample.length > 1 && i === m.sample.length - 1
           ? "farthest"
           : null;
-    ui.strip.append(
-      el(
-        "li",
-        { class: "sat", dataset: { id: s.id } },
-        el("img", {
-          src: s.preview,
-          alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}`,
-          width: 72,
-          height: 72,
-          decoding: "async",
-        }),
-        el(
-          "span",
-          { class: "sat-caption" },
-          s.label_source === "pending" ? rank || "" : s.label,
-        ),
-      ),
+    const item = el(
+      "li",
+      { class: "sat", dataset: { id: s.id, rank: rank || "" } },
+      el("img", {
+        src: s.preview,
+        alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}`,
+        width: 72,
+        height: 72,
+        decoding: "async",
+      }),
+      el("span", { class: "sat-caption" }),
+      el("span", { class: "sat-source" }),
     );
+    setSat(item, s.label, s.label_source, s.label_confidence);
+    ui.strip.append(item);
   });
   const more = m.satellites - m.sample.length;
   if (more > 0) {
@@ -306,6 +306,33 @@ function renderMembers(card) {
       ),
     );
   }
+}
+
+/** A satellite's caption: its label, and how it got it ("predicted 34 %"), unsure flagged. */
+function setSat(item, label, source, confidence) {
+  const labelled = source !== "pending" && label !== null && label !== undefined;
+  item.querySelector(".sat-caption").textContent = labelled ? label : item.dataset.rank || "";
+  const conf = confidenceText(source, confidence);
+  const unsure = isUnsure(source, confidence);
+  const tag = item.querySelector(".sat-source");
+  tag.className = `sat-source src-${labelled ? source : "pending"}`;
+  tag.textContent = labelled ? `${source}${conf ? ` ${conf}` : ""}` : "";
+  tag.title = unsure ? "low confidence" : "";
+  item.toggleAttribute("data-unsure", unsure);
+}
+
+/** What the object on screen is labelled now (the learner's guess on an active stream). */
+function setCurrent(label, source, confidence) {
+  clear(ui.current);
+  // A pending object (the paper's queries always are) has nothing to say here.
+  ui.current.hidden = source === "pending" || label === null || label === undefined;
+  if (ui.current.hidden) return;
+  ui.current.append(
+    "Labelled now ",
+    el("strong", { class: "label-text" }, label),
+    " ",
+    sourceBadge(source, confidence),
+  );
 }
 
 function renderMeta(card) {
@@ -346,6 +373,7 @@ function show(card) {
   ui.stage.setAttribute("aria-busy", "false");
   ui.stage.dataset.queryId = String(card.query.id);
   renderMeta(card);
+  setCurrent(card.center.label, card.center.label_source, card.center.label_confidence);
   renderViews(card);
   renderMembers(card);
   setInput(card.query.suggested ? card.query.suggested.label : "");
@@ -368,6 +396,7 @@ function showEmpty() {
   ui.stage.setAttribute("aria-busy", "false");
   delete ui.stage.dataset.queryId;
   ui.meta.textContent = "";
+  ui.current.hidden = true;
   clear(ui.views);
   ui.views.hidden = true;
   ui.sats.hidden = true;
@@ -768,8 +797,13 @@ live.on("labels.changed", (e) => {
   refreshLabels();
   if (!S.current) return;
   for (const c of e.data.changes || []) {
-    const li = ui.strip.querySelector(`li[data-id="${Number(c.object_id)}"] .sat-caption`);
-    if (li && c.source !== "pending") li.textContent = c.label;
+    const id = Number(c.object_id);
+    const li = ui.strip.querySelector(`li[data-id="${id}"]`);
+    if (li) setSat(li, c.label, c.source, c.confidence);
+    if (id === S.current.center.id) {
+      S.current.center = { ...S.current.center, label: c.label, label_source: c.source, label_confidence: c.confidence };
+      setCurrent(c.label, c.source, c.confidence);
+    }
   }
 });
 live.on("cluster.changed", (e) => {

@@ -116,7 +116,7 @@ def test_dashboard_shows_what_the_api_counts(server: Server, open_page: Any) -> 
     assert page.inner_text("#t-asked") == str(stats["queries"]["asked"])
     shown = float(page.inner_text("#t-accuracy").rstrip("%"))
     assert shown == pytest.approx(accuracy * 100, abs=0.051)
-    assert page.locator(".chart svg[role=img]").count() == 5
+    assert page.locator(".chart svg[role=img]").count() == 6
     assert page.locator("#chart-quality").is_visible()
     label = page.get_attribute("#chart-queries svg", "aria-label") or ""
     assert f"{stats['queries']['asked']} asked" in label
