@@ -41,12 +41,23 @@ F = TypeVar("F", bound=Callable[..., Any])
 # The endpoints that may receive up to ``max_body_bytes`` (see :func:`large_body`).
 _LARGE: set[Callable[..., Any]] = set()
 
-_QUOTE, _BACKSLASH, _COMMA = 34, 92, 44
-_OPEN = np.zeros(256, np.int8)
-_OPEN[[91, 123]] = 1  # [ {
-_OPEN[[93, 125]] = -1  # ] }
-_STRUCTURAL = np.zeros(256, np.bool_)
-_STRUCTURAL[[44, 91, 93, 123, 125]] = True
+# Each byte's class for the scan: 0 most bytes, 1 an opening bracket, 2 a closing one,
+# 3 a comma, 4 a quote, 5 a backslash (one bytes.translate: C speed).
+_OPENS, _CLOSES, _COMMA, _QUOTE, _BACKSLASH = 1, 2, 3, 4, 5
+_CLASSES = bytearray(256)
+for _b, _c in (
+    (b"[{", _OPENS),
+    (b"]}", _CLOSES),
+    (b",", _COMMA),
+    (b'"', _QUOTE),
+    (b"\\", _BACKSLASH),
+):
+    for _x in _b:
+        _CLASSES[_x] = _c
+_TABLE = bytes(_CLASSES)
+_STEP = np.array([0, 1, -1, 0, 0, 0], np.int8)
+_STEP_TABLE = bytes(int(_STEP[c]) & 0xFF for c in _CLASSES)
+_COMMA_TABLE = bytes(int(c == _COMMA) for c in _CLASSES)
 
 
 def large_body(endpoint: F) -> F:
@@ -159,31 +170,40 @@ class JsonBounds:
     def feed(self, chunk: bytes) -> None:
         if self._broken or not chunk:
             return
-        a = np.frombuffer(chunk, np.uint8)
-        quotes = np.flatnonzero(a == _QUOTE)
-        backslash = a == _BACKSLASH
-        if quotes.size and (self._backslashes or backslash.any()):
-            # The index of the last byte before each position that is not a backslash.
-            idx = np.arange(a.size)
-            last_other = np.maximum.accumulate(np.where(backslash, -1, idx))
-            before = np.concatenate(([-1], last_other))[quotes]
-            run = quotes - 1 - before + np.where(before < 0, self._backslashes, 0)
-            quotes = quotes[run % 2 == 0]
-        tail = a.size - 1 - int(np.flatnonzero(~backslash)[-1]) if not backslash.all() else -1
-        self._backslashes = self._backslashes + a.size if tail < 0 else tail
+        if b'"' not in chunk and b"\\" not in chunk:
+            # No string starts or ends here: every byte is structural or not as it stands.
+            self._backslashes = 0
+            if self._in_string:
+                return
+            step = np.frombuffer(chunk.translate(_STEP_TABLE), np.int8)
+            comma = np.frombuffer(chunk.translate(_COMMA_TABLE), np.bool_)
+        else:
+            step, comma = self._outside_strings(chunk)
+        self._count(step, comma)
 
-        at = np.flatnonzero(_STRUCTURAL[a])
-        if at.size:
-            inside = (np.searchsorted(quotes, at) + self._in_string) % 2 == 1
-            at = at[~inside]
-        self._in_string = bool((quotes.size + self._in_string) % 2)
-        if not at.size:
+    def _outside_strings(self, chunk: bytes) -> tuple[Any, Any]:
+        """The step (+1 open, -1 close, 0) and comma flags of the structural bytes."""
+        cls = np.frombuffer(chunk.translate(_TABLE), np.uint8)
+        at = np.flatnonzero(cls)  # the bytes that matter, in order
+        kind = cls[at]
+        quote = kind == _QUOTE
+        if self._backslashes or (kind == _BACKSLASH).any():
+            quote = self._unescaped(cls, at, quote)
+        else:
+            self._backslashes = 0
+        # Inside a string after an odd number of (unescaped) quotes so far.
+        inside = (np.cumsum(quote) + self._in_string) % 2 == 1
+        self._in_string = bool(inside[-1]) if inside.size else self._in_string
+        kind = kind[~inside & (kind <= _COMMA)]
+        return _STEP[kind], kind == _COMMA
+
+    def _count(self, step: Any, comma: Any) -> None:
+        if not step.size:
             return
-        kind = a[at]
-        step = _OPEN[kind].astype(np.int64)
         start = len(self._commas)
-        depth = start + np.cumsum(step)  # the depth after each byte; a container's own depth
-        if depth.min() < 0:
+        # The depth after each byte: a container's own depth at its opening bracket.
+        depth = start + np.cumsum(step, dtype=np.int32)
+        if int(depth.min()) < 0:
             self._broken = True  # more closing brackets than opening ones
             return
         deepest = int(depth.max())
@@ -192,37 +212,63 @@ class JsonBounds:
                 f"the JSON is nested {deepest} deep; the most this route reads is "
                 f"{len(self.per_depth)}"
             )
-        comma = kind == _COMMA
         opens = step > 0
-        self.values += int(comma.sum()) + int(opens.sum())
+        n_open = int(np.count_nonzero(opens))
+        self.values += int(np.count_nonzero(comma)) + n_open
         if self.values > self.max_values:
             raise PayloadTooLarge(
                 f"the JSON holds more than {self.max_values} values (the limit of one body)"
             )
         final = int(depth[-1])
         carried = [*self._commas, *[0] * max(0, final - start)]
+        depth = depth.astype(np.int8)  # within per_depth now: small, and faster to compare
         for k in range(1, max(deepest, final) + 1):
-            where_open = np.flatnonzero(opens & (depth == k))
-            where_comma = np.flatnonzero(comma & (depth == k))
-            if where_comma.size:
-                # Each comma belongs to the last container opened at depth k before it
-                # (segment 0: the one already open when this chunk began).
-                seg = np.searchsorted(where_open, where_comma)
-                counts = np.bincount(seg, minlength=where_open.size + 1)
+            at_k = depth == k
+            n_commas = int(np.count_nonzero(comma & at_k))
+            n_opens = int(np.count_nonzero(opens & at_k)) if n_open else 0
+            if not n_opens:
+                # All of this chunk's commas at depth k are in the container that was
+                # open at depth k when it began.
                 if k <= start:
-                    counts[0] += self._commas[k - 1]
-                if int(counts.max()) >= self.per_depth[k - 1]:
-                    limit = self.per_depth[k - 1]
-                    raise PayloadTooLarge(
-                        f"more than {limit} {self.names[k - 1]}; the limit is {limit}"
-                    )
+                    n_commas += self._commas[k - 1]
+                self._check(k, n_commas)
+                if k <= final:
+                    carried[k - 1] = n_commas
+                continue
+            where_comma = np.flatnonzero(comma & at_k)
+            where_open = np.flatnonzero(opens & at_k)
+            # Each comma belongs to the last container opened at depth k before it
+            # (segment 0: the one already open when this chunk began).
+            seg = np.searchsorted(where_open, where_comma)
+            counts = np.bincount(seg, minlength=n_opens + 1)
+            if k <= start:
+                counts[0] += self._commas[k - 1]
+            self._check(k, int(counts.max()))
             if k <= final:
-                if where_open.size:
-                    after = where_comma.size - np.searchsorted(where_comma, where_open[-1])
-                    carried[k - 1] = int(after)
-                else:
-                    carried[k - 1] += int(where_comma.size)
+                carried[k - 1] = int(counts[-1])
         self._commas = carried[:final]
+
+    def _check(self, k: int, commas: int) -> None:
+        """Refuse a container at depth ``k`` that has ``commas`` commas (one more value)."""
+        limit = self.per_depth[k - 1]
+        if commas >= limit:
+            raise PayloadTooLarge(f"more than {limit} {self.names[k - 1]}; the limit is {limit}")
+
+    def _unescaped(self, cls: Any, at: Any, quote: Any) -> Any:
+        """``quote`` without the escaped quotes (an odd run of backslashes before them)."""
+        backslash = cls == _BACKSLASH
+        idx = np.arange(cls.size)
+        # The index of the last byte at or before each position that is not a backslash.
+        last_other = np.maximum.accumulate(np.where(backslash, -1, idx))
+        q = at[quote]
+        before = np.concatenate(([-1], last_other))[q]
+        run = q - 1 - before + np.where(before < 0, self._backslashes, 0)
+        kept = quote.copy()
+        kept[np.flatnonzero(quote)[run % 2 == 1]] = False
+        others = np.flatnonzero(~backslash)
+        tail = cls.size - 1 - int(others[-1]) if others.size else -1
+        self._backslashes = self._backslashes + cls.size if tail < 0 else tail
+        return kept
 
 
 async def read_json(request: Request, bounds: JsonBounds) -> bytes:

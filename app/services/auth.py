@@ -18,6 +18,7 @@ import functools
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Literal
 
@@ -100,6 +101,16 @@ class _Throttle:
             self._fails.pop(key, None)
 
 
+@dataclass(frozen=True, slots=True)
+class _Attempt:
+    """A sign-in admitted by the throttles (their stamps) and holding a check slot."""
+
+    name: str
+    address: str | None
+    stamp: float
+    address_stamp: float
+
+
 class AuthService:
     # Robots present their key on every post: a verified key is trusted for this long
     # without a database round trip. A revocation in this process clears the cache at
@@ -151,19 +162,33 @@ class AuthService:
         Raises :class:`TooManyAttempts` (throttled), :class:`Unavailable` (every check
         slot busy) or :class:`AuthError` (wrong name or password, disabled account).
         """
+        return self._check(self._admit(name, address), password, kind)
+
+    def _admit(self, name: str, address: str | None) -> _Attempt:
+        """Count the attempt and take a check slot, or refuse it; never waits."""
         stamp = self.throttle.reserve(name)
         try:
-            at = self.address_throttle.reserve(address) if address is not None else None
+            at = self.address_throttle.reserve(address) if address is not None else 0.0
         except TooManyAttempts:
             self.throttle.release(name, stamp)
             raise
+        attempt = _Attempt(name, address, stamp, at)
         if not self._checks.acquire(blocking=False):
-            self.throttle.release(name, stamp)
-            if address is not None and at is not None:
-                self.address_throttle.release(address, at)
+            self._forget(attempt)
             raise Unavailable("too many sign-ins at once; retry in a second", retry_after=1)
+        return attempt
+
+    def _forget(self, attempt: _Attempt) -> None:
+        self.throttle.release(attempt.name, attempt.stamp)
+        if attempt.address is not None:
+            self.address_throttle.release(attempt.address, attempt.address_stamp)
+
+    def _check(
+        self, attempt: _Attempt, password: str, kind: Literal["bearer", "session"]
+    ) -> tuple[str, datetime, str | None]:
+        """The password check of an admitted attempt (gives its slot back)."""
         try:
-            user = self.repo.user_by_name(name)
+            user = self.repo.user_by_name(attempt.name)
             # An unknown name costs a hash check too, so timing does not tell which names exist.
             stored = _dummy_hash() if user is None else user["password_hash"]
             t0 = time.perf_counter()
@@ -174,9 +199,8 @@ class AuthService:
             self._checks.release()
         if not good or user is None or user["disabled"]:
             raise AuthError("wrong user name or password")
-        self.throttle.clear(name)
-        if address is not None and at is not None:
-            self.address_throttle.release(address, at)
+        self.throttle.clear(attempt.name)
+        self._forget(attempt)
         token = new_token()
         csrf = new_token() if kind == "session" else None
         expires = utcnow() + timedelta(seconds=self.settings.token_ttl_s)
@@ -199,7 +223,9 @@ class AuthService:
         """
         t0 = time.perf_counter()
         try:
-            return await run_in_threadpool(self.login, name, password, kind, address)
+            # Admission on the loop: a throttled or busy sign-in takes no worker thread.
+            attempt = self._admit(name, address)
+            return await run_in_threadpool(self._check, attempt, password, kind)
         except AuthError:
             rest = self.check_s - (time.perf_counter() - t0)
             if rest > 0:
