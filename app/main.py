@@ -23,7 +23,7 @@ from .api.bodies import BodyLimit
 from .api.deps import ServiceState
 from .api.docs import install_docs
 from .api.errors import install_error_handlers
-from .api.routes import admin, auth, events, objects, queries, stats, views
+from .api.routes import admin, auth, events, objects, queries, stats, streams, views
 from .db.engine import Checkpointer, make_engine, migrate
 from .db.ownership import Ownership
 from .db.repository import Repository
@@ -146,7 +146,7 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
     )
     install_docs(app)
     install_error_handlers(app)
-    for module in (objects, queries, auth, admin, stats, events, views, pages):
+    for module in (objects, queries, streams, auth, admin, stats, events, views, pages):
         app.include_router(module.router)
     # check_dir=False: a deployment without the UI's assets still serves the API.
     app.mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static")

@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 
 from ._graph import StreamGraph
 from ._validation import Param, validate_params
-from .exceptions import StateError
+from .exceptions import InvalidParameterError, StateError
 from .exemplar import ExemplarClusterer
 from .kernels import InverseCityBlock
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
@@ -135,6 +135,21 @@ class ActiveLearner:
             "uncertainty": self.uncertainty,
             "rate": self.rate,
         }
+
+    def set_params(self, **params: Any) -> ActiveLearner:
+        """Change parameters in place (validated as in ``__init__``); a new budget steers
+        from the current thresholds on, nothing already asked is taken back."""
+        unknown = set(params) - set(self._parameter_table)
+        if unknown:
+            raise InvalidParameterError(f"unknown parameters: {', '.join(sorted(unknown))}")
+        merged = {**self.get_params(), **params}
+        validate_params(self._parameter_table, merged)
+        if merged["k"] != self.k:
+            raise InvalidParameterError("k is fixed once a learner exists")
+        self.budget = float(merged["budget"])
+        self.uncertainty = float(merged["uncertainty"])
+        self.rate = float(merged["rate"])
+        return self
 
     def __len__(self) -> int:
         return len(self.clusterer)

@@ -251,6 +251,38 @@ class LabelPublic(BaseModel):
     changed: int
 
 
+class StreamCreate(_Strict):
+    """A stream set up before its robots post (it is created by their first post otherwise)."""
+
+    name: StreamName
+    learner: Literal["active", "exemplar"] | None = Field(
+        None,
+        description="active: the default learner (novelty queries within a budget, labels "
+        "from the nearest answers); exemplar: the paper's method. Default: OSCL_LEARNER",
+    )
+    budget: float | None = Field(
+        None, gt=0, le=1, description="active: the share of objects to ask about (OSCL_BUDGET)"
+    )
+
+
+class StreamUpdate(_Strict):
+    budget: float = Field(gt=0, le=1, description="the new share of objects to ask about")
+
+
+class StreamPublic(BaseModel):
+    name: str
+    learner: Literal["active", "exemplar"]
+    budget: float | None = Field(description="active: the share of objects asked about")
+    objects: int
+    pending_queries: int = 0
+    created_at: str | None = None
+
+
+class StreamsPublic(BaseModel):
+    data: list[StreamPublic]
+    count: int
+
+
 class StatsPublic(BaseModel):
     objects: int
     clusters: int

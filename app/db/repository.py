@@ -247,6 +247,34 @@ class Repository:
                 for name, t in tables.items()
             }
 
+    def stream_summaries(self) -> list[dict[str, Any]]:
+        """Every stream with its stored parameters, object count and open queries."""
+        st, o, q = streams_t, objects_t, queries_t
+        n_objects = (
+            select(o.c.stream_id, func.count().label("n")).group_by(o.c.stream_id).subquery()
+        )
+        n_open = (
+            select(q.c.stream_id, func.count().label("n"))
+            .where(q.c.status == "pending")
+            .group_by(q.c.stream_id)
+            .subquery()
+        )
+        stmt = (
+            select(
+                st.c.name,
+                st.c.params,
+                st.c.dim,
+                st.c.created_at,
+                func.coalesce(n_objects.c.n, 0).label("objects"),
+                func.coalesce(n_open.c.n, 0).label("pending_queries"),
+            )
+            .outerjoin(n_objects, n_objects.c.stream_id == st.c.id)
+            .outerjoin(n_open, n_open.c.stream_id == st.c.id)
+            .order_by(st.c.name)
+        )
+        with self.engine.connect() as conn:
+            return [dict(r) for r in conn.execute(stmt).mappings()]
+
     def streams(self) -> list[dict[str, Any]]:
         with self.engine.connect() as conn:
             rows = conn.execute(select(streams_t).order_by(streams_t.c.id)).mappings().all()

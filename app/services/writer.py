@@ -266,6 +266,12 @@ class Writer:
     def release(self, query_id: int, user_id: int) -> Future[Any]:
         return self.submit("release", query_id=query_id, user_id=user_id)
 
+    def configure(
+        self, stream: str, learner: str | None = None, budget: float | None = None
+    ) -> Future[dict[str, Any]]:
+        """Create a stream with its own learner and budget, or change a stream's budget."""
+        return self.submit("configure", stream=stream, learner=learner, budget=budget)
+
     def lease(self, query_id: int, user_id: int) -> Future[Any]:
         """Lease one given query to ``user_id`` (409 if it is not pending or held by another)."""
         return self.submit("lease", query_id=query_id, user_id=user_id)
@@ -467,11 +473,20 @@ class Writer:
         )
 
     # ------------------------------------------------------------ insert
-    def _stream(self, ws: WriteSet, name: str, dim: int) -> _Stream:
+    def _stream(
+        self,
+        ws: WriteSet,
+        name: str,
+        dim: int | None,
+        learner_kind: str | None = None,
+        budget: float | None = None,
+    ) -> _Stream:
         st = self._streams.get(name)
         if st is not None:
             return st
         s = self.settings
+        learner_kind = learner_kind or s.learner
+        budget = s.budget if budget is None else budget
         clusterer = ExemplarClusterer(
             omega=s.omega,
             q=s.q,
@@ -482,11 +497,9 @@ class Writer:
             sigma=s.sigma,
             dtype=FEATURE_DTYPE,
         )
-        params: dict[str, Any] = clusterer.get_params()
         learner: Learner | ActiveLearner
-        if s.learner == ActiveLearner.name:
-            learner = ActiveLearner(clusterer, budget=s.budget)
-            params["learner"] = {"kind": learner.name, **learner.get_params()}
+        if learner_kind == ActiveLearner.name:
+            learner = ActiveLearner(clusterer, budget=budget)
         else:
             learner = Learner(clusterer)
         st = _Stream(self._alloc("streams"), name, learner, [])
@@ -494,7 +507,7 @@ class Writer:
             {
                 "id": st.id,
                 "name": name,
-                "params": json.dumps(params, sort_keys=True),
+                "params": _stream_params(st),
                 "learner_state": None,
                 "dim": dim,
                 "created_at": utcnow(),
@@ -509,7 +522,8 @@ class Writer:
         dims: dict[str, int] = {}
         for i, (o, x) in enumerate(zip(objects, vectors, strict=True)):
             st = self._streams.get(o.stream)
-            want = dims.setdefault(o.stream, x.shape[0] if st is None else st.clusterer.dim or 0)
+            known = None if st is None else st.clusterer.dim  # None: created empty
+            want = dims.setdefault(o.stream, x.shape[0] if known is None else known)
             if x.shape[0] != want:
                 where = f"object {i}: " if len(objects) > 1 else ""
                 raise DimensionMismatchError(
@@ -588,6 +602,8 @@ class Writer:
         self._changed_labels(ws, st, [c for c in ins.changes if c.vertex != v], "insert", None)
         if st.active is not None:
             ws.update_stream(st.id, learner_state=st.active.controller_state())
+        if v == 0:  # a stream created empty learns its dimension from its first object
+            ws.update_stream(st.id, dim=int(x.shape[0]))
         public = self._public_object(st, v, oid, o, now, query_id)
         self._event(ws, st, "object.created", public, event_id=created_id, at=slot)
         return public
@@ -916,6 +932,26 @@ class Writer:
             self._resize(ws, st, {cl.center_of(v)})
         return {"object": self.object_record(object_id), "changed": len(changes)}
 
+    # ------------------------------------------------------------ streams
+    def _do_configure(
+        self, ws: WriteSet, stream: str, learner: str | None, budget: float | None
+    ) -> dict[str, Any]:
+        st = self._streams.get(stream)
+        if st is None:
+            if budget is not None and (learner or self.settings.learner) != ActiveLearner.name:
+                raise InvalidInputError("a budget applies to the default learner ('active') only")
+            st = self._stream(ws, stream, None, learner, budget)
+            return stream_record(st.name, st.learner, len(st.ids))
+        kind = ActiveLearner.name if st.active is not None else "exemplar"
+        if learner is not None and learner != kind:
+            raise Conflict(f"stream {stream!r} uses the {kind} learner; a stream keeps its learner")
+        if budget is not None:
+            if st.active is None:
+                raise Conflict(f"stream {stream!r} uses the paper's method, which has no budget")
+            st.active.set_params(budget=budget)
+            ws.update_stream(st.id, params=_stream_params(st))
+        return stream_record(st.name, st.learner, len(st.ids))
+
     # ------------------------------------------------------------ leases
     def _do_claim(
         self, ws: WriteSet, stream: str | None, user_id: int, skip: set[int]
@@ -1079,6 +1115,26 @@ class Writer:
             "labels": [(lab.value, lab.source, lab.confidence) for lab in st.learner.labels()],
             "learner": None if st.active is None else st.active.controller_state(),
         }
+
+
+def _stream_params(st: _Stream) -> str:
+    """A stream's stored parameters: its clusterer's, and its learner's under "learner"."""
+    params: dict[str, Any] = st.clusterer.get_params()
+    if st.active is not None:
+        params["learner"] = {"kind": st.active.name, **st.active.get_params()}
+    return json.dumps(params, sort_keys=True)
+
+
+def stream_record(name: str, learner: Learner | ActiveLearner, objects: int) -> dict[str, Any]:
+    """The public view of a stream's settings."""
+    active = learner if isinstance(learner, ActiveLearner) else None
+    return {
+        "name": name,
+        "learner": "exemplar" if active is None else active.name,
+        "budget": None if active is None else active.budget,
+        "objects": objects,
+        "queries": learner.n_queries,
+    }
 
 
 def _check_lease(q: _Query, user_id: int | None) -> None:
