@@ -2,6 +2,7 @@
 
     python benchmarks/insertion.py --method exemplar --n 20000 --d 2000 --seed 0
     python benchmarks/insertion.py --method exemplar --n 5000 --d 2000 --compare-numpy
+    python benchmarks/insertion.py --method active --budget 0.1 --n 20000 --d 2000
 
 The stream is generated like the conformance streams (Gaussian classes with a
 rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
@@ -9,7 +10,10 @@ the clusterer's own copy of the vectors is held (streams up to 1 GiB are
 generated before the timed loop, larger ones chunk by chunk with single-threaded
 BLAS). Prints per-insertion
 mean / p50 / p99 / max ms, total seconds, peak resident memory and the raw
-feature bytes; ``--json FILE`` writes the same figures.
+feature bytes; ``--json FILE`` writes the same figures. ``--method active`` is the
+default learner (its exemplar clusterer plus its own queries and labels); a scripted
+supervisor answers each of its questions at once with the stream's class, and the
+answers' cost is reported beside the insertions'.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from oscl_core import warm_up
+from oscl_core import ActiveLearner, warm_up
 from oscl_core.exemplar import ExemplarClusterer
 from oscl_core.metrics import timing_summary
 from oscl_core.star import OnlineStarClustering
@@ -57,10 +61,13 @@ def _current_rss_bytes() -> int:
         return int(fh.read().split()[1]) * resource.getpagesize()
 
 
-def build(args: argparse.Namespace, backend: str) -> ExemplarClusterer | OnlineStarClustering:
+def build(
+    args: argparse.Namespace, backend: str
+) -> ExemplarClusterer | OnlineStarClustering | ActiveLearner:
     common = {"dtype": args.dtype, "capacity": args.n, "backend": backend, "xi": args.xi}
-    if args.method == "exemplar":
-        return ExemplarClusterer(omega=args.omega, q=args.q, prune=not args.no_prune, **common)
+    if args.method in ("exemplar", "active"):
+        ex = ExemplarClusterer(omega=args.omega, q=args.q, prune=not args.no_prune, **common)
+        return ActiveLearner(ex, budget=args.budget) if args.method == "active" else ex
     return OnlineStarClustering(theta=args.theta, **common)
 
 
@@ -80,12 +87,17 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
     oc = build(args, backend)
     base_rss = _current_rss_bytes()
     seconds = np.empty(args.n)
+    answers: list[float] = []
     i = 0
-    for X, _ in _single_threaded_blas(chunks):
-        for x in X:
+    for X, y in _single_threaded_blas(chunks):
+        for x, label in zip(X, y, strict=True):
             t0 = time.perf_counter()
-            oc.insert(x)
+            ins = oc.insert(x)
             seconds[i] = time.perf_counter() - t0
+            if isinstance(oc, ActiveLearner) and ins.ask:
+                t0 = time.perf_counter()
+                oc.answer(i, f"c{label}")
+                answers.append(time.perf_counter() - t0)
             i += 1
             if args.limit_s and seconds[:i].sum() > args.limit_s:
                 break
@@ -93,11 +105,16 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
             break
     seconds = seconds[:i]
     out = timing_summary(seconds)
+    if answers:
+        a = timing_summary(np.array(answers))
+        out.update({"answer_mean_ms": a["mean_ms"], "answer_p99_ms": a["p99_ms"]})
     raw = i * args.d * np.dtype(args.dtype).itemsize
     out.update(
         {
             "n_inserted": float(i),
-            "clusters": float(len(oc.centers())),
+            "clusters": float(
+                len(oc.clusterer.centers() if isinstance(oc, ActiveLearner) else oc.centers())
+            ),
             "queries": float(oc.n_queries),
             "raw_feature_bytes": float(raw),
             "rss_growth_bytes": float(_current_rss_bytes() - base_rss),
@@ -115,7 +132,8 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--method", choices=("exemplar", "osc"), default="exemplar")
+    p.add_argument("--method", choices=("exemplar", "osc", "active"), default="exemplar")
+    p.add_argument("--budget", type=float, default=0.1, help="active: share asked about")
     p.add_argument("--n", type=int, default=5000)
     p.add_argument("--d", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
@@ -153,6 +171,10 @@ def main() -> None:
             f"  RSS growth {r['rss_growth_bytes'] / mib:.0f} MiB"
             f" ({r['rss_growth_over_raw']:.2f}× raw)  peak RSS {r['peak_rss_bytes'] / mib:.0f} MiB"
         )
+        if "answer_mean_ms" in r:
+            print(
+                f"         answers: mean {r['answer_mean_ms']:.3f} ms  p99 {r['answer_p99_ms']:.3f}"
+            )
         for k in ("first_5000_s", "first_20000_s"):
             if k in r:
                 print(f"         {k} = {r[k]:.2f} s")

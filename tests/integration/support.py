@@ -171,7 +171,7 @@ def check_consistent(sup: httpx.Client) -> list[dict[str, Any]]:
         "withdrawn": len(withdrawn),
     }
     by_source = Counter(o["label_source"] for o in objs)
-    assert s["labels"] == {k: by_source[k] for k in ("human", "propagated", "pending")}
+    assert s["labels"] == {k: by_source[k] for k in ("human", "propagated", "predicted", "pending")}
     return objs
 
 
