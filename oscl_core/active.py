@@ -233,13 +233,13 @@ class ActiveLearner:
             return ()
         if v in self._human:  # a relabel: the neighbour lists stay, their votes change
             touched = np.flatnonzero((self._nn == v).any(axis=1))
-        else:
-            touched = self._reach(v)
-        old = {u: self._label(u) for u in [v, *touched.tolist()]}
-        fresh = v not in self._human
+            old = {u: self._label(u) for u in [v, *touched.tolist()]}
+            self._set_human(v, value)
+            return self._diff(old)
+        entering, dist = self._entering(v, self._reach(v))
+        old = {u: self._label(u) for u in [v, *entering.tolist()]}
         self._set_human(v, value)
-        if fresh:
-            self._admit(v, touched)
+        self._admit(v, entering, dist)
         return self._diff(old)
 
     def forget(self, vertex: int) -> tuple[LabelChange, ...]:
@@ -359,17 +359,23 @@ class ActiveLearner:
         reach[a] = True
         return np.flatnonzero(reach).astype(np.int64)
 
-    def _admit(self, a: int, touched: NDArray[np.int64]) -> None:
-        """Enter the new answer ``a`` into the neighbour lists of ``touched``."""
-        if touched.size == 0:
-            return
+    def _entering(
+        self, a: int, reach: NDArray[np.int64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Of the vertices ``reach``, those whose k nearest answers a new answer ``a`` enters
+        (it beats their k-th by (distance, vertex)), with their distances to ``a``."""
+        if reach.size == 0:
+            return reach, np.empty(0)
         X = self.clusterer.features()
-        d = self._metric.l1(X[a], X, touched)
-        for u, du in zip(touched.tolist(), d.tolist(), strict=True):
+        d = self._metric.l1(X[a], X, reach)
+        last_i, last_d = self._nn[reach, -1], self._nd[reach, -1]
+        beats = (last_i < 0) | (d < last_d) | ((d == last_d) & (a < last_i))
+        return reach[beats], d[beats]
+
+    def _admit(self, a: int, rows: NDArray[np.int64], dist: NDArray[np.float64]) -> None:
+        """Enter the new answer ``a`` at distances ``dist`` into the lists of ``rows``."""
+        for u, du in zip(rows.tolist(), dist.tolist(), strict=True):
             row_i, row_d = self._nn[u], self._nd[u]
-            last = int(row_i[-1])
-            if last >= 0 and (du, a) >= (float(row_d[-1]), last):
-                continue
             # Insert at the place of (du, a) in the (distance, vertex) order.
             pos = 0
             while pos < self.k and row_i[pos] >= 0 and (row_d[pos], row_i[pos]) < (du, a):
