@@ -10,7 +10,8 @@
 - ``GET /api/v1/clusters`` and ``/clusters/{id}`` — centers with member counts by
   label source, by size or recency, filtered by the cluster's label source.
 - ``GET /api/v1/metrics/timeline`` — per time bucket: objects, queries asked and
-  answered, labels by source, clusters and, with ground truth, accuracy and V-measure.
+  answered, labels by source, clusters and, with ground truth, accuracy and V-measure;
+  and the accuracy against the human answers given.
 """
 
 from __future__ import annotations
@@ -373,7 +374,9 @@ def timeline(request: Request, svc: Services, who: SignedIn) -> dict[str, Any]:
     withdrawn and reopened in it, and at its end: labels by source, pending queries,
     clusters, and over objects with a ground truth ``accuracy`` (label equals the
     truth; pending counts as wrong), ``accuracy_labelled`` (among labelled ones) and
-    ``v_measure`` (clusters against truths).
+    ``v_measure`` (clusters against truths). Beside the buckets: ``answers`` (human
+    answers given so far) and ``by_answers``, the accuracy against them
+    (``[{answers, accuracy}]``, one point per answer count, at most 300).
     """
     tl: Timeline = _app_state(request, "oscl_timeline", Timeline)
     with tl.lock:
