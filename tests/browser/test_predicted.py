@@ -6,7 +6,9 @@ one request each, and a supervisor answers two queries on the labelling page. Th
 the labelling page, the clusters list, a cluster and the dashboard must show the
 ``predicted`` source with its confidence (unsure labels flagged) and the accuracy
 against the answers given, at a desktop's 1280 × 800 and a tablet's 768 × 1024
-without scrolling sideways. Screenshots of each go to ``test-artifacts/screenshots/``.
+without scrolling sideways. A correction on the cluster page then reaches every
+badge live and adds a point to the accuracy curve. Screenshots of each page go to
+``test-artifacts/screenshots/`` (``predicted-<page>-<width>x<height>.png``).
 """
 
 from __future__ import annotations
@@ -190,6 +192,41 @@ def test_predicted_labels_confidence_and_accuracy_per_answer(
             assert tablet.locator("#chart-answers circle.pt").count() == 3
         _no_sideways_scroll(tablet, f"{name} at 768 px")
         shot(tablet, f"predicted-{name}-768x1024", full_page=name != "label")
+
+    # Live: a correction on the cluster page re-votes the neighbours; every badge follows.
+    page.goto(f"/clusters/{target}")
+    fixed = unsure_sat[0]["id"]
+    item = page.locator(f"#object-{fixed}")
+    item.get_by_role("button", name=f"Relabel object {fixed}").click()
+    page.get_by_label(f"New label for object {fixed}").fill(truth[fixed])
+    page.get_by_label(f"New label for object {fixed}").press("Enter")
+    expect(item.locator(".badge")).to_have_text("human")
+    expect(item.locator(".flag-unsure")).to_have_count(0)
+    with srv.user("alice") as api:
+        members = api.get(f"/api/v1/objects/{target}/cluster").json()["data"]
+    for m in members[1:]:
+        expect(page.locator(f"#object-{m['id']} .badge")).to_have_text(_badge(m))
+        flags = page.locator(f"#object-{m['id']} .flag-unsure")
+        expect(flags).to_have_count(int(_unsure(m)))
+    expect(page.locator("#center-source .badge")).to_have_text(_badge(members[0]))
+    humans = sum(m["label_source"] == "human" for m in members)
+    expect(page.locator("#count-human")).to_have_text(str(humans))
+    # A correction is an answer too: one more point against answers.
+    page.goto("/dashboard")
+    expect(page.locator("#chart-answers circle.pt")).to_have_count(4)
+
+
+def _unsure(obj: dict[str, Any]) -> bool:
+    c = obj["label_confidence"]
+    return obj["label_source"] in ("propagated", "predicted") and c is not None and c < 0.6
+
+
+def _badge(obj: dict[str, Any]) -> str:
+    """The badge text of an object's label: its source, with the learner's confidence."""
+    source, confidence = obj["label_source"], obj["label_confidence"]
+    if source in ("human", "pending") or confidence is None:
+        return str(source)
+    return f"{source} · {round(confidence * 100)} %"
 
 
 def _all_clusters(srv: Server) -> list[dict[str, Any]]:
