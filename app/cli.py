@@ -285,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.1,
         help="active: the share of the stream to ask about (0 < b <= 1)",
     )
-    p.add_argument("--k", type=int, default=3, help="active: answered neighbours that vote")
+    p.add_argument("--k", type=int, default=3, help="active: answers whose vote is the confidence")
     p.add_argument(
         "--uncertainty",
         type=float,

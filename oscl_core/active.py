@@ -20,11 +20,10 @@ objects whose two nearest differently-labelled answers are almost equally
 near, with a second threshold on that ratio steered the same way; it only
 spends what novelty left unspent, so it never starves the search for new kinds.
 
-*What to predict.* Every object is labelled from its ``k`` nearest
-human-labelled objects (L1), by a vote weighted by 1/(ξ + d)²: in effect the
-nearest answer, overruled only when the other neighbours agree against it.
-The vote share of the winner is the label's ``confidence``; the source is
-``predicted``. When an answer arrives, exactly the objects whose k nearest
+*What to predict.* Every object gets the label of its nearest human-labelled
+object (L1); the label's ``confidence`` is that label's share of the votes of
+the ``k`` nearest answers, weighted by 1/(ξ + d)² (1 when they all agree, lower
+as nearby answers disagree); the source is ``predicted``. When an answer arrives, exactly the objects whose k nearest
 answers it enters are updated (found with the triangle inequality, without a
 pass over the stream: an object u whose nearest answer p is at D₁ and k-th at
 D_k can gain the new answer a only if d(a, p) − D₁ < D_k), and every label that
@@ -82,7 +81,7 @@ class ActiveLearner:
         (or another :class:`~oscl_core._graph.StreamGraph`); its clusters are
         kept for the supervisors' views, its own queries are not used.
     budget : target share of the objects to ask about, in (0, 1].
-    k : answered neighbours that vote on a label.
+    k : answered neighbours whose vote gives the confidence.
     uncertainty : share of the budget for objects between two labels, in [0, 1).
     rate : step of the threshold controllers (log scale).
     """
@@ -315,7 +314,9 @@ class ActiveLearner:
         return self._vote(self._nn[v], self._nd[v])
 
     def _vote(self, idx: NDArray[np.int64], dist: NDArray[np.float64]) -> Label:
-        """Weighted vote of the nearest answers, weight 1/(ξ + d)²; ties to the nearest."""
+        """The nearest answer's label; confidence: its share of the k nearest answers'
+        votes, weighted 1/(ξ + d)². (A weighted majority as the label itself measured
+        worse at posting time on KITTI, where the first answers of a new object are few.)"""
         scores: dict[str, float] = {}
         for u, du in zip(idx.tolist(), dist.tolist(), strict=True):
             if u < 0:
@@ -324,9 +325,9 @@ class ActiveLearner:
             scores[lab] = scores.get(lab, 0.0) + 1.0 / (_XI + du) ** 2
         if not scores:
             return PENDING
-        winner = max(scores, key=scores.__getitem__)  # first (nearest) among equals
-        share = scores[winner] / sum(scores.values())
-        return Label(winner, "predicted", round(share, _CONFIDENCE_DIGITS))
+        nearest = next(iter(scores))  # dicts keep the order of the neighbours
+        share = scores[nearest] / sum(scores.values())
+        return Label(nearest, "predicted", round(share, _CONFIDENCE_DIGITS))
 
     # ---------------------------------------------------------- neighbours
     def _grow(self, n: int) -> None:
