@@ -23,11 +23,11 @@ spends what novelty left unspent, so it never starves the search for new kinds.
 *What to predict.* Every object gets the label of its nearest human-labelled
 object (L1); the label's ``confidence`` is that label's share of the votes of
 the ``k`` nearest answers, weighted by 1/(ξ + d)² (1 when they all agree, lower
-as nearby answers disagree); the source is ``predicted``. When an answer arrives, exactly the objects whose k nearest
-answers it enters are updated (found with the triangle inequality, without a
-pass over the stream: an object u whose nearest answer p is at D₁ and k-th at
-D_k can gain the new answer a only if d(a, p) − D₁ < D_k), and every label that
-changes is returned.
+as nearby answers disagree); the source is ``predicted``. When an answer
+arrives, exactly the objects whose k nearest answers it enters are updated
+(found with the triangle inequality, without a pass over the stream: an object
+u whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a
+only if d(a, p) − D₁ < D_k), and every label that changes is returned.
 
 Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
 asked so far; an answer is one pass over the answered objects plus one over
