@@ -484,8 +484,11 @@ function answer(raw) {
       S.answered += 1;
       ui.session.textContent = String(S.answered);
       const sats = Math.max(0, res.changed - 1);
+      // The default learner's answers relabel the nearest objects anywhere in the stream,
+      // not a center's satellites: say so when the object was a satellite or predicted.
+      const near = card.center.role !== "center" || card.center.label_source === "predicted";
       say(
-        `Labelled 1 + ${plural(sats, "satellite")} as `,
+        `Labelled 1 + ${plural(sats, near ? "other object" : "satellite")} as `,
         el("strong", { class: "label-text" }, label),
         ". ",
         el("kbd", {}, "u"),
