@@ -192,15 +192,23 @@ class ActiveLearner:
         return self._vote(*_top_k(answered, d, self.k))
 
     def value(self, vertex: int) -> float:
-        """Expected gain of an answer about ``vertex``: its cluster's unlabelled mass
-        times how unsure the learner is of it (1 − confidence; 1 while pending)."""
+        """Expected gain of an answer about ``vertex``: its cluster's unlabelled mass times
+        how much the learner lacks it — the larger of its doubt (1 − confidence; 1 while
+        pending) and its distance to the nearest answer in units of the novelty
+        threshold θ (capped at 1). The second keeps a supervisor who falls behind from
+        spending the queue on one big kind: after its first answer every object has a
+        confident label, but those far from it are still worth asking."""
         v = self.clusterer.check_vertex(vertex)
         c = self.clusterer.center_of(v)
         members = [c, *self.clusterer.satellites(c)]
         mass = sum(1 for u in members if u not in self._human)
         lab = self._label(v)
         unsure = 1.0 if lab.confidence is None else 1.0 - lab.confidence  # human: 0
-        return float(max(mass, 1)) * max(unsure, 0.01)
+        d1, theta = float(self._nd[v, 0]), self.threshold
+        far = 0.0 if v in self._human else 1.0
+        if math.isfinite(d1) and theta > 0:  # (NaN θ: too early to have a scale)
+            far = min(1.0, d1 / theta)
+        return float(max(mass, 1)) * max(unsure, far, 0.01)
 
     # --------------------------------------------------------------- mutate
     def insert(self, x: Any) -> Insertion:
