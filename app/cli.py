@@ -289,8 +289,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--uncertainty",
         type=float,
-        default=0.1,
-        help="active: share of the budget for objects between two labels",
+        default=0.0,
+        help="active: share of the budget for objects between two labels (default 0)",
     )
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", type=int, default=0, help="seed of --shuffle")

@@ -12,13 +12,15 @@ accuracy per answer by itself:
 *Whom to ask.* An object is *novel* when its L1 distance to the nearest object
 already asked about (answered or still pending) exceeds a threshold θ. θ is
 steered online so that the share of objects asked tracks the label ``budget``
-b: after each insertion, ``log θ += rate · (novel − b)`` (a Robbins–Monro
+b: after each insertion, ``log θ += step · (novel − b)`` (a Robbins–Monro
 quantile tracker: on a stationary stream the ask rate converges to b, and a
 burst of new objects — a new kind of object in view — is asked about at once,
-paid back later). Optionally a share of the budget (``uncertainty``) goes to
-objects whose two nearest differently-labelled answers are almost equally
-near, with a second threshold on that ratio steered the same way; it only
-spends what novelty left unspent, so it never starves the search for new kinds.
+paid back later; the step starts larger, 1/√t, while θ finds its scale).
+Optionally a share of the budget (``uncertainty``) goes to objects whose two
+nearest differently-labelled answers are almost equally near, with a second
+threshold on that ratio steered the same way, and novelty gets the rest. It is
+off by default: on KITTI it raised the accuracy at posting time but now and
+then starved the search for a new kind of object (a whole class missed).
 
 *What to predict.* Every object gets the label of its nearest human-labelled
 object (L1); the label's ``confidence`` is that label's share of the votes of
@@ -99,7 +101,7 @@ class ActiveLearner:
         clusterer: StreamGraph,
         budget: float = 0.1,
         k: int = 3,
-        uncertainty: float = 0.1,
+        uncertainty: float = 0.0,
         rate: float = 0.05,
     ) -> None:
         validate_params(
@@ -272,15 +274,19 @@ class ActiveLearner:
     def _steer(self, novelty: float, d: NDArray[np.float64], codes: NDArray[np.int64]) -> bool:
         """Decide whether to ask; move each threshold toward its share of the budget.
 
-        Robbins–Monro on log θ: E[Δ] = rate · (P(score > θ) − target) is zero exactly
+        Robbins–Monro on log θ: E[Δ] = step · (P(score > θ) − target) is zero exactly
         when the ask rate equals the target, and the log scale makes it unit-free.
+        The step starts at 1/√t (θ's first value, the first distance seen, is only a
+        guess of the scale) and settles at ``rate``, which keeps tracking a stream
+        whose kinds of objects change.
         """
         log_n = math.log(max(novelty, 1e-300))
         if not math.isfinite(self._log_theta):
             self._log_theta = log_n  # the scale of the first distance seen
         novel = log_n > self._log_theta
         target = self.budget * (1.0 - self.uncertainty)
-        self._log_theta += self.rate * (float(novel) - target)
+        step = max(self.rate, 1.0 / math.sqrt(len(self.clusterer)))
+        self._log_theta += step * (float(novel) - target)
         if self.uncertainty == 0.0 or d.size == 0:
             return novel
         nearest = int(np.argmin(d))

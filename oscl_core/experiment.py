@@ -64,7 +64,7 @@ class ExperimentConfig:
     method: str = "active"
     budget: float = 0.1  # active: share of the stream asked about
     k: int = 3  # active: answered neighbours voting on a label
-    uncertainty: float = 0.1  # active: share of the budget spent between two labels
+    uncertainty: float = 0.0  # active: share of the budget spent between two labels
     kernel: str = "icb"
     xi: float = 1e-6
     sigma: float = 1.0
