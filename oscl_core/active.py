@@ -66,12 +66,13 @@ from .exemplar import ExemplarClusterer
 from .kernels import InverseCityBlock
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
 
-__all__ = ["ActiveLearner"]
+__all__ = ["FIRST", "ActiveLearner"]
 
 # Confidences are reported in steps of 1/100: finer changes are noise, and a
 # change of the reported label is what the service stores and pushes.
 _CONFIDENCE_DIGITS = 2
 _XI = 1e-6  # keeps the vote weight of an identical vector finite (as ICB's ξ)
+FIRST = 1e6  # the value of a question while nothing is answered (finite: it goes to JSON)
 
 
 class ActiveLearner:
@@ -194,23 +195,24 @@ class ActiveLearner:
         return self._vote(*_top_k(answered, d, self.k))
 
     def value(self, vertex: int) -> float:
-        """Expected gain of an answer about ``vertex``: its cluster's unlabelled mass times
-        how much the learner lacks it — the larger of its doubt (1 − confidence; 1 while
-        pending) and its distance to the nearest answer in units of the novelty
-        threshold θ (capped at 1). The second keeps a supervisor who falls behind from
-        spending the queue on one big kind: after its first answer every object has a
-        confident label, but those far from it are still worth asking."""
+        """What an answer about ``vertex`` is worth, for the order of the queue: its
+        distance to the nearest answer in units of the novelty threshold θ (farthest
+        first), 0 once it is answered, and :data:`FIRST` while nothing is answered yet.
+
+        A supervisor who falls behind then covers the stream as widely as possible
+        first. Weighting by the mass of the vertex's cluster, or by the doubt of its
+        label, measured worse when the queue is answered long after the stream (after
+        10 % of the queue: 0.51 instead of 0.81 on the synthetic stream of
+        ``benchmarks/label_efficiency.py``, 0.66 instead of 0.86 on a shuffled KITTI):
+        the big clusters are mostly of one big kind.
+        """
         v = self.clusterer.check_vertex(vertex)
-        c = self.clusterer.center_of(v)
-        members = [c, *self.clusterer.satellites(c)]
-        mass = sum(1 for u in members if u not in self._human)
-        lab = self._label(v)
-        unsure = 1.0 if lab.confidence is None else 1.0 - lab.confidence  # human: 0
+        if v in self._human:
+            return 0.0
         d1, theta = float(self._nd[v, 0]), self.threshold
-        far = 0.0 if v in self._human else 1.0
-        if math.isfinite(d1) and theta > 0:  # (NaN θ: too early to have a scale)
-            far = min(1.0, d1 / theta)
-        return float(max(mass, 1)) * max(unsure, far, 0.01)
+        if not (math.isfinite(d1) and theta > 0):  # (NaN θ: too early to have a scale)
+            return FIRST
+        return min(d1 / theta, FIRST)
 
     # --------------------------------------------------------------- mutate
     def insert(self, x: Any) -> Insertion:

@@ -215,8 +215,8 @@ class QueryPublic(BaseModel):
     cluster_size: int = Field(description="members of its cluster without a human label")
     priority: float | None = Field(
         None,
-        description="the queue's order, highest first: the expected gain of an answer "
-        "(default learner: unlabelled cluster mass × uncertainty; else cluster_size)",
+        description="the queue's order, highest first (default learner: the object's "
+        "distance to the nearest answer in units of its novelty threshold; else cluster_size)",
     )
     suggested: Suggestion | None = None
     leased_by: str | None = None

@@ -85,7 +85,7 @@ class _Query:
     suggestion: _Suggestion | None = None
     leased_by: int | None = None
     lease_expires: datetime | None = None
-    priority: float | None = None  # expected gain (active streams); None: cluster_size
+    priority: float | None = None  # the queue order (active streams); None: cluster_size
 
 
 @dataclass
@@ -987,8 +987,8 @@ class Writer:
         return self._public_query(st, q)
 
     def _gain(self, ws: WriteSet, st: _Stream, q: _Query) -> float:
-        """The queue's order: the expected gain of an answer, as of now (the default
-        learner's :meth:`~oscl_core.active.ActiveLearner.value`), else the cluster size."""
+        """The queue's order as of now: the default learner's
+        :meth:`~oscl_core.active.ActiveLearner.value`, else the cluster size."""
         if st.active is None:
             return float(q.cluster_size)
         gain = st.active.value(q.center)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from oscl_core import ActiveLearner, ExemplarClusterer, InvalidParameterError, Label
+from oscl_core.active import FIRST
 from oscl_core.synthetic import make_stream
 
 
@@ -158,30 +159,20 @@ def test_the_controller_survives_a_restart() -> None:
         assert (a.queries, a.label) == (b.queries, b.label)
 
 
-def test_value_is_unlabelled_cluster_mass_times_what_the_learner_lacks() -> None:
+def test_value_is_the_distance_to_the_nearest_answer_farthest_first() -> None:
     lr = _learner(budget=0.5, k=3)
     for x in _line(0.0, 0.01, 0.02, 0.03, 9.0, 9.01):
         lr.insert(x)
-    cl = lr.clusterer
-
-    def mass(v: int) -> int:
-        c = cl.center_of(v)
-        return sum(1 for u in [c, *cl.satellites(c)] if u not in lr.human_labels())
-
-    assert [lr.value(v) for v in range(6)] == [float(mass(v)) for v in range(6)]  # all pending
+    assert [lr.value(v) for v in range(6)] == [FIRST] * 6  # nothing answered yet
     lr.answer(0, "near")
-    # One answer: every label is confident (one vote), but the far objects still lack one.
-    assert lr.label(5).confidence == 1.0
     theta = lr.threshold
-    for v in (1, 5):
-        far = min(1.0, abs(float(cl.features()[v, 0])) / theta)
-        assert lr.value(v) == pytest.approx(max(mass(v), 1) * max(far, 0.01))
-    assert lr.value(5) > lr.value(1)
-    assert lr.value(0) == pytest.approx(max(mass(0), 1) * 0.01)  # answered: nearly worthless
+    for v in range(1, 6):
+        x = float(lr.clusterer.features()[v, 0])
+        assert lr.value(v) == pytest.approx(min(x / theta, FIRST))
+    assert lr.value(5) > lr.value(4) > lr.value(1)
+    assert lr.value(0) == 0.0  # answered
     lr.answer(4, "far")
-    lab = lr.label(5)
-    assert lab.value == "far" and lab.confidence is not None  # noqa: PT018
-    assert lr.value(5) >= max(mass(5), 1) * (1 - lab.confidence)
+    assert lr.value(5) == pytest.approx(0.01 / theta)
 
 
 @pytest.mark.parametrize(
