@@ -127,18 +127,33 @@ def test_a_signed_in_body_over_the_small_cap_is_refused(svc: Service, path: str)
     assert out["read"] <= svc.settings.small_body_bytes + 2 * 65_536
 
 
-def test_no_route_has_fastapi_parse_a_json_body(svc: Service) -> None:
-    """Every JSON body is read by the route's own dependency, after its caller check."""
+def test_no_route_has_fastapi_parse_a_json_body() -> None:
+    """Every JSON body is read by the route's own dependency, after its caller check.
+
+    (FastAPI reads a declared body before any dependency runs.) The sign-in forms are
+    the only bodies FastAPI parses: their routes are public, and under the small cap.
+    """
+    from fastapi import params
+    from fastapi.dependencies.models import Dependant
     from fastapi.routing import APIRoute
 
-    declared = [
-        r.path
-        for r in svc.client.app.routes  # type: ignore[attr-defined]
-        if isinstance(r, APIRoute)
-        and r.body_field is not None
-        and "application/json" in str(r.body_field.field_info.media_type)
-    ]
-    assert declared == []
+    from app.api.routes import admin, auth, events, objects, queries, stats, views
+    from app.web import pages
+
+    def bodies(d: Dependant) -> list[Any]:
+        return [*d.body_params, *(b for sub in d.dependencies for b in bodies(sub))]
+
+    json, forms = [], set()
+    for module in (admin, auth, events, objects, queries, stats, views, pages):
+        for r in module.router.routes:
+            if isinstance(r, APIRoute):
+                for b in bodies(r.dependant):
+                    if isinstance(b.field_info, params.Form):
+                        forms.add(r.path)
+                    else:
+                        json.append(r.path)
+    assert json == []
+    assert forms == {"/api/v1/auth/token", "/api/v1/auth/session", "/login", "/logout"}
 
 
 # ------------------------------------------------------------------ 6. robot bodies
