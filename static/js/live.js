@@ -21,6 +21,14 @@ export class Live extends EventTarget {
     this.timer = null;
     this.retryAt = null;
     this.attempts = 0;
+    // Signing out closes this socket from the server (1008) while the sign-out form's own
+    // redirect is on its way: leave it to the form, without a check or a reconnect.
+    this.leaving = false;
+    document.addEventListener("submit", (e) => {
+      if (e.target instanceof HTMLFormElement && e.target.matches("form.logout, form[action='/logout']")) {
+        this.leaving = true;
+      }
+    });
     window.addEventListener("online", () => this.now());
     document.addEventListener("visibilitychange", () => {
       if (document.visibilityState === "visible") this.now();
@@ -84,6 +92,7 @@ export class Live extends EventTarget {
   async onClose(ws, ev) {
     if (ws !== this.ws) return;
     this.ws = null;
+    if (this.leaving) return;
     if (ev.code === 1008) {
       // Refused at the handshake: most likely the session ended (api.js then goes to sign-in).
       try {
