@@ -169,6 +169,11 @@ class Writer:
     def _load_stream(self, row: dict[str, Any]) -> _Stream:
         params = json.loads(row["params"])
         learner_params = params.pop("learner", None)  # absent: a stream of the paper's method
+        if row["dim"] is None:  # set up empty (POST /streams), never posted to: its settings
+            fresh = ExemplarClusterer(**params)
+            if learner_params is not None and learner_params.pop("kind") == ActiveLearner.name:
+                return _Stream(row["id"], row["name"], ActiveLearner(fresh, **learner_params), [])
+            return _Stream(row["id"], row["name"], Learner(fresh), [])
         g = self.repo.load_graph(row["id"], row["dim"], params.get("dtype", FEATURE_DTYPE))
         vertex = {int(oid): v for v, oid in enumerate(g.ids.tolist())}
         center = np.array([vertex[int(c)] for c in g.center_ids.tolist()], dtype=np.int64)
@@ -186,7 +191,8 @@ class Writer:
             "learner.propagation": np.array(json.dumps({"propagation": "center-copy"})),
         }
         learner: Learner | ActiveLearner
-        if learner_params is not None and learner_params.pop("kind") == ActiveLearner.name:
+        active = learner_params is not None and learner_params.pop("kind") == ActiveLearner.name
+        if active:
             sub = {k.split(".", 1)[1]: v for k, v in state.items() if k.startswith("clusterer.")}
             human = {v: g.human[int(g.ids[v])] for v in human_v}
             learner = ActiveLearner.restore(
@@ -194,7 +200,7 @@ class Writer:
                 human,
                 g.queried,
                 row.get("learner_state"),
-                **learner_params,
+                **(learner_params or {}),
             )
         else:
             learner = Learner.from_state(state)

@@ -61,3 +61,21 @@ def test_a_stream_keeps_its_settings_across_a_restart(make_service: ServiceFacto
     with again.client:
         [s] = again.get(admin, "/api/v1/streams")["data"]
         assert (s["learner"], s["budget"], s["objects"]) == ("active", 0.3, 3)
+
+
+def test_a_stream_set_up_empty_takes_objects_after_a_restart(make_service: ServiceFactory) -> None:
+    svc = make_service()
+    admin, robot = svc.user("root", "admin"), svc.robot()
+    for name, learner in (("a", "active"), ("e", "exemplar")):
+        r = svc.client.post(
+            "/api/v1/streams", json={"name": name, "learner": learner}, headers=admin
+        )
+        assert r.status_code == 201, r.text
+    svc.client.__exit__(None, None, None)
+    again = Service(type(svc.client)(svc.client.app), svc.settings)
+    with again.client:
+        for name in "ae":
+            rec = again.post(robot, vec("A"), stream=name)
+            assert rec["vertex"] == 0
+        listed = {s["name"]: s["learner"] for s in again.get(admin, "/api/v1/streams")["data"]}
+        assert listed == {"a": "active", "e": "exemplar"}
