@@ -137,6 +137,10 @@ def refuses_negative_data(ctx: Any, response: Any, case: Any) -> bool | None:
     schema is generated from. The bodies' schemas are partly written by hand (``POST
     /objects``), which is where schema and server could drift apart.
     """
+    if response.status_code == 413:
+        # Refused for its size while it streamed in (app/api/bodies.py), before any
+        # schema check: a refusal too, only one schemathesis does not count as such.
+        return None
     try:
         return negative_data_rejection(ctx, response, case)
     except AcceptedNegativeData:
