@@ -79,7 +79,12 @@ def test_answers_propagate_to_every_satellite(live: Live) -> None:
     s = stats(sup)
     assert s["queries"]["pending"] == 0
     assert s["queries"]["answered"] == len(centers)
-    assert s["labels"] == {"human": len(centers), "propagated": 60 - len(centers), "pending": 0}
+    assert s["labels"] == {
+        "human": len(centers),
+        "propagated": 60 - len(centers),
+        "predicted": 0,
+        "pending": 0,
+    }
     label_of = {a["center"]: a["label"] for a in answered}
     right = 0
     for rec in recs:
