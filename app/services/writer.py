@@ -97,6 +97,9 @@ class _Stream:
     queries: dict[int, _Query] = field(default_factory=dict)  # query id → query
     open_query: dict[int, int] = field(default_factory=dict)  # center vertex → pending query id
     answered_query: dict[int, int] = field(default_factory=dict)  # center vertex → its answer
+    # vertex → an imported pre-annotation (labels:import kind "suggestion"): the guess
+    # its query shows before any answered neighbour's.
+    given: dict[int, str] = field(default_factory=dict)
 
     @property
     def clusterer(self) -> ExemplarClusterer:
@@ -207,12 +210,16 @@ class Writer:
         st = _Stream(row["id"], row["name"], learner, g.ids.tolist())
         for v, oid in enumerate(st.ids):
             self._where[oid] = (st, v)
+        st.given = {vertex[o]: lab for o, lab in self.repo.preannotations(row["id"]).items()}
         for q in self.repo.load_queries(row["id"]):
             qs = _Query(int(q["id"]), vertex[int(q["object_id"])], q["status"], q["cluster_size"])
             qs.priority = q.get("priority")
             if q["suggested_label"] is not None and q["suggested_from"] in vertex:
+                sim = q["suggested_similarity"]  # NULL: not finite (a pre-annotation's)
                 qs.suggestion = _Suggestion(
-                    q["suggested_label"], q["suggested_similarity"], vertex[q["suggested_from"]]
+                    q["suggested_label"],
+                    float("nan") if sim is None else sim,
+                    vertex[q["suggested_from"]],
                 )
             qs.leased_by, qs.lease_expires = q["leased_by"], aware(q["lease_expires_at"])
             st.queries[qs.id] = qs
@@ -277,6 +284,12 @@ class Writer:
     ) -> Future[dict[str, Any]]:
         """Create a stream with its own learner and budget, or change a stream's budget."""
         return self.submit("configure", stream=stream, learner=learner, budget=budget)
+
+    def import_labels(
+        self, items: Sequence[tuple[int, str, str]], user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """``(object id, label, "human" | "suggestion")`` rows, applied all or none."""
+        return self.submit("import_labels", items=list(items), user_id=user_id)
 
     def lease(self, query_id: int, user_id: int) -> Future[Any]:
         """Lease one given query to ``user_id`` (409 if it is not pending or held by another)."""
@@ -725,7 +738,10 @@ class Writer:
         return [v for v in st.learner.human_labels() if cl.center_of(v) == v]
 
     def _best_answered(self, st: _Stream, center: int) -> _Suggestion | None:
-        """The label of the answered center most similar to ``center`` (a guess)."""
+        """The label of the answered center most similar to ``center`` (a guess), or
+        the pre-annotation imported for ``center`` itself (similarity NaN: none measured)."""
+        if center in st.given:
+            return _Suggestion(st.given[center], float("nan"), center)
         answered = self._answered_centers(st)
         if not answered:
             return None
@@ -937,6 +953,60 @@ class Writer:
         else:
             self._resize(ws, st, {cl.center_of(v)})
         return {"object": self.object_record(object_id), "changed": len(changes)}
+
+    def _do_import_labels(
+        self, ws: WriteSet, items: list[tuple[int, str, str]], user_id: int | None
+    ) -> dict[str, Any]:
+        """Known labels (as a supervisor's relabels: they propagate and are pushed) and
+        pre-annotations (the guess a query shows), checked whole before any is applied."""
+        for oid, _, _ in items:
+            where = self._where.get(oid)
+            if where is None:
+                raise NotFound(f"no object {oid}")
+            qid = where[0].open_query.get(where[1])
+            if qid is not None:
+                _check_lease(where[0].queries[qid], user_id)
+        human: dict[str, dict[int, str]] = {}  # per stream, as the rows apply
+        out = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
+        for oid, label, kind in items:
+            st, v = self._where[oid]
+            known = human.setdefault(st.name, st.learner.human_labels())
+            try:
+                if kind == "suggestion":
+                    self._preannotate(ws, st, v, label, user_id)
+                    out["suggestions"] += 1
+                elif known.get(v) == label:
+                    out["unchanged"] += 1
+                else:
+                    out["changed"] += self._do_set_label(ws, oid, label, user_id)["changed"]
+                    known[v] = label
+                    out["human"] += 1
+            except (ServiceError, OsclError) as exc:
+                # Earlier rows already changed the learners: not a refusal (which keeps
+                # them) but a failure, so that the batch reloads them from the store.
+                raise RuntimeError(f"import stopped at object {oid}: {exc}") from exc
+        return out
+
+    def _preannotate(
+        self, ws: WriteSet, st: _Stream, v: int, label: str, user_id: int | None
+    ) -> None:
+        st.given[v] = label
+        ws.answers.append(
+            {
+                "id": self._alloc("answers"),
+                "object_id": st.ids[v],
+                "query_id": None,
+                "user_id": user_id,
+                "action": "suggest",
+                "label": label,
+                "created_at": utcnow(),
+            }
+        )
+        qid = st.open_query.get(v)
+        if qid is not None:
+            q = st.queries[qid]
+            q.suggestion = _Suggestion(label, float("nan"), v)
+            ws.update_query(q.id, **self._suggestion_columns(st, q.suggestion))
 
     # ------------------------------------------------------------ streams
     def _do_configure(
