@@ -268,6 +268,25 @@ class ActiveLearner:
         self._rebuild(touched)
         return self._diff(old)
 
+    def rename(self, mapping: Mapping[str, str]) -> tuple[LabelChange, ...]:
+        """Give every human label ``old`` in ``mapping`` the label ``mapping[old]`` (a
+        rename, or a merge when two olds map to one); returns every label that changed.
+
+        The neighbour lists stay (no answer moved); the votes of the objects whose
+        nearest answers were renamed are recounted, so a merge also raises the
+        confidence of labels that two spellings shared.
+        """
+        new = {old: check_label(label) for old, label in mapping.items() if old != label}
+        moved = np.array(sorted(v for v, lab in self._human.items() if lab in new), dtype=np.int64)
+        if moved.size == 0:
+            return ()
+        n = len(self.clusterer)
+        touched = np.flatnonzero(np.isin(self._nn[:n], moved).any(axis=1))
+        old = {u: self._label(u) for u in {*moved.tolist(), *touched.tolist()}}
+        for v in moved.tolist():
+            self._set_human(v, new[self._human[v]])
+        return self._diff(old)
+
     def refresh(self) -> tuple[LabelChange, ...]:
         """Labels here are always current (no lazy global view): nothing to report."""
         return ()

@@ -386,6 +386,31 @@ class Learner:
             return ()
         return self._set_human(v, None)
 
+    def rename(self, mapping: Mapping[str, str]) -> tuple[LabelChange, ...]:
+        """Give every human label ``old`` in ``mapping`` the label ``mapping[old]`` (a
+        rename, or a merge when two olds map to one); derived labels follow.
+
+        Returns every label change with center copy; with graph propagation nothing
+        (call :meth:`refresh`, as after :meth:`answer`).
+        """
+        new = {old: check_label(label) for old, label in mapping.items() if old != label}
+        moved = sorted(v for v, lab in self._human.items() if lab in new)
+        if not moved:
+            return ()
+        if not self.propagation.incremental:
+            for v in moved:
+                self._human[v] = new[self._human[v]]
+            self.propagation.invalidate(answers=True)
+            return ()
+        affected = set(moved)
+        for v in moved:
+            if self.clusterer.center_of(v) == v:
+                affected.update(self.clusterer.satellites(v))
+        old = {u: self.label(u) for u in affected}
+        for v in moved:
+            self._human[v] = new[self._human[v]]
+        return self._diff(old)
+
     def _set_human(self, v: int, value: str | None) -> tuple[LabelChange, ...]:
         if not self.propagation.incremental:
             # Global propagation is lazy (STYLE 2): an answer only invalidates it; the

@@ -69,6 +69,9 @@ class Stream(Base):
     learner_state: Mapped[str | None] = mapped_column(Text)  # JSON: e.g. the query controller
     dim: Mapped[int | None] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    # JSON: the label set (app.services.labelset.LabelSet.to_json); NULL: empty and open.
+    label_set: Mapped[str | None] = mapped_column(Text)
+    archived_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class Object(Base):
