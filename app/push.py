@@ -1,7 +1,9 @@
 """``oscl push``: stream a dataset to a running server, as a robot would.
 
 A dataset is an ``.npz`` of feature vectors (``X``, ``y``), a Washington RGB-D
-Object tree or a folder of KITTI object crops with an ``index.csv`` (README.md,
+Object tree (or any folder with such crops below it, such as the shipped samples:
+an RGB crop without its depth crop is skipped and said so) or a folder of KITTI
+object crops with an ``index.csv`` (README.md,
 "Features from RGB-D and LiDAR crops"); each object becomes one ``ObjectCreate``
 payload (``features``, ``rgb`` + ``depth`` PNGs, or ``points_f32``) carrying its
 ground truth and a ``source_ref`` the robot can recognise it by. Objects are read
@@ -245,11 +247,14 @@ def _features_items(path: Path) -> tuple[int, Iterator[tuple[str | None, str, di
 
 
 def _folder_items(
-    path: Path,
+    path: Path, notice: Callable[[str], None] | None = None
 ) -> tuple[str, int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
     from oscl_core.extraction import open_folder
 
     folder = open_folder(path)
+    if notice is not None:
+        for file, why in folder.skipped:
+            notice(f"skipped {file}: {why}")
 
     def items() -> Iterator[tuple[str | None, str, dict[str, Any]]]:
         for obj in folder.images():
@@ -303,12 +308,12 @@ def iter_payloads(
 
 
 def _open(
-    path: Path, limit: int | None
+    path: Path, limit: int | None, notice: Callable[[str], None] | None = None
 ) -> tuple[str, int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
     if limit is not None and limit < 1:
         raise InvalidInputError(f"limit must be at least 1, got {limit}")
     if path.is_dir():
-        kind, total, items = _folder_items(path)
+        kind, total, items = _folder_items(path, notice)
     elif path.suffix == ".npz" or path.is_file():
         kind = "features"
         total, items = _features_items(path)
@@ -463,17 +468,24 @@ class _Sender:
     """Posts batches in order, retrying what is safe to retry."""
 
     def __init__(
-        self, client: httpx.Client, url: str, sleep: Callable[[float], None] = time.sleep
+        self,
+        client: httpx.Client,
+        url: str,
+        sleep: Callable[[float], None] = time.sleep,
+        notice: Callable[[str], None] | None = None,
     ) -> None:
         self.client = client
         self.url = url
         self.sleep = sleep
+        self.notice = notice
         self.acknowledged = 0
         self.retries = 0
+        self.waited_s = 0.0  # backoff slept for the request in flight
 
     def post(self, request: _Request) -> list[dict[str, Any]]:
         group = request.items
         single = request.route == "/api/v1/objects"
+        self.waited_s = 0.0
         for attempt in range(len(_BACKOFF_S) + 1):
             try:
                 response = self.client.post(
@@ -485,10 +497,12 @@ class _Sender:
                 if attempt == len(_BACKOFF_S):
                     raise PushError(
                         f"cannot reach the server at {self.url} ({type(exc).__name__}: {exc}); "
-                        f"gave up after {attempt + 1} tries at {_describe(group[0])}",
+                        f"gave up after {attempt + 1} tries at {_describe(group[0])} "
+                        f"({self.waited_s:.0f} s of retries); {self.acknowledged} objects "
+                        "were stored before it",
                         acknowledged=self.acknowledged,
                     ) from None
-                self._wait(attempt, None)
+                self._wait(attempt, None, f"server not reachable at {self.url} ({exc})")
                 continue
             except httpx.TimeoutException as exc:
                 raise PushError(
@@ -498,18 +512,25 @@ class _Sender:
                     acknowledged=self.acknowledged,
                 ) from None
             if response.status_code in _RETRY_STATUS and attempt < len(_BACKOFF_S):
-                self._wait(attempt, response.headers.get("Retry-After"))
+                self._wait(
+                    attempt,
+                    response.headers.get("Retry-After"),
+                    f"server at {self.url} answered {response.status_code}",
+                )
                 continue
             return self._accept(response, group, single)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def _wait(self, attempt: int, retry_after: str | None) -> None:
+    def _wait(self, attempt: int, retry_after: str | None, why: str) -> None:
         delay = _BACKOFF_S[attempt]
         if retry_after is not None:
             # An HTTP-date Retry-After fails to parse: our own backoff stands.
             with contextlib.suppress(ValueError):
                 delay = min(max(float(retry_after), 0.0), 60.0)
         self.retries += 1
+        if self.notice is not None:
+            self.notice(f"{why}, retrying in {delay:g} s ({attempt + 1}/{len(_BACKOFF_S)})")
+        self.waited_s += delay
         self.sleep(delay)
 
     def _accept(
@@ -596,6 +617,7 @@ def push_dataset(
     progress: bool = True,
     transport: httpx.BaseTransport | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    notice: Callable[[str], None] | None = None,
 ) -> PushSummary:
     """Stream a dataset to the server at ``url`` in order and count what it answered.
 
@@ -621,6 +643,9 @@ def push_dataset(
         Show a tqdm bar on stderr when stderr is a terminal.
     transport, sleep
         For tests: an ``httpx.MockTransport`` and a fake sleep for the backoff.
+    notice
+        Gets a line of text for each retry (what failed, the wait, n of N) and
+        each file of a folder left out (an RGB crop without its depth crop).
 
     Returns
     -------
@@ -643,7 +668,7 @@ def push_dataset(
         raise InvalidInputError("an API key is needed (--api-key or $OSCL_API_KEY)")
     base = _base_url(url)
     t0 = time.perf_counter()
-    kind, total, items = _open(Path(path), limit)
+    kind, total, items = _open(Path(path), limit, notice)
     centers = queries = labelled = requests = 0
     client = httpx.Client(
         base_url=base,
@@ -652,7 +677,7 @@ def push_dataset(
         transport=transport,
     )
     bar = _bar(total, kind, progress)
-    sender = _Sender(client, base, sleep)
+    sender = _Sender(client, base, sleep, notice)
     batches = _prefetch(_batches(_with_fields(items, stream), batch), _PREFETCH)
     try:
         for request in batches:
@@ -745,6 +770,7 @@ def run_push(args: argparse.Namespace) -> int:
             limit=args.limit,
             timeout=args.timeout,
             progress=not args.quiet,
+            notice=lambda line: print(f"oscl push: {line}", file=sys.stderr),
         )
     except PushError as exc:
         print(f"oscl push: error: {exc}", file=sys.stderr)

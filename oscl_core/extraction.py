@@ -1,11 +1,13 @@
 """Features for a whole dataset folder, streamed, on worker processes.
 
 A dataset folder is either a Washington RGB-D Object tree
-(``<class>/<instance>/*_crop.png`` with its depth, mask and loc siblings) or a
-folder of KITTI object crops with an ``index.csv`` (as ``oscl_core.readers`` reads
-them). Objects are read one at a time, features are computed in ``workers``
-single-threaded processes (two processes beat one process with two threads on two
-cores: the numba and BLAS thread pools spin-wait on each other), and rows are
+(``<class>/<instance>/*_crop.png`` with its depth, mask and loc siblings), any
+other folder holding such crops at some depth (labelled by the dataset's file
+names, ``<class>_<instance>_<video>_<frame>_crop.png``), or a folder of KITTI
+object crops with an ``index.csv`` (as ``oscl_core.readers`` reads them).
+Objects are read one at a time, features are computed in ``workers``
+single-threaded processes (two processes beat one process with two threads on
+two cores: the numba and BLAS thread pools spin-wait on each other), and rows are
 written as they come into a memory-mapped array, so memory stays bounded whatever
 the folder's size. With one worker the features are computed in the calling
 process, single-threaded too, and the caller's thread settings are restored after.
@@ -13,6 +15,7 @@ process, single-threaded too, and the caller's thread settings are restored afte
 
 from __future__ import annotations
 
+import re
 import tempfile
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -32,7 +35,6 @@ from .features import FeatureExtractor
 from .hmp import HMPDictionaries
 from .readers import (
     iter_kitti_crops,
-    iter_rgbd_dataset,
     read_kitti_crop_index,
     read_rgbd_crop,
     read_velodyne_bin,
@@ -48,6 +50,8 @@ class DatasetFolder:
     kind: str
     path: Path
     items: list[tuple[str, str]]  # (file to read, label)
+    #: Files left out, with why (an RGB crop without its depth crop).
+    skipped: tuple[tuple[str, str], ...] = ()
 
     def __len__(self) -> int:
         return len(self.items)
@@ -55,8 +59,35 @@ class DatasetFolder:
     def images(self) -> Iterator[Any]:
         """The raw objects in order (RgbdCrop or LidarCrop), read lazily."""
         if self.kind == "rgbd":
-            return iter_rgbd_dataset(self.path)
+            return (read_rgbd_crop(path, label=label) for path, label in self.items)
         return iter_kitti_crops(self.path)
+
+
+# The Washington RGB-D Object dataset's names: <class>_<instance>_<video>_<frame>_crop.png,
+# where the class may itself hold underscores (cell_phone, food_bag).
+_WASHINGTON_NAME = re.compile(r"^(?P<cls>.+?)_\d+_\d+_\d+_crop\.png$")
+
+
+def _loose_rgbd(p: Path) -> DatasetFolder | None:
+    """Crops anywhere below ``p``, labelled by their file names; None if there are none."""
+    found = sorted(p.rglob("*_crop.png"))
+    if not found:
+        return None
+    items: list[tuple[str, str]] = []
+    skipped: list[tuple[str, str]] = []
+    for crop in found:
+        depth = crop.with_name(crop.name[: -len("_crop.png")] + "_depthcrop.png")
+        if not depth.is_file():
+            skipped.append((str(crop), f"no {depth.name} beside it"))
+            continue
+        m = _WASHINGTON_NAME.match(crop.name)
+        items.append((str(crop), m["cls"] if m else crop.parent.name))
+    if not items:
+        raise InvalidInputError(
+            f"{p}: {len(found)} RGB crop(s) (*_crop.png) but none with its depth crop "
+            f"(*_depthcrop.png), e.g. {found[0]}"
+        )
+    return DatasetFolder("rgbd", p, items, tuple(skipped))
 
 
 def open_folder(path: str | Path) -> DatasetFolder:
@@ -70,9 +101,13 @@ def open_folder(path: str | Path) -> DatasetFolder:
     crops = sorted(p.glob("*/*/*_crop.png"))
     if crops:
         return DatasetFolder("rgbd", p, [(str(c), c.parent.parent.name) for c in crops])
+    loose = _loose_rgbd(p)
+    if loose is not None:
+        return loose
     raise InvalidInputError(
         f"{p}: neither a KITTI crop folder (index.csv) nor a Washington RGB-D Object tree "
-        "(<class>/<instance>/*_crop.png)"
+        "(<class>/<instance>/*_crop.png) nor a folder with RGB-D crops (*_crop.png beside "
+        "*_depthcrop.png) in it"
     )
 
 

@@ -178,8 +178,14 @@ def test_503_is_retried_with_backoff_then_succeeds(npz: Path) -> None:
 
     server = FakeServer(fail)
     waits: list[float] = []
-    summary = _push(server, npz, batch=4, sleep=waits.append)
+    said: list[str] = []
+    summary = _push(server, npz, batch=4, sleep=waits.append, notice=said.append)
     assert waits == [0.5, 1.0]
+    n = len(push._BACKOFF_S)
+    assert said == [
+        f"server at {URL} answered 503, retrying in 0.5 s (1/{n})",
+        f"server at {URL} answered 503, retrying in 1 s (2/{n})",
+    ]
     assert summary.retries == 2
     assert summary.sent == 10
     assert len(server.stored) == 10  # nothing stored twice
@@ -216,12 +222,28 @@ def test_connection_errors_are_retried_then_reported(npz: Path) -> None:
         raise httpx.ConnectError("connection refused", request=request)
 
     waits: list[float] = []
-    with pytest.raises(PushError, match=r"cannot reach the server at http://oscl\.test"):
+    said: list[str] = []
+    with pytest.raises(PushError, match=r"cannot reach the server at http://oscl\.test") as info:
         push_dataset(
-            URL, KEY, npz, progress=False, transport=httpx.MockTransport(refuse), sleep=waits.append
+            URL,
+            KEY,
+            npz,
+            progress=False,
+            transport=httpx.MockTransport(refuse),
+            sleep=waits.append,
+            notice=said.append,
         )
     assert len(calls) == len(push._BACKOFF_S) + 1
     assert waits == list(push._BACKOFF_S)
+    # Every wait is announced as it starts: what failed, how long, which try of how many.
+    n = len(push._BACKOFF_S)
+    assert said == [
+        f"server not reachable at {URL} (connection refused), retrying in {w:g} s ({k}/{n})"
+        for k, w in enumerate(push._BACKOFF_S, start=1)
+    ]
+    assert f"gave up after {n + 1} tries at object 0 ({sum(waits):.0f} s of retries)" in str(
+        info.value
+    )
 
 
 def test_a_read_timeout_is_not_retried(npz: Path) -> None:
@@ -392,6 +414,64 @@ def test_a_malformed_crop_stops_the_push_where_it_is(tmp_path: Path) -> None:
     assert len(server.stored) == 1  # the good crop before it was sent, in order
 
 
+def test_crops_at_any_depth_are_labelled_by_their_file_names(tmp_path: Path) -> None:
+    # Not a <class>/<instance>/ tree: crops three and four folders down, one without depth.
+    root = tmp_path / "samples"
+    apple = _write_crop(root / "a" / "b" / "c", "apple_1_1_1", seed=1)
+    phone = _write_crop(root / "x" / "y" / "z" / "w", "cell_phone_1_1_6", seed=2)
+    (root / "x" / "y" / "z" / "w" / "cell_phone_1_1_6_depthcrop.png").unlink()
+    plate = _write_crop(root / "x" / "y" / "z" / "w", "food_bag_2_1_3", seed=3, loc=None)
+    server = FakeServer()
+    said: list[str] = []
+    summary = _push(server, root, batch=8, notice=said.append)
+    assert summary.kind == "rgbd"
+    assert summary.sent == 2
+    assert [(b["ground_truth"], b["source_ref"]) for b in server.stored] == [
+        ("apple", "apple_1_1_1_crop.png"),
+        ("food_bag", "food_bag_2_1_3_crop.png"),
+    ]
+    for arrays, body in zip((apple, plate), server.stored, strict=True):
+        crop = read_rgbd_arrays(base64.b64decode(body["rgb"]), base64.b64decode(body["depth"]))
+        np.testing.assert_array_equal(crop.depth, arrays["depth"])
+    assert phone["depth"].any()  # written, then its depth crop removed
+    assert said == [
+        f"skipped {root / 'x' / 'y' / 'z' / 'w' / 'cell_phone_1_1_6_crop.png'}: "
+        "no cell_phone_1_1_6_depthcrop.png beside it"
+    ]
+
+
+def test_rgb_crops_without_any_depth_are_refused(tmp_path: Path) -> None:
+    _write_crop(tmp_path / "p" / "q" / "r", "mug_1_1_1", seed=1)
+    (tmp_path / "p" / "q" / "r" / "mug_1_1_1_depthcrop.png").unlink()
+    with pytest.raises(InvalidInputError, match=r"1 RGB crop\(s\) .* but none with its depth"):
+        _push(FakeServer(), tmp_path)
+
+
+def test_the_shared_wrgbd_sample_is_pushed_as_shipped(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # README: `oscl push ../shared/data/wrgbd_samples` (the RGB-only cell phone is skipped).
+    sample = KITTI_CROPS.parents[1] / "wrgbd_samples"
+    if not sample.is_dir():
+        pytest.skip(f"{sample} is not present (shared/data is not beside the repo)")
+    server = FakeServer()
+    monkeypatch.setenv(push.API_KEY_ENV, KEY)
+    real = push.push_dataset
+    monkeypatch.setattr(
+        push,
+        "push_dataset",
+        lambda *a, **k: real(*a, **{**k, "transport": httpx.MockTransport(server)}),
+    )
+    assert push.run_push(_parse(["--url", URL, "--quiet", str(sample)])) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("pushed 1 rgbd objects to stream default")
+    assert "oscl push: skipped " in err
+    assert "cell_phone_1_1_6_crop.png: no cell_phone_1_1_6_depthcrop.png beside it" in err
+    [body] = server.stored
+    assert (body["ground_truth"], body["source_ref"]) == ("apple", "apple_1_1_1_crop.png")
+    assert body["loc"] == [211, 275]
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -427,8 +507,12 @@ def test_run_push_against_an_unreachable_server(
     rc = push.run_push(_parse(["--url", url, "--quiet", str(npz)]))
     err = capsys.readouterr().err
     assert rc == 1
-    assert err.startswith(f"oscl push: error: cannot reach the server at {url}")
-    assert "gave up after 2 tries at object 0" in err
+    first, last = err.strip().splitlines()
+    # The wait is said on stderr while it lasts (not silent), then the one-line error.
+    assert first.startswith(f"oscl push: server not reachable at {url} (")
+    assert first.endswith("retrying in 0 s (1/1)")
+    assert last.startswith(f"oscl push: error: cannot reach the server at {url}")
+    assert "gave up after 2 tries at object 0 (0 s of retries)" in last
     assert "Traceback" not in err
 
 
