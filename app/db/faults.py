@@ -10,7 +10,14 @@ kinds::
     busy          SQLITE_BUSY / SQLITE_LOCKED, a pool timeout
     taken-over    another writer owns the store now (``NotOwner``, ``app.db.ownership``)
     io-error      another SQLITE_IOERR / SQLITE_CANTOPEN
+    content       the values of a statement, not the store: a constraint or a trigger
+                  refused them, a value out of range or one the driver cannot send
+                  (IntegrityError / DataError, PostgreSQL classes 22 and 23)
     other         anything else (a refusal the store chose, or a bug)
+
+Only ``content`` is the client's doing: the writer (``app.services.writer``) then
+finds the one command of a group commit whose values were refused and commits the
+others.
 
 SQLite reports a write on a file system that turned read-only, or a WAL index it
 cannot create on a full disk, only as a generic I/O error ("disk I/O error",
@@ -36,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine
+from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from ..errors import NotOwner
@@ -49,6 +57,7 @@ _REASON = {
     "busy": "busy",
     "taken-over": "taken over by another writer",
     "io-error": "I/O error",
+    "content": "",
     "other": "",
 }
 # The storage faults: an operator has to act, so a robot need not retry every second.
@@ -67,6 +76,8 @@ _ERRNO_KIND = {
     errno.EPERM: "read-only",
 }
 _PG_UNREACHABLE = {"57P01", "57P02", "57P03"}  # admin / crash shutdown, cannot connect now
+# SQLSTATE classes of a statement refused for its values: data exception, constraint.
+_PG_CONTENT = ("22", "23")
 
 
 @dataclass(frozen=True)
@@ -88,7 +99,7 @@ class StoreFault:
     @property
     def storage(self) -> bool:
         """Whether the store itself failed (rather than refused this statement)."""
-        return self.kind != "other"
+        return self.kind not in ("other", "content")
 
     @property
     def retry_after(self) -> int:
@@ -122,6 +133,8 @@ def classify(exc: BaseException, folder: Path | None = None) -> StoreFault:
         return StoreFault("taken-over", _first_line(exc))
     orig = getattr(exc, "orig", None) or exc
     cause = _first_line(orig)
+    if _content(exc, orig):
+        return StoreFault("content", cause + _pg_where(orig))
     if isinstance(orig, sqlite3.Error):
         kind, why = _sqlite_kind(orig, folder)
         return StoreFault(kind, f"{cause}: {why}" if why else cause)
@@ -139,6 +152,43 @@ def classify(exc: BaseException, folder: Path | None = None) -> StoreFault:
     if getattr(exc, "connection_invalidated", False) or _psycopg_connection_error(orig):
         return StoreFault("unreachable", cause)
     return StoreFault("other", cause)
+
+
+def _content(exc: BaseException, orig: BaseException) -> bool:
+    """Whether the statement was refused for the values it carries.
+
+    A value Python's sqlite3 cannot bind (an integer beyond 64 bits, a lone
+    surrogate) is raised as is, not as a driver error; psycopg refuses a NUL in a
+    string itself, as a DataError with no SQLSTATE.
+    """
+    if isinstance(exc, IntegrityError | DataError):
+        return True
+    if isinstance(orig, sqlite3.IntegrityError | sqlite3.DataError | OverflowError):
+        return True
+    if isinstance(orig, UnicodeEncodeError):
+        return True
+    sqlstate = getattr(orig, "sqlstate", None)
+    if isinstance(sqlstate, str) and sqlstate.startswith(_PG_CONTENT):
+        return True
+    try:
+        import psycopg
+    except ImportError:  # pragma: no cover - psycopg is a dependency of the PostgreSQL store
+        return False
+    return isinstance(orig, psycopg.IntegrityError | psycopg.DataError)
+
+
+def _pg_where(orig: BaseException) -> str:
+    """`` (table.column)`` or `` (constraint c on table)`` where PostgreSQL names them."""
+    diag = getattr(orig, "diag", None)
+    if diag is None:
+        return ""
+    table, column = getattr(diag, "table_name", None), getattr(diag, "column_name", None)
+    constraint = getattr(diag, "constraint_name", None)
+    if table and column:
+        return f" ({table}.{column})"
+    if constraint:
+        return f" (constraint {constraint}{f' on {table}' if table else ''})"
+    return ""
 
 
 def _sqlite_kind(err: sqlite3.Error, folder: Path | None) -> tuple[str, str | None]:

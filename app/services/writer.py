@@ -44,7 +44,7 @@ from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, Oscl
 from oscl_core.exemplar import ExemplarClusterer
 from oscl_core.learner import Label, LabelChange, Learner
 
-from ..db.faults import StoreHealth, classify, sqlite_folder
+from ..db.faults import StoreFault, StoreHealth, classify, sqlite_folder
 from ..db.repository import Repository, WriteSet, aware, utcnow
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
 from ..settings import Settings
@@ -354,6 +354,29 @@ class Writer:
         if self._stale is not None and not self._reload():
             self._fail(batch, self._stale)
             return
+        staged = self._stage(batch)
+        if staged is None:
+            return
+        ws, results = staged
+        if ws:
+            try:
+                self.repo.write(ws)
+            except Exception as exc:
+                log.debug("group commit of %d commands failed", len(batch), exc_info=True)
+                fault = classify(exc, self._folder)
+                if fault.kind == "content":
+                    self._isolate(batch, ws, fault)
+                    return
+                if not self._store_failed(batch, ws, fault):
+                    return
+            else:
+                self.health.succeeded()
+        self._settle(results, ws)
+
+    def _stage(
+        self, batch: list[_Command]
+    ) -> tuple[WriteSet, list[tuple[_Command, Any, BaseException | None]]] | None:
+        """Apply ``batch`` to the learners, staging its rows; ``None`` after a bug (failed)."""
         ws = WriteSet()
         results: list[tuple[_Command, Any, BaseException | None]] = []
         for cmd in batch:
@@ -367,32 +390,13 @@ class Writer:
             except BaseException as exc:  # a bug: the learners may be half-updated
                 log.exception("writer command %s failed", cmd.kind)
                 self._recover(batch, Unavailable(f"internal error in {cmd.kind}: {exc!r}"))
-                return
-        if ws:
-            try:
-                self.repo.write(ws)
-            except Exception as exc:
-                log.debug("group commit of %d commands failed", len(batch), exc_info=True)
-                fault = classify(exc, self._folder)
-                self.health.failed(fault)
-                error = Unavailable(fault.describe(), retry_after=fault.retry_after)
-                if fault.kind == "taken-over":
-                    # Fenced: nothing of the batch is stored, and no later one may be.
-                    self.fenced = Unavailable(
-                        f"{fault.describe()}; this server takes no more writes",
-                        retry_after=fault.retry_after,
-                    )
-                    error = self.fenced
-                if not self._recover(batch, error, ws.marker):
-                    return
-                log.warning(
-                    "a group commit of %d commands reported failure but the store holds it; "
-                    "acknowledged",
-                    len(batch),
-                )
-                self.health.succeeded()
-            else:
-                self.health.succeeded()
+                return None
+        return ws, results
+
+    def _settle(
+        self, results: list[tuple[_Command, Any, BaseException | None]], ws: WriteSet
+    ) -> None:
+        """Resolve the futures of a stored batch, then publish its events."""
         for cmd, result, err in results:
             if err is None:
                 cmd.future.set_result(result)
@@ -403,6 +407,127 @@ class Writer:
                 self.publish(ws.pushed)
             except Exception:  # pushing is best effort; the log holds every event
                 log.exception("publishing events failed")
+
+    def _store_failed(self, batch: list[_Command], ws: WriteSet, fault: StoreFault) -> bool:
+        """A commit failed on the store itself: recover; whether the store holds it anyway."""
+        self.health.failed(fault)
+        error = Unavailable(fault.describe(), retry_after=fault.retry_after)
+        if fault.kind == "taken-over":
+            # Fenced: nothing of the batch is stored, and no later one may be.
+            self.fenced = Unavailable(
+                f"{fault.describe()}; this server takes no more writes",
+                retry_after=fault.retry_after,
+            )
+            error = self.fenced
+        if not self._recover(batch, error, ws.marker):
+            return False
+        log.warning(
+            "a group commit of %d commands reported failure but the store holds it; acknowledged",
+            len(batch),
+        )
+        self.health.succeeded()
+        return True
+
+    def _isolate(self, batch: list[_Command], ws: WriteSet, fault: StoreFault) -> None:
+        """A group commit the database refused for the values of one of its commands (a
+        constraint, a value out of range): that command fails alone, the others go through.
+
+        A statement refused for its values rolls its transaction back (a deferred
+        constraint fails the COMMIT itself), so nothing of the batch is stored, and only
+        the streams the batch touched ran ahead of the store: those are reloaded. Then
+        each command is applied and committed again on its own, in submission order; one
+        the database refuses again fails with a 422 naming what was refused, and its
+        streams are reloaded once more. A command is acknowledged only once its own
+        transaction is stored, and memory equals the store after each. A storage fault
+        on the way fails the rest as it fails a batch. This is not a store fault: the
+        health of writes does not change.
+        """
+        log.warning(
+            "the database refused the content of a group commit of %d commands (%s); "
+            "committing them one by one",
+            len(batch),
+            fault.cause,
+        )
+        if not self._reload_streams(self._touched(ws, batch)):
+            self._fail(batch, self._stale or Unavailable(fault.describe()))
+            return
+        if len(batch) == 1:
+            batch[0].future.set_exception(_refusal(batch[0], fault))
+            return
+        for i, cmd in enumerate(batch):
+            if self.fenced is not None or self._stale is not None:
+                self._fail(batch[i:], self.fenced or self._stale or Unavailable("stale"))
+                return
+            staged = self._stage([cmd])
+            if staged is None:  # a bug: that command failed, memory was reloaded
+                continue
+            one, results = staged
+            if one:
+                try:
+                    self.repo.write(one)
+                except Exception as exc:
+                    log.debug("the commit of one %s command failed", cmd.kind, exc_info=True)
+                    again = classify(exc, self._folder)
+                    if again.kind == "content":
+                        if not self._reload_streams(self._touched(one, [cmd])):
+                            self._fail(batch[i:], self._stale or Unavailable(again.describe()))
+                            return
+                        cmd.future.set_exception(_refusal(cmd, again))
+                        continue
+                    if not self._store_failed(batch[i:], one, again):
+                        return
+                else:
+                    self.health.succeeded()
+            self._settle(results, one)
+
+    def _touched(self, ws: WriteSet, batch: list[_Command]) -> set[int]:
+        """The ids of the streams whose learners ``batch`` changed, from the rows it staged
+        (every change of a learner stages a row) and the streams its commands name."""
+        ids = {r["id"] for r in ws.streams} | set(ws.stream_updates)
+        for rows in (ws.objects, ws.queries, ws.events):
+            ids.update(r["stream_id"] for r in rows if r["stream_id"] is not None)
+        for oid in [*ws.object_updates, *(a["object_id"] for a in ws.answers)]:
+            where = self._where.get(oid)
+            if where is not None:
+                ids.add(where[0].id)
+        for qid in ws.query_updates:
+            st = self._query_stream.get(qid)
+            if st is not None:
+                ids.add(st.id)
+        names: set[str] = set()
+        for cmd in batch:
+            if cmd.kind == "insert":
+                names.update(o.stream for o in cmd.args["objects"])
+            elif cmd.args.get("stream") is not None:
+                names.add(cmd.args["stream"])
+        ids.update(self._streams[n].id for n in names if n in self._streams)
+        return ids
+
+    def _reload_streams(self, ids: set[int]) -> bool:
+        """Rebuild these streams' learners from the store (and the next ids); the others
+        are as stored. A stream the store does not hold goes. False (stale) as
+        :meth:`_reload` if the store cannot be read."""
+        gone = [st for st in self._streams.values() if st.id in ids]
+        for st in gone:
+            del self._streams[st.name]
+            for oid in st.ids:
+                self._where.pop(oid, None)
+            for qid in st.queries:
+                self._query_stream.pop(qid, None)
+        try:
+            self._next = self.repo.next_ids()
+            for row in self.repo.streams():
+                if row["id"] in ids:
+                    st = self._load_stream(row)
+                    self._streams[st.name] = st
+        except Exception as exc:
+            log.debug("reloading %d streams failed", len(ids), exc_info=True)
+            self._streams, self._where, self._query_stream = {}, {}, {}
+            fault = classify(exc, self._folder)
+            self.health.failed(fault)
+            self._stale = Unavailable(fault.describe(), retry_after=fault.retry_after)
+            return False
+        return True
 
     def _recover(
         self, batch: list[_Command], error: Unavailable, marker: str | None = None
@@ -1238,6 +1363,24 @@ def _rollback_to(ws: WriteSet, mark: dict[str, int]) -> None:
     """Drop rows a refused command staged (it raised before mutating anything else)."""
     for name, n in mark.items():
         del getattr(ws, name)[n:]
+
+
+_WHAT = {
+    "insert": "the objects",
+    "answer": "the answer",
+    "set_label": "the label",
+    "configure": "the stream's settings",
+    "claim": "the lease",
+    "lease": "the lease",
+    "release": "the lease",
+}
+
+
+def _refusal(cmd: _Command, fault: StoreFault) -> InvalidInputError:
+    """The 422 of a command whose values the database refused, in the database's words."""
+    return InvalidInputError(
+        f"the database refused {_WHAT.get(cmd.kind, 'the request')}: {fault.cause}"
+    )
 
 
 def _short(exc: BaseException) -> str:

@@ -15,6 +15,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +23,15 @@ import numpy as np
 import psycopg
 import pytest
 from psycopg import errors as pg_errors
-from sqlalchemy import Engine
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy import Engine, text
+from sqlalchemy.exc import DataError, IntegrityError, OperationalError
 
 from app.db.engine import Checkpointer, check_store, make_engine, migrate
 from app.db.faults import StoreFault, StoreHealth, classify
 from app.db.repository import Repository, WriteSet
 from app.errors import Unavailable
 from app.services.writer import NewObject, Writer
+from oscl_core.exceptions import InvalidInputError
 from tests.app.conftest import ServiceFactory, make_settings, vec, writer_opener
 from tests.live import free_port
 
@@ -154,8 +156,9 @@ def test_other_errors_are_not_storage_faults(tmp_path: Path) -> None:
     trigger = classify(_wrapped(sqlite3.IntegrityError("refused by a trigger")))
     assert not trigger.storage
     assert trigger.describe() == "the database refused the write: refused by a trigger"
+    assert trigger.kind == "content"
     dup = IntegrityError("INSERT", {}, pg_errors.UniqueViolation("duplicate key value"))
-    assert classify(dup).kind == "other"
+    assert classify(dup).kind == "content"
     assert classify(OSError(errno.ENOSPC, "No space left on device")).kind == "disk-full"
     assert classify(RuntimeError("a bug")).kind == "other"
 
@@ -179,6 +182,19 @@ def test_store_health_logs_one_line_per_episode(caplog: pytest.LogCaptureFixture
     assert lines[0] == "writes to the database fail: disk full (database or disk is full)"
     assert lines[1].startswith("writes to the database succeed again after 3 failures in ")
     assert len(lines) == 2
+
+
+def test_values_the_database_refuses_are_content_not_storage_faults() -> None:
+    nul = DataError("INSERT", {}, psycopg.DataError("PostgreSQL text fields cannot contain NUL"))
+    long = DataError("INSERT", {}, pg_errors.StringDataRightTruncation("value too long"))
+    big = DataError("INSERT", {}, pg_errors.NumericValueOutOfRange("integer out of range"))
+    check = _wrapped(pg_errors.CheckViolation("new row violates check constraint"))
+    for exc in (nul, long, big, check, OverflowError("Python int too large to convert")):
+        fault = classify(exc)
+        assert (fault.kind, fault.storage) == ("content", False), exc
+    assert classify(nul).cause == "PostgreSQL text fields cannot contain NUL"
+    # A transaction PostgreSQL gave up on is not the client's doing.
+    assert classify(_wrapped(pg_errors.SerializationFailure("could not serialize"))).kind == "other"
 
 
 # ------------------------------------------------------------------ writer
@@ -322,6 +338,104 @@ def test_the_writer_thread_survives_an_error_in_its_own_failure_path(
     assert w.running
     monkeypatch.undo()
     assert _insert(w, xs[1])["vertex"] == 1  # reloaded first, then applied
+
+
+def _refuse_evil(repo: Repository) -> None:
+    """A trigger that refuses an object whose source_ref is 'evil' (SQLITE_CONSTRAINT)."""
+    with repo.engine.begin() as conn:
+        conn.execute(
+            text(
+                "CREATE TRIGGER refuse_evil BEFORE INSERT ON objects "
+                "WHEN NEW.source_ref = 'evil' "
+                "BEGIN SELECT RAISE(ABORT, 'source_ref evil is refused'); END"
+            )
+        )
+
+
+def test_a_command_the_database_refuses_fails_alone_and_its_group_commit_goes_through(
+    tmp_path: Path, open_writer: Callable[[str], Opened]
+) -> None:
+    w, repo, events = open_writer("w.db")
+    xs = _vectors(16, seed=4)
+    for x in xs[:6]:
+        _insert(w, x)
+    [other] = w.insert([NewObject(stream="t", vector=xs[6])]).result(WAIT_S)
+    untouched = w._streams["t"]
+    qid = next(iter(w.snapshot("s")["open"].values()))
+    _refuse_evil(repo)
+    writes, published = repo.writes, len(events)
+
+    # The writer waits for the first object's vector: the rest queue up behind it and
+    # are committed as one group (with the first, or right after it).
+    gate: Future[np.ndarray] = Future()
+    first = w.insert([NewObject(stream="s", vector=gate)])
+    good = w.insert([NewObject(stream="s", vector=xs[7], source_ref="fine")])
+    bad = w.insert([NewObject(stream="s", vector=xs[8], source_ref="evil")])
+    answer = w.answer(qid, "mug", None)
+    later = w.insert([NewObject(stream="s", vector=xs[9])])
+    gate.set_result(xs[10])
+
+    refused = bad.exception(WAIT_S)
+    assert isinstance(refused, InvalidInputError)
+    assert str(refused) == "the database refused the objects: source_ref evil is refused"
+    recs = [f.result(WAIT_S)[0] for f in (first, good, later)]
+    assert answer.result(WAIT_S)["changed"] >= 1
+    # One group commit refused, then each command in its own (the refused one too).
+    assert repo.writes - writes <= 2 + 5
+    assert w.health.public() == {"status": "ok"}
+    assert [r["vertex"] for r in recs] == [6, 7, 8]
+    assert [r["id"] for r in recs] == [other["id"] + 1, other["id"] + 2, other["id"] + 3]
+    snap = w.snapshot("s")
+    assert snap["ids"][-3:] == [r["id"] for r in recs]
+    assert _canon(snap) == _canon(_reloaded(tmp_path, "w.db"))
+    # Pushed: every stored object, the answer; nothing of the refused object.
+    created = [e["data"]["id"] for e in events[published:] if e["type"] == "object.created"]
+    assert created == [r["id"] for r in recs]
+    assert any(e["type"] == "query.answered" for e in events[published:])
+    assert all(e["data"].get("source_ref") != "evil" for e in events[published:])
+    # Only the stream the batch touched was reloaded.
+    assert w._streams["t"] is untouched
+
+    # Alone in its batch, the refusal is the same; the next command goes through.
+    again = w.insert([NewObject(stream="s", vector=xs[11], source_ref="evil")]).exception(WAIT_S)
+    assert isinstance(again, InvalidInputError)
+    assert _insert(w, xs[12])["id"] == recs[-1]["id"] + 1
+    assert _canon(w.snapshot("s")) == _canon(_reloaded(tmp_path, "w.db"))
+
+
+def test_a_storage_fault_while_committing_one_by_one_fails_the_rest(
+    tmp_path: Path, open_writer: Callable[[str], Opened], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    w, repo, _ = open_writer("w.db")
+    xs = _vectors(8, seed=5)
+    for x in xs[:3]:
+        _insert(w, x)
+    _refuse_evil(repo)
+    full = _wrapped(_sqlite_full(tmp_path))
+    real_write = repo.write
+    calls: list[int] = []
+
+    def write(ws: WriteSet) -> None:
+        calls.append(len(ws.objects))
+        # The third commit, the second command's own whether or not the writer took
+        # the gated object alone: the disk filled up.
+        if len(calls) == 3:
+            raise full
+        real_write(ws)
+
+    monkeypatch.setattr(repo, "write", write)
+    gate: Future[np.ndarray] = Future()
+    fs = [w.insert([NewObject(stream="s", vector=gate)])]
+    fs += [w.insert([NewObject(stream="s", vector=x)]) for x in xs[3:5]]
+    fs.append(w.insert([NewObject(stream="s", vector=xs[5], source_ref="evil")]))
+    gate.set_result(xs[6])
+    outcome = [f.exception(WAIT_S) for f in fs]
+    assert outcome[0] is None
+    assert all(isinstance(e, Unavailable) and "disk full" in str(e) for e in outcome[1:])
+    assert w.health.public()["problem"] == "disk full"
+    monkeypatch.undo()
+    assert _canon(w.snapshot("s")) == _canon(_reloaded(tmp_path, "w.db"))
+    assert len(w.snapshot("s")["ids"]) == 4
 
 
 # --------------------------------------------------------------- checkpoints
