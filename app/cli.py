@@ -8,6 +8,7 @@ robot would), ``users`` and ``keys`` (accounts and robot keys, straight in the s
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
@@ -404,7 +405,31 @@ def _auth_service(args: argparse.Namespace) -> Any:
     return AuthService(Repository(engine), settings)
 
 
+def _listen(host: str, port: int) -> Any:
+    """A socket bound to ``host:port`` (uvicorn listens on it), or None after one error line.
+
+    Bound before anything is loaded: a busy port is said at once, not after the
+    store is migrated and every stream's graph read.
+    """
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        why = "is in use" if exc.errno == errno.EADDRINUSE else f"cannot be bound ({exc.strerror})"
+        print(f"oscl: error: cannot serve: {host}:{port} {why}", file=sys.stderr)
+        return None
+    sock.set_inheritable(True)
+    return sock
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
     import uvicorn
 
     from app.main import create_app
@@ -413,6 +438,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.dev:
         extra["dev"] = True
     settings = _service_settings(args, **extra)
+    sock = _listen(args.host, args.port)
+    if sock is None:
+        return 1
     # A store that another oscl serve owns, or that cannot take writes (full, read-only,
     # unreachable), stops the start-up here with one line naming the cause, not with a
     # traceback from the lifespan. The ownership is held until the process exits.
@@ -426,6 +454,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         check_store(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
     except Unavailable as exc:
         ownership.release()
+        sock.close()
         print(f"oscl: error: cannot serve: {exc}", file=sys.stderr)
         return 1
     app = create_app(settings, ownership)
@@ -436,20 +465,31 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # and the store one owner (app.db.ownership).
     # A long keep-alive: a robot posting every few seconds keeps its connection, and the
     # race of a client reusing a connection the server is closing becomes rare.
+    config = uvicorn.Config(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level="warning",
+        access_log=False,
+        timeout_keep_alive=75,
+        # Forwarded headers are believed only from OSCL_TRUSTED_PROXIES (app.main),
+        # not from uvicorn's default of 127.0.0.1.
+        proxy_headers=False,
+    )
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if not self.should_exit:  # a second Ctrl-C forces the exit, said by uvicorn
+                name = signal.Signals(sig).name
+                print(f"oscl: {name} received, shutting down", file=sys.stderr, flush=True)
+            super().handle_exit(sig, frame)
+
     try:
-        uvicorn.run(
-            app,
-            host=args.host,
-            port=args.port,
-            log_level="warning",
-            access_log=False,
-            timeout_keep_alive=75,
-            # Forwarded headers are believed only from OSCL_TRUSTED_PROXIES (app.main),
-            # not from uvicorn's default of 127.0.0.1.
-            proxy_headers=False,
-        )
+        Server(config).run(sockets=[sock])
     finally:
+        sock.close()
         ownership.release()
+    print("oscl: stopped", file=sys.stderr)
     return 0
 
 
@@ -559,6 +599,17 @@ def _add_service_commands(sub: Any) -> None:
     )
     p.set_defaults(func=_cmd_serve)
 
+    from app.worker import add_worker_arguments, run_worker
+
+    p = sub.add_parser(
+        "worker",
+        help="compute HMP features for servers with OSCL_BROKER_URL (RabbitMQ)",
+        description="Take feature-extraction jobs from the broker's durable queue, one at "
+        "a time, and answer each job's server (see the README's worker pool).",
+    )
+    add_worker_arguments(p)
+    p.set_defaults(func=run_worker)
+
     p = sub.add_parser("push", help="stream a dataset folder to a running server")
     add_push_arguments(p)
     p.set_defaults(func=run_push)
@@ -601,9 +652,33 @@ def _add_service_commands(sub: Any) -> None:
     p.set_defaults(func=_cmd_keys_revoke)
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("oscl")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def _own_parsers(parser: argparse.ArgumentParser) -> None:
+    """Each command's parser records itself, so that its own usage reports what it refuses."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                sub.set_defaults(_parser=sub)
+                _own_parsers(sub)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    parser.add_argument("--version", action="version", version=f"oscl {_version()}")
+    _own_parsers(parser)
+    # argparse reports an unknown option of a command with the top-level usage
+    # ("oscl serve --prot" → "usage: oscl [-h] COMMAND ..."); the command's is the useful one.
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args.func(args))
     except OsclError as exc:

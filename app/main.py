@@ -23,7 +23,7 @@ from .api.bodies import BodyLimit
 from .api.deps import ServiceState
 from .api.docs import install_docs
 from .api.errors import install_error_handlers
-from .api.routes import admin, auth, events, objects, queries, stats, streams, views
+from .api.routes import admin, auth, events, labels_io, objects, queries, stats, streams, views
 from .db.engine import Checkpointer, make_engine, migrate
 from .db.ownership import Ownership
 from .db.repository import Repository
@@ -31,6 +31,7 @@ from .logs import configure_logging
 from .services.auth import AuthService
 from .services.features import FeatureService
 from .services.notifier import Hub
+from .services.remote import RemoteFeatureService
 from .services.writer import Writer
 from .settings import Settings, get_settings
 from .web import STATIC, pages
@@ -120,7 +121,9 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             "graph loaded",
             extra={"streams": len(writer.stream_names()), "load_s": round(writer.loaded_s, 3)},
         )
-        features = FeatureService(settings)
+        features: FeatureService | RemoteFeatureService = (
+            RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
+        )
         app.state.oscl = ServiceState(
             settings, repo, auth_service, writer, features, hub, checkpointer
         )
@@ -146,7 +149,7 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
     )
     install_docs(app)
     install_error_handlers(app)
-    for module in (objects, queries, streams, auth, admin, stats, events, views, pages):
+    for module in (objects, queries, streams, labels_io, auth, admin, stats, events, views, pages):
         app.include_router(module.router)
     # check_dir=False: a deployment without the UI's assets still serves the API.
     app.mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static")

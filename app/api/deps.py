@@ -17,6 +17,7 @@ from ..security import Principal, digest, same_digest
 from ..services.auth import AuthService
 from ..services.features import FeatureService
 from ..services.notifier import Hub
+from ..services.remote import RemoteFeatureService
 from ..services.writer import Writer
 from ..settings import Settings
 from .schemas import STREAM_PATTERN
@@ -65,7 +66,7 @@ class ServiceState:
     repo: Repository
     auth: AuthService
     writer: Writer
-    features: FeatureService
+    features: FeatureService | RemoteFeatureService
     hub: Hub
     checkpointer: Checkpointer | None = None  # SQLite only
 

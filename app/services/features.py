@@ -9,8 +9,10 @@ writer, and two crops use both cores.
 from __future__ import annotations
 
 import threading
+from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import asynccontextmanager
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -35,6 +37,15 @@ def _rgbd(
 
 def _lidar(points: NDArray[np.float32]) -> NDArray[np.float32]:
     return worker_extractor().lidar(points)
+
+
+async def _no_wait() -> None:
+    return None
+
+
+@asynccontextmanager
+async def _any_order() -> AsyncIterator[Callable[[], Awaitable[None]]]:
+    yield _no_wait
 
 
 class FeatureService:
@@ -85,6 +96,10 @@ class FeatureService:
                     self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = None
             return self._executor().submit(fn, *args)
+
+    def in_order(self, robot: int) -> Any:
+        """No wait across requests: objects are inserted as their features are ready."""
+        return _any_order()
 
     def rgbd(
         self, rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None

@@ -7,7 +7,7 @@ import base64
 import binascii
 import functools
 import io
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Annotated, Any
@@ -241,7 +241,11 @@ def _bounds(s: Any, batch: bool) -> JsonBounds:
     )
 
 
-async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, Any]]:
+async def _insert(
+    svc: ServiceState, items: list[NewObject], turn: Callable[[], Awaitable[None]]
+) -> list[dict[str, Any]]:
+    """Hand the objects to the writer once the robot's earlier posts were handed over."""
+    await turn()
     result: list[dict[str, Any]] = await asyncio.wrap_future(svc.writer.insert(items))
     return result
 
@@ -250,10 +254,11 @@ async def _insert(svc: ServiceState, items: list[NewObject]) -> list[dict[str, A
 @large_body
 async def create_object(request: Request, svc: Services, robot: Robot) -> ObjectPublic:
     """Ingest one object; answered once it is durably stored, with its label if known."""
-    raw = await read_json(request, _bounds(svc.settings, batch=False))
-    body = await run_in_threadpool(parse, ObjectCreate, raw)
-    [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
-    [rec] = await _insert(svc, [item])
+    async with svc.features.in_order(robot.id) as turn:
+        raw = await read_json(request, _bounds(svc.settings, batch=False))
+        body = await run_in_threadpool(parse, ObjectCreate, raw)
+        [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
+        [rec] = await _insert(svc, [item], turn)
     return ObjectPublic(**rec, media=[m[0] for m in item.media], ground_truth=body.ground_truth)
 
 
@@ -261,17 +266,18 @@ async def create_object(request: Request, svc: Services, robot: Robot) -> Object
 @large_body
 async def create_objects(request: Request, svc: Services, robot: Robot) -> ObjectsPublic:
     """Ingest many objects in order, all or none (at most ``OSCL_MAX_BATCH``)."""
-    raw = await read_json(request, _bounds(svc.settings, batch=True))
-    body: ObjectBatchCreate = await run_in_threadpool(parse, ObjectBatchCreate, raw)
-    if len(body.objects) > svc.settings.max_batch:
-        raise PayloadTooLarge(
-            f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
+    async with svc.features.in_order(robot.id) as turn:
+        raw = await read_json(request, _bounds(svc.settings, batch=True))
+        body: ObjectBatchCreate = await run_in_threadpool(parse, ObjectBatchCreate, raw)
+        if len(body.objects) > svc.settings.max_batch:
+            raise PayloadTooLarge(
+                f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
+            )
+        decoded = await run_in_threadpool(
+            lambda: [_decode(o, svc, i) for i, o in enumerate(body.objects)]
         )
-    decoded = await run_in_threadpool(
-        lambda: [_decode(o, svc, i) for i, o in enumerate(body.objects)]
-    )
-    items = await _ready(decoded)
-    recs = await _insert(svc, items)
+        items = await _ready(decoded)
+        recs = await _insert(svc, items, turn)
     data = [
         ObjectPublic(**r, media=[m[0] for m in it.media], ground_truth=o.ground_truth)
         for r, it, o in zip(recs, items, body.objects, strict=True)

@@ -1,0 +1,312 @@
+"""Server-side HMP features on a pool of ``oscl worker`` processes behind RabbitMQ.
+
+Used instead of :class:`~app.services.features.FeatureService` when
+``OSCL_BROKER_URL`` is set. A raw object becomes a persistent job on the durable
+queue (:mod:`app.worker.protocol`); its reply comes back to this server's own
+exclusive reply queue and resolves the request's future. Everything AMQP runs on
+one event loop in a thread of its own, so the request loop never waits on the broker.
+
+* The broker down (or unreachable): the post gets 503 at once (a reconnect is tried
+  at most once a second); a connection lost while jobs wait fails them with 503 too.
+  Their jobs stay queued and may still be computed; the replies find no queue and
+  are dropped. Nothing is acknowledged that is not stored.
+* Backpressure: with ``broker_max_queue`` jobs waiting (the broker's count, polled
+  twice a second) or unanswered (this server's own), a post gets 503 with a
+  ``Retry-After`` from the queue's depth, the recent time per job and the workers
+  consuming, and nothing is queued.
+* A reply that comes twice (a worker killed after it replied, before its
+  acknowledgement, so the job ran again) resolves nothing the second time.
+* Order: :meth:`RemoteFeatureService.in_order` lets a robot's posts reach the writer
+  in the order they arrived, whatever order the workers finish them in.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import threading
+import time
+import uuid
+from collections.abc import AsyncIterator, Awaitable, Callable
+from concurrent.futures import Future
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import aio_pika
+import numpy as np
+from aio_pika.abc import AbstractChannel, AbstractConnection, AbstractIncomingMessage, AbstractQueue
+from numpy.typing import NDArray
+
+from oscl_core.exceptions import InvalidInputError
+from oscl_core.features import FeatureExtractor
+
+from ..errors import Unavailable
+from ..settings import Settings
+from ..worker.extract import file_digest
+from ..worker.protocol import dead_queue, encode_job, job_queue_arguments
+from .dictionaries import default_dictionaries_path, load_dictionaries
+
+__all__ = ["PostingOrder", "RemoteFeatureService"]
+
+CONNECT_TIMEOUT_S = 3.0
+RECONNECT_EVERY_S = 1.0
+POLL_EVERY_S = 0.5
+
+
+@dataclass
+class _Pending:
+    future: Future[NDArray[np.float32]]
+    deadline: float
+    t0: float = field(default_factory=time.monotonic)
+
+
+def _text(value: Any) -> str:
+    return value.decode(errors="replace") if isinstance(value, bytes | bytearray) else str(value)
+
+
+class PostingOrder:
+    """Per robot, one turn after the other in the order the turns were taken.
+
+    Used on the request loop: a post takes its turn when it arrives, computes its
+    features meanwhile, and waits (``await wait()``) for the robot's previous posts
+    to have reached the writer, or failed, before it hands its objects over.
+    """
+
+    def __init__(self) -> None:
+        self._tails: dict[int, asyncio.Future[None]] = {}
+
+    @asynccontextmanager
+    async def turn(self, robot: int) -> AsyncIterator[Callable[[], Awaitable[None]]]:
+        previous = self._tails.get(robot)
+        mine: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self._tails[robot] = mine
+
+        async def wait() -> None:
+            if previous is not None:
+                await asyncio.shield(previous)
+
+        try:
+            yield wait
+        finally:
+            mine.set_result(None)
+            if self._tails.get(robot) is mine:
+                del self._tails[robot]
+
+
+class RemoteFeatureService:
+    """Features of posted crops computed by the worker pool (same calls as FeatureService)."""
+
+    def __init__(self, settings: Settings) -> None:
+        assert settings.broker_url is not None
+        self.settings = settings
+        self.order = PostingOrder()
+        self._lock = threading.Lock()
+        self._pending: dict[str, _Pending] = {}
+        self._depth = 0  # ready jobs in the broker's queue, as last polled
+        self._consumers = 0
+        self._job_s = 0.1  # a running mean of the time from publish to reply
+        self._dict_lock = threading.Lock()
+        self._path: Path | None = None
+        self._stat: tuple[int, int, int] | None = None
+        self._digest = ""
+        self._dims: tuple[int, int] | None = None
+        # Only touched on the broker loop:
+        self._connection: AbstractConnection | None = None
+        self._channel: AbstractChannel | None = None
+        self._reply: AbstractQueue | None = None
+        self._retry_at = 0.0
+        self._down = ""
+        self._loop = asyncio.new_event_loop()
+        self._connecting = asyncio.Lock()
+        self._thread = threading.Thread(target=self._run, name="oscl-broker", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ dictionaries
+    def _dictionaries(self) -> tuple[str, str]:
+        """(absolute path, SHA-256) of the dictionaries now; a changed file is read again."""
+        with self._dict_lock:
+            if self._path is None:
+                path, cache = self.settings.dictionaries, self.settings.cache_dir
+                load_dictionaries(path, cache)  # the default set is learned once if missing
+                self._path = (Path(path) if path else default_dictionaries_path(cache)).resolve()
+            st = os.stat(self._path)
+            key = (st.st_mtime_ns, st.st_size, st.st_ino)
+            if key != self._stat:
+                self._digest, self._stat, self._dims = file_digest(self._path), key, None
+            return str(self._path), self._digest
+
+    @property
+    def dims(self) -> tuple[int, int]:
+        """(RGB-D dimension, LiDAR dimension) of the features of the current dictionaries."""
+        path, _ = self._dictionaries()
+        with self._dict_lock:
+            if self._dims is None:
+                from oscl_core.hmp import HMPDictionaries
+
+                probe = FeatureExtractor(HMPDictionaries.load(path))
+                self._dims = (probe.rgbd_dim, probe.lidar_dim)
+            return self._dims
+
+    # --------------------------------------------------------------- requests
+    def in_order(self, robot: int) -> Any:
+        """An async context: its value, awaited, waits for the robot's earlier posts."""
+        return self.order.turn(robot)
+
+    def rgbd(
+        self, rgb: NDArray[np.uint8], depth: NDArray[np.uint16], loc: tuple[int, int] | None
+    ) -> Future[NDArray[np.float32]]:
+        arrays: dict[str, NDArray[Any]] = {"rgb": rgb, "depth": depth}
+        arrays["loc"] = np.asarray(loc if loc is not None else [], dtype=np.int64)
+        return self._submit("rgbd", arrays)
+
+    def lidar(self, points: NDArray[np.float32]) -> Future[NDArray[np.float32]]:
+        return self._submit("lidar", {"points": points})
+
+    def _retry_after(self, depth: int) -> int:
+        per_worker = depth * self._job_s / max(1, self._consumers)
+        return int(min(60, max(1, math.ceil(per_worker))))
+
+    def _submit(self, kind: str, arrays: dict[str, NDArray[Any]]) -> Future[NDArray[np.float32]]:
+        path, digest = self._dictionaries()
+        bound = self.settings.broker_max_queue
+        with self._lock:
+            depth = max(self._depth, len(self._pending))
+            if depth >= bound:
+                raise Unavailable(
+                    f"the feature queue holds {depth} jobs (the bound is {bound}); retry later",
+                    retry_after=self._retry_after(depth),
+                )
+            ident = uuid.uuid4().hex
+            fut: Future[NDArray[np.float32]] = Future()
+            timeout = self.settings.broker_reply_timeout_s
+            self._pending[ident] = _Pending(fut, time.monotonic() + timeout)
+        body, headers = encode_job(kind, arrays, path, digest, self.settings.resolution_deg)
+        asyncio.run_coroutine_threadsafe(self._publish(ident, body, headers), self._loop)
+        return fut
+
+    def _fail(self, ident: str, exc: Exception) -> None:
+        with self._lock:
+            p = self._pending.pop(ident, None)
+        if p is not None and not p.future.done():
+            p.future.set_exception(exc)
+
+    def _fail_all(self, message: str) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        for p in pending.values():
+            if not p.future.done():
+                p.future.set_exception(Unavailable(message))
+
+    # ------------------------------------------------------------ broker loop
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._loop.create_task(self._housekeeping())
+        self._loop.run_forever()
+
+    async def _connect(self) -> tuple[AbstractChannel, AbstractQueue]:
+        async with self._connecting:
+            if self._channel is not None and not self._channel.is_closed:
+                assert self._reply is not None
+                return self._channel, self._reply
+            if time.monotonic() < self._retry_at:
+                raise Unavailable(f"the feature broker is unreachable: {self._down}")
+            try:
+                connection = await aio_pika.connect(
+                    self.settings.broker_url, timeout=CONNECT_TIMEOUT_S
+                )
+            except (OSError, TimeoutError, aio_pika.exceptions.AMQPError) as exc:
+                self._retry_at = time.monotonic() + RECONNECT_EVERY_S
+                self._down = f"{type(exc).__name__}: {exc}"
+                raise Unavailable(f"the feature broker is unreachable: {self._down}") from exc
+            connection.close_callbacks.add(self._on_close)
+            channel = await connection.channel(publisher_confirms=True)
+            name = self.settings.broker_queue
+            await channel.declare_queue(name, durable=True, arguments=job_queue_arguments(name))
+            await channel.declare_queue(dead_queue(name), durable=True)
+            reply = await channel.declare_queue(exclusive=True, auto_delete=True)
+            await reply.consume(self._on_reply, no_ack=True)
+            self._connection, self._channel, self._reply = connection, channel, reply
+            return channel, reply
+
+    def _on_close(self, connection: Any, exc: BaseException | None = None) -> None:
+        if connection is self._connection:
+            self._connection = self._channel = self._reply = None
+            self._fail_all(f"lost the connection to the feature broker ({exc}); retry")
+
+    async def _publish(self, ident: str, body: bytes, headers: dict[str, Any]) -> None:
+        try:
+            channel, reply = await self._connect()
+            message = aio_pika.Message(
+                body,
+                headers=headers,
+                correlation_id=ident,
+                reply_to=reply.name,
+                delivery_mode=aio_pika.DeliveryMode.PERSISTENT,
+                expiration=self.settings.broker_reply_timeout_s,
+            )
+            # Confirmed: the job is in the durable queue when this returns.
+            await channel.default_exchange.publish(message, routing_key=self.settings.broker_queue)
+        except Unavailable as exc:
+            self._fail(ident, exc)
+        except Exception as exc:  # a broken channel, a refused publish
+            self._fail(ident, Unavailable(f"could not queue the feature job: {exc}"))
+
+    async def _on_reply(self, message: AbstractIncomingMessage) -> None:
+        ident = message.correlation_id or ""
+        with self._lock:
+            p = self._pending.pop(ident, None)
+        if p is None or p.future.done():
+            return  # a second reply (the job ran twice), or one given up on
+        self._job_s = 0.8 * self._job_s + 0.2 * (time.monotonic() - p.t0)
+        headers = dict(message.headers or {})
+        status = headers.get("status")
+        if status == 200:
+            p.future.set_result(np.frombuffer(message.body, dtype="<f4").astype(np.float32))
+        elif status == 422:
+            p.future.set_exception(InvalidInputError(_text(headers.get("error"))))
+        else:
+            p.future.set_exception(Unavailable(f"a feature worker: {_text(headers.get('error'))}"))
+
+    async def _housekeeping(self) -> None:
+        while True:
+            await asyncio.sleep(POLL_EVERY_S)
+            now = time.monotonic()
+            with self._lock:
+                late = [k for k, p in self._pending.items() if p.deadline < now]
+            for k in late:
+                self._fail(
+                    k,
+                    Unavailable(
+                        "no feature worker answered within "
+                        f"{self.settings.broker_reply_timeout_s:g} s"
+                    ),
+                )
+            channel = self._channel
+            if channel is None or channel.is_closed:
+                continue
+            try:
+                q = await channel.declare_queue(self.settings.broker_queue, passive=True)
+            except Exception:  # the connection's close callback fails what waits
+                continue
+            result = q.declaration_result
+            with self._lock:
+                self._depth = int(result.message_count or 0)
+                self._consumers = int(result.consumer_count or 0)
+
+    async def _shutdown(self) -> None:
+        connection, self._connection = self._connection, None
+        if connection is not None:
+            await connection.close()
+
+    def close(self) -> None:
+        if not self._thread.is_alive():
+            return
+        with contextlib.suppress(Exception):  # a broker that does not answer the close
+            asyncio.run_coroutine_threadsafe(self._shutdown(), self._loop).result(10)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(10)
+        self._fail_all("the server is stopping")

@@ -1,0 +1,244 @@
+"""``oscl worker``: takes feature jobs from RabbitMQ, answers each job's server.
+
+One worker takes one job at a time (prefetch 1) and acknowledges it only after its
+reply is confirmed by the broker (acks late): a worker killed mid-job, or before the
+acknowledgement, leaves the job to be delivered again, to it or another worker. The
+crop is coded in a child process (:mod:`app.worker.extract`) under the job time
+limit; a child that dies or runs past it is replaced and the job given back to the
+queue, which delivers it once more and then dead-letters it (:mod:`app.worker.protocol`):
+every worker also reads the dead letters and answers each with a 422 for its object.
+
+SIGTERM or SIGINT: no new job is taken, the running one is finished and answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import time
+from multiprocessing import get_context
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from typing import Any
+
+import aio_pika
+from aio_pika.abc import AbstractChannel, AbstractIncomingMessage
+
+from ..settings import Settings
+from .extract import REFUSED, serve_jobs
+from .protocol import dead_queue, job_queue_arguments
+
+__all__ = ["add_worker_arguments", "run_worker", "work"]
+
+log = logging.getLogger("oscl.worker")
+START_TIMEOUT_S = 120.0
+LOAD_TIMEOUT_S = 300.0
+
+
+class Crashed(Exception):
+    """The extraction process died or was killed at the time limit during a job."""
+
+
+class ExtractionProcess:
+    """The child process that codes crops; started again after each crash."""
+
+    def __init__(self) -> None:
+        self._proc: BaseProcess | None = None
+        self._conn: Connection | None = None
+        self.starts = 0
+
+    def _start(self) -> Connection:
+        ctx = get_context("spawn")
+        mine, theirs = ctx.Pipe()
+        proc = ctx.Process(target=serve_jobs, args=(theirs,), daemon=True, name="oscl-extract")
+        proc.start()
+        theirs.close()
+        if not mine.poll(START_TIMEOUT_S):
+            proc.kill()
+            raise RuntimeError(f"the extraction process did not start in {START_TIMEOUT_S} s")
+        mine.recv()  # ("ready", pid)
+        self._proc, self._conn = proc, mine
+        self.starts += 1
+        return mine
+
+    def _stop(self) -> None:
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            conn.close()
+        if proc is not None:
+            if proc.is_alive():
+                proc.kill()
+            proc.join(10)
+
+    def run(self, body: bytes, headers: dict[str, Any], limit_s: float) -> tuple[int, Any, int]:
+        """(status, feature bytes or message, dictionary loads so far); raises :class:`Crashed`."""
+        conn = self._conn if self._proc is not None and self._proc.is_alive() else None
+        if conn is None:
+            self._stop()
+            conn = self._start()
+        try:
+            conn.send((body, headers))
+            # Loading a new set of dictionaries is not the job's time.
+            if not conn.poll(LOAD_TIMEOUT_S):
+                self._stop()
+                raise Crashed(f"loading its dictionaries took over {LOAD_TIMEOUT_S:g} s")
+            reply = conn.recv()
+            if reply[0] == "started":
+                if not conn.poll(limit_s):
+                    self._stop()
+                    raise Crashed(f"ran past the time limit of {limit_s:g} s")
+                reply = conn.recv()
+            _, status, payload, loads = reply
+        except (EOFError, OSError, BrokenPipeError) as exc:
+            code = self._proc.exitcode if self._proc is not None else None
+            self._stop()
+            raise Crashed(f"the extraction process died (exit code {code})") from exc
+        return int(status), payload, int(loads)
+
+    def close(self) -> None:
+        self._stop()
+
+
+async def _reply(
+    channel: AbstractChannel, job: AbstractIncomingMessage, status: int, payload: Any
+) -> None:
+    """Publish the job's reply and wait for the broker's confirmation."""
+    if not job.reply_to:
+        return
+    if status == 200:
+        msg = aio_pika.Message(payload, headers={"status": 200}, correlation_id=job.correlation_id)
+    else:
+        msg = aio_pika.Message(
+            b"",
+            headers={"status": status, "error": str(payload)},
+            correlation_id=job.correlation_id,
+        )
+    # Not mandatory: a reply queue that is gone means its server gave the post up.
+    await channel.default_exchange.publish(msg, routing_key=job.reply_to, mandatory=False)
+
+
+async def work(settings: Settings, stop: asyncio.Event) -> None:
+    """Serve jobs until ``stop`` is set (the running job is finished first)."""
+    assert settings.broker_url is not None
+    queue_name = settings.broker_queue
+    limit = settings.job_time_limit_s
+    extractor = ExtractionProcess()
+    busy = asyncio.Lock()
+    done = 0
+
+    async def on_job(job: AbstractIncomingMessage) -> None:
+        nonlocal done
+        headers = dict(job.headers or {})
+        count = headers.get("x-delivery-count")
+        delivery = count if isinstance(count, int) else 0
+        ident = job.correlation_id
+        async with busy:
+            log.info(
+                "job started",
+                extra={"job": ident, "kind": headers.get("kind"), "delivery": delivery + 1},
+            )
+            t0 = time.perf_counter()
+            try:
+                status, payload, loads = await asyncio.to_thread(
+                    extractor.run, job.body, headers, limit
+                )
+            except Crashed as exc:
+                log.warning(
+                    "job crashed its extraction process; given back to the queue",
+                    extra={"job": ident, "delivery": delivery + 1, "reason": str(exc)},
+                )
+                await job.reject(requeue=True)
+                return
+            await _reply(channel, job, status, payload)
+            await job.ack()
+            done += 1
+            log.info(
+                "job done",
+                extra={
+                    "job": ident,
+                    "status": status,
+                    "delivery": delivery + 1,
+                    "ms": round(1e3 * (time.perf_counter() - t0), 1),
+                    "dictionary_loads": loads,
+                    "jobs_done": done,
+                },
+            )
+
+    async def on_dead(job: AbstractIncomingMessage) -> None:
+        headers = dict(job.headers or {})
+        reason = str(headers.get("x-first-death-reason", ""))
+        if reason != "expired":  # an expired job's server no longer waits for it
+            message = (
+                "feature extraction of this object crashed a feature worker twice "
+                f"(or ran past the job time limit of {limit:g} s twice); it is not retried"
+            )
+            await _reply(channel, job, REFUSED, message)
+            log.warning("poison job answered with 422", extra={"job": job.correlation_id})
+        await job.ack()
+
+    connection = await aio_pika.connect_robust(settings.broker_url)
+    try:
+        channel = await connection.channel(publisher_confirms=True)
+        await channel.set_qos(prefetch_count=1)
+        queue = await channel.declare_queue(
+            queue_name, durable=True, arguments=job_queue_arguments(queue_name)
+        )
+        dead = await channel.declare_queue(dead_queue(queue_name), durable=True)
+        tags = [await queue.consume(on_job), await dead.consume(on_dead)]
+        log.info("worker ready", extra={"queue": queue_name, "time_limit_s": limit})
+        await stop.wait()
+        await queue.cancel(tags[0])
+        await dead.cancel(tags[1])
+        async with busy:  # the running job is answered and acknowledged
+            pass
+    finally:
+        await connection.close()
+        extractor.close()
+
+
+def add_worker_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--broker-url",
+        help="AMQP URL of the RabbitMQ to take jobs from (default $OSCL_BROKER_URL)",
+    )
+    p.add_argument("--queue", help="the job queue (default $OSCL_BROKER_QUEUE or oscl.features)")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        help="seconds one job may take (default $OSCL_JOB_TIME_LIMIT_S or 60)",
+    )
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    """``oscl worker``: serve jobs until SIGTERM / SIGINT."""
+    from ..logs import configure_logging
+
+    overrides: dict[str, Any] = {}
+    if args.broker_url:
+        overrides["broker_url"] = args.broker_url
+    if args.queue:
+        overrides["broker_queue"] = args.queue
+    if args.time_limit is not None:
+        overrides["job_time_limit_s"] = args.time_limit
+    settings = Settings(**overrides)
+    configure_logging(settings.log_level, settings.log_format)
+    if not settings.broker_url:
+        log.error("oscl worker needs a broker: set OSCL_BROKER_URL or pass --broker-url")
+        return 2
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        await work(settings, stop)
+
+    try:
+        asyncio.run(main())
+    except (OSError, aio_pika.exceptions.AMQPError) as exc:
+        log.error("the broker is unreachable", extra={"error": f"{type(exc).__name__}: {exc}"})
+        return 1
+    return 0
