@@ -69,6 +69,38 @@ class Settings(BaseSettings):
         "use, at most 8; each holds about 300 MiB; RGB-D ingest went from 9.8 to 17.7 crops/s "
         "with 1 → 2 on two cores)",
     )
+    # A distributed worker pool (``oscl worker``) instead of the local processes.
+    broker_url: str | None = Field(
+        None,
+        description="AMQP URL of the RabbitMQ that feeds `oscl worker` processes "
+        "(amqp://user:password@host:5672/vhost); unset: features are computed by this "
+        "server's own processes and no broker is needed",
+    )
+    broker_queue: str = Field(
+        "oscl.features",
+        min_length=1,
+        max_length=200,
+        description="the durable job queue (a quorum queue; `<name>.dead` holds the jobs "
+        "that crashed a worker twice until a worker answers them with a 422)",
+    )
+    broker_max_queue: int = Field(
+        64,
+        ge=1,
+        description="jobs waiting or running (in the broker's queue, or this server's own "
+        "unanswered ones) beyond which a raw object's post gets 503 with Retry-After",
+    )
+    job_time_limit_s: float = Field(
+        60.0,
+        gt=0,
+        description="a worker's limit for one job; past it the job's process is killed and "
+        "the job counts as having crashed the worker (twice: 422)",
+    )
+    broker_reply_timeout_s: float = Field(
+        300.0,
+        gt=0,
+        description="how long a post waits for its features from the pool before a 503 "
+        "(the job expires from the queue then too)",
+    )
     max_image_pixels: int = Field(1_000_000, ge=1)
     max_points: int = Field(500_000, ge=1)
 
