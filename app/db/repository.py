@@ -248,10 +248,14 @@ class Repository:
             }
 
     def stream_summaries(self) -> list[dict[str, Any]]:
-        """Every stream with its stored parameters, object count and open queries."""
+        """Every stream with its stored parameters, label set, archived time, object
+        count, human-labelled count and open queries."""
         st, o, q = streams_t, objects_t, queries_t
+        is_human = case((o.c.label_source == "human", 1), else_=0)
         n_objects = (
-            select(o.c.stream_id, func.count().label("n")).group_by(o.c.stream_id).subquery()
+            select(o.c.stream_id, func.count().label("n"), func.sum(is_human).label("h"))
+            .group_by(o.c.stream_id)
+            .subquery()
         )
         n_open = (
             select(q.c.stream_id, func.count().label("n"))
@@ -265,7 +269,10 @@ class Repository:
                 st.c.params,
                 st.c.dim,
                 st.c.created_at,
+                st.c.label_set,
+                st.c.archived_at,
                 func.coalesce(n_objects.c.n, 0).label("objects"),
+                func.coalesce(n_objects.c.h, 0).label("human"),
                 func.coalesce(n_open.c.n, 0).label("pending_queries"),
             )
             .outerjoin(n_objects, n_objects.c.stream_id == st.c.id)
@@ -274,6 +281,30 @@ class Repository:
         )
         with self.engine.connect() as conn:
             return [dict(r) for r in conn.execute(stmt).mappings()]
+
+    def label_counts(self, stream: str) -> dict[str, dict[str, int]]:
+        """``label → {label source: objects}`` in one stream (labelled objects only)."""
+        o, s = objects_t, streams_t
+        stmt = (
+            select(o.c.label, o.c.label_source, func.count())
+            .join(s, s.c.id == o.c.stream_id)
+            .where(s.c.name == stream, o.c.label.is_not(None))
+            .group_by(o.c.label, o.c.label_source)
+        )
+        out: dict[str, dict[str, int]] = {}
+        with self.engine.connect() as conn:
+            for label, source, n in conn.execute(stmt):
+                out.setdefault(str(label), {})[str(source)] = int(n)
+        return out
+
+    def stream_names(self, archived: bool = False) -> list[str]:
+        """Stream names by name, without the archived ones unless ``archived`` (selectors)."""
+        s = streams_t
+        stmt = select(s.c.name).order_by(s.c.name)
+        if not archived:
+            stmt = stmt.where(s.c.archived_at.is_(None))
+        with self.engine.connect() as conn:
+            return [str(n) for n in conn.execute(stmt).scalars()]
 
     def streams(self) -> list[dict[str, Any]]:
         with self.engine.connect() as conn:

@@ -48,6 +48,7 @@ from ..db.faults import StoreFault, StoreHealth, classify, sqlite_folder
 from ..db.repository import Repository, WriteSet, aware, utcnow
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
 from ..settings import Settings
+from .labelset import LabelSet
 
 __all__ = ["NewObject", "Writer"]
 
@@ -100,6 +101,8 @@ class _Stream:
     # vertex → an imported pre-annotation (labels:import kind "suggestion"): the guess
     # its query shows before any answered neighbour's.
     given: dict[int, str] = field(default_factory=dict)
+    labels: LabelSet = field(default_factory=LabelSet)  # what answers are normalised by
+    archived: bool = False  # takes no new objects
 
     @property
     def clusterer(self) -> ExemplarClusterer:
@@ -166,6 +169,8 @@ class Writer:
         self._next = self.repo.next_ids()
         for row in self.repo.streams():
             st = self._load_stream(row)
+            st.labels = LabelSet.from_json(row.get("label_set"))
+            st.archived = row.get("archived_at") is not None
             self._streams[st.name] = st
         self.loaded_s = time.perf_counter() - t0
 
@@ -273,6 +278,12 @@ class Writer:
         """A human label for any object (relabel), or ``None`` to withdraw it (undo)."""
         return self.submit("set_label", object_id=object_id, label=label, user_id=user_id)
 
+    def set_labels(
+        self, labels: Sequence[tuple[int, str]], user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """Human labels for several objects in one command, all or none (split a cluster)."""
+        return self.submit("set_labels", labels=list(labels), user_id=user_id)
+
     def claim(self, stream: str | None, user_id: int, skip: Sequence[int] = ()) -> Future[Any]:
         return self.submit("claim", stream=stream, user_id=user_id, skip=set(skip))
 
@@ -280,10 +291,32 @@ class Writer:
         return self.submit("release", query_id=query_id, user_id=user_id)
 
     def configure(
-        self, stream: str, learner: str | None = None, budget: float | None = None
+        self,
+        stream: str,
+        learner: str | None = None,
+        budget: float | None = None,
+        labels: LabelSet | None = None,
+        archived: bool | None = None,
     ) -> Future[dict[str, Any]]:
-        """Create a stream with its own learner and budget, or change a stream's budget."""
-        return self.submit("configure", stream=stream, learner=learner, budget=budget)
+        """Create a stream with its own learner, budget and label set, or change a
+        stream's budget, label set (:meth:`set_labels`) or archived state."""
+        return self.submit(
+            "configure",
+            stream=stream,
+            learner=learner,
+            budget=budget,
+            labels=labels,
+            archived=archived,
+        )
+
+    def rename_label(
+        self, stream: str, old: str, new: str, merge: bool, user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """Rename a label of a stream's set (``merge``: fold it into the existing label
+        ``new``); every object that carries it is relabelled, and the change pushed."""
+        return self.submit(
+            "rename_label", stream=stream, old=old, new=new, merge=merge, user_id=user_id
+        )
 
     def import_labels(
         self, items: Sequence[tuple[int, str, str]], user_id: int | None
@@ -666,6 +699,11 @@ class Writer:
         dims: dict[str, int] = {}
         for i, (o, x) in enumerate(zip(objects, vectors, strict=True)):
             st = self._streams.get(o.stream)
+            if st is not None and st.archived:
+                raise Conflict(
+                    f"stream {o.stream!r} is archived and takes no new objects (an admin "
+                    f'un-archives it: PATCH /api/v1/streams/{o.stream} {{"archived": false}})'
+                )
             known = None if st is None else st.clusterer.dim  # None: created empty
             want = dims.setdefault(o.stream, x.shape[0] if known is None else known)
             if x.shape[0] != want:
@@ -917,8 +955,11 @@ class Writer:
         cause: str,
         query_id: int | None,
         user_id: int | None = None,
+        extra: dict[str, Any] | None = None,
     ) -> None:
-        if not changes:
+        """Store and push label changes (``extra``: more of the event, pushed even
+        without a change: a rename of a label no object carries yet)."""
+        if not changes and extra is None:
             return
         for c in changes:
             ws.update_object(
@@ -926,8 +967,11 @@ class Writer:
                 label=c.new.value,
                 label_source=c.new.source,
                 label_confidence=c.new.confidence,
-                labelled_by=user_id if c.new.source == "human" else None,
             )
+            if extra is None:  # (a rename keeps who gave the label)
+                ws.update_object(
+                    st.ids[c.vertex], labelled_by=user_id if c.new.source == "human" else None
+                )
         self._event(
             ws,
             st,
@@ -944,6 +988,7 @@ class Writer:
                     }
                     for c in changes
                 ],
+                **(extra or {}),
             },
         )
 
@@ -969,6 +1014,7 @@ class Writer:
         self, ws: WriteSet, st: _Stream, q: _Query, label: str, user_id: int | None, cause: str
     ) -> int:
         """Answer a pending query: label its center, propagate, close the query."""
+        label = self._in_set(ws, st, label)
         changes = st.learner.answer(q.center, label)
         now = utcnow()
         q.status, q.leased_by, q.lease_expires = "answered", None, None
@@ -1028,6 +1074,7 @@ class Writer:
                 raise Conflict(f"object {object_id} has no human label to undo")
             changes = lr.forget(v)
         else:
+            label = self._in_set(ws, st, label)
             changes = lr.answer(v, label)
             if v in st.answered_query:
                 ws.update_query(st.answered_query[v], answer=label)
@@ -1133,16 +1180,44 @@ class Writer:
             q.suggestion = _Suggestion(label, float("nan"), v)
             ws.update_query(q.id, **self._suggestion_columns(st, q.suggestion))
 
+    def _do_set_labels(
+        self, ws: WriteSet, labels: list[tuple[int, str]], user_id: int | None
+    ) -> dict[str, Any]:
+        # Every check of _do_set_label first: the learners change only if all items can.
+        for object_id, _ in labels:
+            where = self._where.get(object_id)
+            if where is None:
+                raise NotFound(f"no object {object_id}")
+            st, v = where
+            if (qid := st.open_query.get(v)) is not None:
+                _check_lease(st.queries[qid], user_id)
+        done = [self._do_set_label(ws, oid, label, user_id) for oid, label in labels]
+        return {"objects": [d["object"] for d in done], "changed": sum(d["changed"] for d in done)}
+
     # ------------------------------------------------------------ streams
     def _do_configure(
-        self, ws: WriteSet, stream: str, learner: str | None, budget: float | None
+        self,
+        ws: WriteSet,
+        stream: str,
+        learner: str | None,
+        budget: float | None,
+        labels: LabelSet | None = None,
+        archived: bool | None = None,
     ) -> dict[str, Any]:
         st = self._streams.get(stream)
         if st is None:
             if budget is not None and (learner or self.settings.learner) != ActiveLearner.name:
                 raise InvalidInputError("a budget applies to the default learner ('active') only")
             st = self._stream(ws, stream, None, learner, budget)
+            if labels is not None:
+                self._set_labels(ws, st, labels, "label_set", None)
+            if archived:
+                self._archive(ws, st, True)
             return stream_record(st.name, st.learner, len(st.ids))
+        if labels is not None:
+            self._set_labels(ws, st, labels, "label_set", None)
+        if archived is not None:
+            self._archive(ws, st, archived)
         kind = ActiveLearner.name if st.active is not None else "exemplar"
         if learner is not None and learner != kind:
             raise Conflict(f"stream {stream!r} uses the {kind} learner; a stream keeps its learner")
@@ -1153,6 +1228,77 @@ class Writer:
             ws.update_stream(st.id, params=_stream_params(st))
         return stream_record(st.name, st.learner, len(st.ids))
 
+    def _archive(self, ws: WriteSet, st: _Stream, archived: bool) -> None:
+        if st.archived == archived:
+            return
+        st.archived = archived
+        ws.update_stream(st.id, archived_at=utcnow() if archived else None)
+        self._event(ws, st, "stream.archived" if archived else "stream.unarchived", {})
+
+    # ------------------------------------------------------------ labels sets
+    def _in_set(self, ws: WriteSet, st: _Stream, label: str) -> str:
+        """An answer's label as the store keeps it: its label's name in the stream's
+        set, which grows by it if it is new there (a closed set refuses it: 422)."""
+        grown = st.labels.grown(label)
+        if grown is not st.labels:
+            st.labels = grown
+            ws.update_stream(st.id, label_set=grown.to_json())
+        return st.labels.canonical(label)
+
+    def _set_labels(
+        self, ws: WriteSet, st: _Stream, labels: LabelSet, cause: str, user_id: int | None
+    ) -> int:
+        """Adopt a new label set; every human label it names otherwise (a new alias, a
+        rename, a merge) is relabelled to its label's name. Returns the labels changed.
+
+        A label in use cannot leave the set (merge it into another instead), and a
+        closed set must hold every label in use: objects never carry a label their
+        stream's set does not know."""
+        human = st.learner.human_labels()
+        used: dict[str, int] = {}
+        for lab in human.values():
+            used[lab] = used.get(lab, 0) + 1
+        for lab, n in sorted(used.items()):
+            if labels.find(lab) is None and (st.labels.find(lab) is not None or labels.closed):
+                raise Conflict(
+                    f"label {lab!r} is the human label of {n} object(s) of stream "
+                    f"{st.name!r}; merge it into another label instead of removing it"
+                )
+        mapping = labels.mapping(used)
+        changes = st.learner.rename(mapping)
+        st.labels = labels
+        ws.update_stream(st.id, label_set=labels.to_json())
+        # What else holds label names: the queries' answers and guesses, pre-annotations.
+        for v, lab in st.given.items():
+            st.given[v] = mapping.get(lab, lab)
+        for q in st.queries.values():
+            if q.suggestion is not None and q.suggestion.label in mapping:
+                q.suggestion.label = mapping[q.suggestion.label]
+                ws.update_query(q.id, suggested_label=q.suggestion.label)
+        for v, qid in st.answered_query.items():
+            if human.get(v) in mapping:
+                ws.update_query(qid, answer=mapping[human[v]])
+        self._changed_labels(
+            ws,
+            st,
+            changes,
+            cause,
+            None,
+            user_id,
+            extra={"renamed": mapping, "label_set": labels.public()},
+        )
+        return len(changes)
+
+    def _do_rename_label(
+        self, ws: WriteSet, stream: str, old: str, new: str, merge: bool, user_id: int | None
+    ) -> dict[str, Any]:
+        st = self._streams.get(stream)
+        if st is None:
+            raise NotFound(f"no stream {stream!r}")
+        labels = st.labels.merged(old, new) if merge else st.labels.renamed(old, new)
+        changed = self._set_labels(ws, st, labels, "merge" if merge else "rename", user_id)
+        return {"changed": changed, "label_set": labels.public()}
+
     # ------------------------------------------------------------ leases
     def _do_claim(
         self, ws: WriteSet, stream: str | None, user_id: int, skip: set[int]
@@ -1160,7 +1306,11 @@ class Writer:
         now = utcnow()
         if stream is not None and stream not in self._streams:
             return None  # nothing to lease there; keep the caller's current lease
-        streams = [self._streams[stream]] if stream is not None else list(self._streams.values())
+        streams = (
+            [self._streams[stream]]
+            if stream is not None
+            else [st for st in self._streams.values() if not st.archived]
+        )
         best: tuple[float, int, _Stream, _Query] | None = None
         for st in streams:
             for qid in st.open_query.values():

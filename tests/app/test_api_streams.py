@@ -19,8 +19,12 @@ def test_an_admin_sets_up_streams_with_their_own_learner_and_budget(
         "learner": "active",
         "budget": 0.5,
         "objects": 0,
+        "human": 0,
         "pending_queries": 0,
         "created_at": None,
+        "archived": False,
+        "archived_at": None,
+        "label_set": {"closed": False, "labels": []},
     }
     rec = svc.post(robot, vec("A"), stream="lidar")
     assert rec["query_id"] is not None  # the first object of an active stream is asked about

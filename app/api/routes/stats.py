@@ -7,6 +7,7 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
+from ...services.labelset import LabelSet
 from ..deps import Services, SignedIn, StreamFilter
 from ..schemas import StatsPublic
 
@@ -53,6 +54,25 @@ def stats(svc: Services, who: SignedIn) -> StatsPublic:
 
 @router.get("/api/v1/labels")
 def labels(svc: Services, who: SignedIn, stream: StreamFilter = None) -> dict[str, Any]:
-    """Human labels in use, most frequent first (the UI offers them as shortcuts)."""
+    """Human labels in use, most frequent first (the UI offers them as shortcuts).
+
+    With ``stream``, every label of its label set is listed too (``count`` 0 if none
+    uses it yet), each with its fixed ``key`` (1–9 or null) and ``colour``.
+    """
     known = svc.repo.known_labels(stream)
-    return {"data": [{"label": lab, "count": n} for lab, n in known], "count": len(known)}
+    data: list[dict[str, Any]] = [{"label": lab, "count": n} for lab, n in known]
+    row = next((r for r in svc.repo.streams() if r["name"] == stream), None) if stream else None
+    if row is not None:
+        label_set = LabelSet.from_json(row.get("label_set"))
+        counts = dict(known)
+        data = [
+            {"label": d.name, "count": counts.pop(d.name, 0), "key": d.key, "colour": d.colour}
+            for d in label_set.labels
+        ]
+        data.sort(key=lambda x: -x["count"])
+        data += [
+            {"label": lab, "count": n, "key": None, "colour": None}
+            for lab, n in known
+            if lab in counts
+        ]
+    return {"data": data, "count": len(data)}

@@ -1,8 +1,14 @@
-"""Streams: list them, set one up with its own learner and budget, change its budget.
+"""Streams: list, set up with a learner, budget and label set, archive; edit the label set.
 
 A robot's first post creates its stream with the server's defaults (``OSCL_LEARNER``,
 ``OSCL_BUDGET``); an admin can create it beforehand with others. A stream keeps the
 learner it was created with; the budget of an active stream can change at any time.
+An archived stream refuses new objects (409) and is left out of lists unless asked for.
+
+Each stream has a label set (``app.services.labelset``): answers are stored under the
+name of the label they name (case-insensitively, or through an alias), an open set
+grows from the answers, and a rename or merge relabels every object that carries the
+label, pushed as one ``labels.changed`` event.
 """
 
 from __future__ import annotations
@@ -11,13 +17,25 @@ import asyncio
 import json
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter, Depends, Path, Query
 
 from ...db.repository import aware
 from ...errors import NotFound
+from ...services.labelset import LabelSet
 from ..bodies import json_body, request_body
 from ..deps import Admin, Services, SignedIn
-from ..schemas import STREAM_PATTERN, StreamCreate, StreamPublic, StreamsPublic, StreamUpdate
+from ..schemas import (
+    STREAM_PATTERN,
+    LabelRename,
+    LabelRenamed,
+    LabelSetPublic,
+    LabelSetUpdate,
+    StreamCreate,
+    StreamLabelPublic,
+    StreamPublic,
+    StreamsPublic,
+    StreamUpdate,
+)
 
 __all__ = ["router"]
 
@@ -25,34 +43,80 @@ router = APIRouter(prefix="/api/v1", tags=["streams"])
 StreamPath = Annotated[str, Path(pattern=STREAM_PATTERN)]
 
 
-def _public(row: dict[str, Any]) -> StreamPublic:
+def _iso(t: Any) -> str | None:
+    return None if t is None else aware(t).isoformat()  # type: ignore[union-attr]
+
+
+def label_set_public(
+    labels: LabelSet, counts: dict[str, dict[str, int]] | None = None
+) -> LabelSetPublic:
+    """The set as the API shows it; with ``counts`` (``Repository.label_counts``), each
+    label's objects and human-labelled objects."""
+    out = []
+    for d in labels.labels:
+        n = None if counts is None else counts.get(d.name, {})
+        out.append(
+            StreamLabelPublic(
+                **d.public(),
+                objects=None if n is None else sum(n.values()),
+                human=None if n is None else n.get("human", 0),
+            )
+        )
+    return LabelSetPublic(closed=labels.closed, labels=out)
+
+
+def _public(row: dict[str, Any], counts: dict[str, dict[str, int]] | None = None) -> StreamPublic:
     learner = json.loads(row["params"]).get("learner")
-    created = aware(row["created_at"])
     return StreamPublic(
         name=row["name"],
         learner="exemplar" if learner is None else learner["kind"],
         budget=None if learner is None else learner["budget"],
         objects=row["objects"],
+        human=row["human"],
         pending_queries=row["pending_queries"],
-        created_at=None if created is None else created.isoformat(),
+        created_at=_iso(row["created_at"]),
+        archived=row["archived_at"] is not None,
+        archived_at=_iso(row["archived_at"]),
+        label_set=label_set_public(LabelSet.from_json(row["label_set"]), counts),
     )
 
 
 def _one(svc: Any, name: str) -> StreamPublic:
     for row in svc.repo.stream_summaries():
         if row["name"] == name:
-            return _public(row)
+            return _public(row, svc.repo.label_counts(name))
     raise NotFound(f"no stream {name!r}")
 
 
+def _label_set(body: LabelSetUpdate) -> LabelSet:
+    """The body as a set; conflicts (one name for two labels, one key twice) are 422."""
+    return LabelSet.parse([d.model_dump() for d in body.labels], body.closed)
+
+
+def _known(svc: Any, name: str) -> None:
+    if name not in svc.writer.stream_names():
+        raise NotFound(f"no stream {name!r}")
+
+
 @router.get("/streams")
-def list_streams(svc: Services, who: SignedIn) -> StreamsPublic:
-    rows = [_public(r) for r in svc.repo.stream_summaries()]
+def list_streams(
+    svc: Services,
+    who: SignedIn,
+    include_archived: Annotated[bool, Query(description="list archived streams too")] = False,
+) -> StreamsPublic:
+    """Streams by name with their settings, label sets and counts (not archived ones,
+    unless ``include_archived``)."""
+    rows = [
+        _public(r)
+        for r in svc.repo.stream_summaries()
+        if include_archived or r["archived_at"] is None
+    ]
     return StreamsPublic(data=rows, count=len(rows))
 
 
 @router.get("/streams/{name}")
 def get_stream(name: StreamPath, svc: Services, who: SignedIn) -> StreamPublic:
+    """One stream (archived or not), its label set with the objects of each label."""
     return _one(svc, name)
 
 
@@ -61,8 +125,10 @@ async def create_stream(
     svc: Services, who: Admin, body: Annotated[StreamCreate, Depends(json_body(StreamCreate))]
 ) -> StreamPublic:
     """Create a stream with its settings. For an existing stream: 409 if it has another
-    learner, else its budget is set (so the same request twice is harmless)."""
-    await asyncio.wrap_future(svc.writer.configure(body.name, body.learner, body.budget))
+    learner, else its budget (and label set, if given) is set (so the same request twice
+    is harmless)."""
+    labels = None if body.label_set is None else _label_set(body.label_set)
+    await asyncio.wrap_future(svc.writer.configure(body.name, body.learner, body.budget, labels))
     return _one(svc, body.name)
 
 
@@ -73,7 +139,64 @@ async def update_stream(
     who: Admin,
     body: Annotated[StreamUpdate, Depends(json_body(StreamUpdate))],
 ) -> StreamPublic:
-    if name not in svc.writer.stream_names():
-        raise NotFound(f"no stream {name!r}")
-    await asyncio.wrap_future(svc.writer.configure(name, None, body.budget))
+    """Change the budget, archive or un-archive (``archived``), replace the label set."""
+    _known(svc, name)
+    labels = None if body.label_set is None else _label_set(body.label_set)
+    await asyncio.wrap_future(
+        svc.writer.configure(name, None, body.budget, labels, archived=body.archived)
+    )
     return _one(svc, name)
+
+
+@router.get("/streams/{name}/labels")
+def get_labels(name: StreamPath, svc: Services, who: SignedIn) -> LabelSetPublic:
+    """The stream's label set, with the objects of each label."""
+    return _one(svc, name).label_set
+
+
+@router.put("/streams/{name}/labels", openapi_extra=request_body(LabelSetUpdate))
+async def put_labels(
+    name: StreamPath,
+    svc: Services,
+    who: Admin,
+    body: Annotated[LabelSetUpdate, Depends(json_body(LabelSetUpdate))],
+) -> LabelSetPublic:
+    """Replace the label set. A label that objects carry cannot be left out (409: merge
+    it instead); objects whose label the new set names otherwise (an added alias, a new
+    case) are relabelled to its name, and the change pushed as ``labels.changed``."""
+    _known(svc, name)
+    await asyncio.wrap_future(svc.writer.configure(name, labels=_label_set(body)))
+    return _one(svc, name).label_set
+
+
+async def _rename(svc: Any, name: str, body: LabelRename, merge: bool, user: int) -> LabelRenamed:
+    _known(svc, name)
+    done = await asyncio.wrap_future(
+        svc.writer.rename_label(name, body.label, body.to, merge, user)
+    )
+    return LabelRenamed(changed=done["changed"], label_set=_one(svc, name).label_set)
+
+
+@router.post("/streams/{name}/labels:rename", openapi_extra=request_body(LabelRename))
+async def rename_label(
+    name: StreamPath,
+    svc: Services,
+    who: Admin,
+    body: Annotated[LabelRename, Depends(json_body(LabelRename))],
+) -> LabelRenamed:
+    """Rename ``label`` to ``to`` (key and colour kept, the old name stays as an alias);
+    every object that carries it, human, propagated or predicted, is relabelled.
+    409 if ``to`` is another label already (merge instead), 404 if ``label`` is none."""
+    return await _rename(svc, name, body, False, who.id)
+
+
+@router.post("/streams/{name}/labels:merge", openapi_extra=request_body(LabelRename))
+async def merge_label(
+    name: StreamPath,
+    svc: Services,
+    who: Admin,
+    body: Annotated[LabelRename, Depends(json_body(LabelRename))],
+) -> LabelRenamed:
+    """Merge ``label`` into the label ``to``: its objects take ``to``'s name, its name
+    and aliases become aliases of ``to``. 404 if either is not in the set."""
+    return await _rename(svc, name, body, True, who.id)
