@@ -23,6 +23,8 @@ const PRELOAD_WAIT_MS = 1500;
 const SUGGESTION_GRACE_MS = 600;
 const SWAP_LOCK_MS = 500;
 const MAX_SKIPS = 200;
+// Said when a key lands just after the card was swapped (it was meant for the one before).
+const CHANGED = "The card changed just before that key: nothing was done. Press it again for this one.";
 
 const ui = {
   stage: $("#stage"),
@@ -68,6 +70,7 @@ const S = {
   lockedUntil: 0, // keys are ignored until then (the card was just swapped)
   leaseSeq: 0,
   leasing: false, // a lease request is in flight
+  lease: null, // {id, promise}: the lease of the card shown, started when it appeared
   emptyAt: 0, // when the server last said no query is free
   answered: 0,
   noticeTimer: null,
@@ -183,10 +186,14 @@ async function lease() {
       if (!S.current) showEmpty();
       return;
     }
+    if (q) leased(q);
     if (seq !== S.leaseSeq || S.current !== shown) return;
     if (!q || S.gone.has(q.id)) {
       S.emptyAt = Date.now();
-      if (shown) showNotice(`${taken}; no other query is free.`);
+      if (shown) {
+        showNotice(`${taken} — no other query is free.`);
+        ui.outcome.append(` ${taken}: query #${shown.query.id}. No other query is free.`);
+      }
       showEmpty();
       return;
     }
@@ -196,7 +203,10 @@ async function lease() {
       if (shown) S.lockedUntil = Date.now() + SWAP_LOCK_MS;
       // The claim is newer than a card loaded earlier (the suggestion may have changed).
       show({ ...card, query: q });
-      if (shown) showNotice(`${taken}; here is the next one.`);
+      if (shown) {
+        showNotice(`${taken} — showing the next card.`);
+        ui.outcome.append(` ${taken}: query #${shown.query.id}; showing the next card.`);
+      }
     } catch (err) {
       showNotice(`Could not load query ${q.id}: ${describe(err)}`);
     }
@@ -207,20 +217,60 @@ async function lease() {
 }
 
 /**
+ * The lease of a card shown from the prefetch, asked for once, when the card appears
+ * (after the answers already sent, so that the queue includes them). An answer given
+ * on that card waits for it: a card another supervisor took is never answered here,
+ * and the key press that tried says so instead of vanishing.
+ * Resolves to {ok: true, q} or {ok: false, err}.
+ */
+function leaseOf(card) {
+  const id = card.query.id;
+  if (S.lease && S.lease.id === id) return S.lease.promise;
+  const before = [...S.inflight.values()];
+  const promise = Promise.allSettled(before)
+    .then(() => api.post(`/api/v1/queries/${id}/lease`))
+    .then(
+      (q) => ({ ok: true, q }),
+      (err) => ({ ok: false, err }),
+    );
+  S.lease = { id, promise };
+  return promise;
+}
+
+/** A card that came from a claim is leased already. */
+function leased(q) {
+  S.lease = { id: q.id, promise: Promise.resolve({ ok: true, q }) };
+}
+
+/** Another supervisor holds it, or it is no longer pending: the page cannot answer it. */
+function isTaken(err) {
+  return err instanceof ApiError && (err.status === 409 || err.status === 404);
+}
+
+/** Why a query cannot be answered here, in words (the server's text names a timestamp). */
+function takenText(err) {
+  const detail = describe(err);
+  if (err instanceof ApiError && err.status === 404) return "Gone (it no longer exists)";
+  if (/leased by another/.test(detail)) return "Taken by another supervisor";
+  if (/already answered/.test(detail)) return "Already answered by another supervisor";
+  if (/withdrawn/.test(detail)) return "Withdrawn (its center joined another cluster)";
+  return detail;
+}
+
+/**
  * Lease the query on screen. Returns null if it is ours now (or the server could not
  * say: the answer will tell), else why it cannot be answered here.
  */
 async function leaseShown(shown, seq) {
   const id = shown.query.id;
-  try {
-    const q = await api.post(`/api/v1/queries/${id}/lease`);
-    if (seq === S.leaseSeq && S.current === shown) refreshQuery(q);
-    return null;
-  } catch (err) {
-    if (err instanceof ApiError && (err.status === 409 || err.status === 404)) return describe(err);
-    showNotice(`Could not lease query ${id}: ${describe(err)}`);
+  const got = await leaseOf(shown);
+  if (got.ok) {
+    if (seq === S.leaseSeq && S.current === shown) refreshQuery(got.q);
     return null;
   }
+  if (isTaken(got.err)) return takenText(got.err);
+  showNotice(`Could not lease query ${id}: ${describe(got.err)}`);
+  return null;
 }
 
 // ----------------------------------------------------------------- showing
@@ -467,7 +517,11 @@ function advance() {
 function answer(raw) {
   const label = (raw || "").trim();
   if (!S.current) return;
-  if (Date.now() < S.lockedUntil) return; // the card just changed under the key
+  if (Date.now() < S.lockedUntil) {
+    // The card changed under the key: it was meant for the one before. Say so.
+    say(CHANGED);
+    return;
+  }
   if (!label) {
     focusInput();
     return;
@@ -478,7 +532,14 @@ function answer(raw) {
   S.gone.add(qid);
   bumpLabel(label, 1);
   const entry = { queryId: qid, objectId: card.center.id, label, done: null };
-  entry.done = api.post(`/api/v1/queries/${qid}/answer`, { label }).then(
+  // On a card shown from the prefetch, the answer waits for its lease (a round trip).
+  const lease = S.lease && S.lease.id === qid ? S.lease.promise : Promise.resolve({ ok: true });
+  entry.done = lease
+    .then((got) => {
+      if (!got.ok && isTaken(got.err)) throw got.err;
+      return api.post(`/api/v1/queries/${qid}/answer`, { label });
+    })
+    .then(
     (res) => {
       S.inflight.delete(qid);
       S.answered += 1;
@@ -502,7 +563,11 @@ function answer(raw) {
       S.undo = S.undo.filter((e) => e !== entry);
       bumpLabel(label, -1);
       setButtons();
-      showNotice(`Query #${qid} was not answered: ${describe(err)}`);
+      // The status line always ends: the label said, why it was not saved, what is shown.
+      const why = isTaken(err) ? `${takenText(err)}: query #${qid}` : `Not saved: ${describe(err)}`;
+      const here = S.current ? "showing the next card" : "looking for the next card";
+      say(`${why}. `, el("strong", { class: "label-text" }, label), ` was not saved; ${here}.`);
+      showNotice(`${why} — ${label} was not saved.`);
       throw err;
     },
   );
@@ -514,7 +579,11 @@ function answer(raw) {
 }
 
 function skip() {
-  if (!S.current || Date.now() < S.lockedUntil) return;
+  if (!S.current) return;
+  if (Date.now() < S.lockedUntil) {
+    say(CHANGED);
+    return;
+  }
   const qid = S.current.query.id;
   S.skipped.push(qid);
   say(`Skipped query #${qid}.`);
@@ -531,7 +600,8 @@ async function undo() {
   try {
     await entry.done;
   } catch {
-    return; // it never happened
+    say(`Nothing to undo: ${entry.label} was never saved.`);
+    return;
   }
   let res;
   try {
