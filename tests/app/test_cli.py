@@ -226,3 +226,34 @@ def test_the_console_script_is_installed() -> None:
     done = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True)
     assert "experiment" in done.stdout
     assert "similarity" in done.stdout
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    assert capsys.readouterr().out == f"oscl {version('oscl')}\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "usage"),
+    [
+        (["serve", "--prot", "9000"], "usage: oscl serve "),
+        (["users", "add", "bob", "--prot"], "usage: oscl users add "),
+        (["push", "data.npz", "--url", "http://x", "--bacth", "3"], "usage: oscl push "),
+    ],
+)
+def test_an_unknown_option_is_reported_with_its_commands_usage(
+    argv: list[str], usage: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(usage), err
+    command = usage.removeprefix("usage: ").strip()  # "oscl serve", "oscl users add"
+    first = next(i for i, a in enumerate(argv) if a in ("--prot", "--bacth"))
+    unknown = " ".join(argv[first:])
+    assert err.rstrip().endswith(f"{command}: error: unrecognized arguments: {unknown}")

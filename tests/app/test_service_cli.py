@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 import io
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
 from app.cli import main
 from app.main import create_app
 from tests.app.conftest import make_settings, vec
+from tests.live import REPO, free_port
 
 PASSWORD = "a long password"  # the CLI holds new accounts to the password policy
 
@@ -175,3 +183,54 @@ def test_the_data_dir_comes_from_the_environment(
     monkeypatch.setenv("OSCL_DATA_DIR", str(tmp_path / "from-env"))
     assert main(["keys", "add", "arm"]) == 0
     assert (tmp_path / "from-env" / "oscl.db").exists()
+
+
+def _serve(data_dir: Path, port: int) -> subprocess.Popen[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("OSCL_")}
+    env |= {"OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING"}
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port)]
+    return subprocess.Popen(
+        [*cmd, "--data-dir", str(data_dir)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_serve_on_a_busy_port_says_so_before_touching_the_store(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = _serve(tmp_path / "store", port)
+        _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert err == f"oscl: error: cannot serve: 127.0.0.1:{port} is in use\n"
+    assert not (tmp_path / "store").exists(), "nothing was created, migrated or loaded"
+
+
+def test_sigterm_stops_the_server_with_a_line_that_says_so(tmp_path: Path) -> None:
+    port = free_port()
+    proc = _serve(tmp_path / "store", port)
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            assert proc.poll() is None, proc.communicate()[1]
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, "the server did not start"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = err.splitlines()
+    assert lines[0].startswith(f"oscl serving on http://127.0.0.1:{port} ")
+    assert lines[-2:] == ["oscl: SIGTERM received, shutting down", "oscl: stopped"]
