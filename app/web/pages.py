@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import os
 import re
+import statistics
+from datetime import UTC
 from typing import Annotated, Any
 from urllib.parse import quote
 
@@ -44,7 +46,13 @@ templates = Jinja2Templates(directory=TEMPLATES)
 _versions: dict[str, str] = {}
 PAGE_ROLES = ("supervisor", "admin")
 SORTS = {"size": "largest first", "pending": "most unlabelled first", "recent": "recently grown"}
-SOURCES = {"human": "labelled by a human", "pending": "waiting for an answer"}
+# A center's own label source: a human answer, the default learner's prediction, or
+# none yet (the service's learners give satellites, not centers, propagated labels).
+SOURCES = {
+    "human": "labelled by a human",
+    "predicted": "predicted by the learner",
+    "pending": "waiting for an answer",
+}
 CLUSTERS_PER_PAGE = 50
 MEMBERS_PER_PAGE = 100
 # The last page whose offset is still a 64-bit integer (the stores' OFFSET).
@@ -70,6 +78,38 @@ def _iso(t: Any) -> str:
 
 
 templates.env.filters["iso"] = _iso
+
+
+def _when(t: Any) -> str:
+    """A time for people, to the second, in UTC: ``17 Dec 2026, 12:04:31 UTC``.
+
+    The pages' scripts rewrite it in the reader's own time zone (``localTimes`` in
+    ``static/js/dom.js``); this is what a page shows before that, or without scripts.
+    """
+    if t is None:
+        return ""
+    u = aware(t).astimezone(UTC)  # type: ignore[union-attr]
+    return f"{u.day} {u:%b %Y, %H:%M:%S} UTC"
+
+
+templates.env.filters["when"] = _when
+
+# A satellite less similar to its center than FAR_RATIO x the cluster's median is "far"
+# (the label card's rule, app.api.routes.views.FAR_RATIO); "close" is at least the median.
+FAR_RATIO = 0.5
+
+
+def closeness(similarity: float | None, median: float | None) -> str | None:
+    """A satellite's similarity to its center in words, against its cluster's median.
+
+    >>> [closeness(s, 0.02) for s in (0.03, 0.02, 0.015, 0.0099, None)]
+    ['close', 'close', 'farther than most', 'far', None]
+    """
+    if similarity is None or median is None:
+        return None
+    if similarity >= median:
+        return "close"
+    return "far" if similarity < FAR_RATIO * median else "farther than most"
 
 
 def _safe_next(target: str | None) -> str:
@@ -345,6 +385,9 @@ def cluster_page(request: Request, center_id: int) -> Response:
     satellites = satellites[:MEMBERS_PER_PAGE]
     counts = svc.repo.cluster_counts(center_id)
     sims = dict(svc.repo.satellites_by_similarity(center_id))
+    similarity = {k: (1.0 / v if v else None) for k, v in sims.items()}
+    known = sorted(x for x in similarity.values() if x is not None)
+    median = statistics.median(known) if known else None
     data = {
         "center": center_id,
         "has_more": has_more,
@@ -357,7 +400,9 @@ def cluster_page(request: Request, center_id: int) -> Response:
         center=row,
         views=object_views(center_id, row["kind"], media),
         satellites=satellites,
-        similarity={k: (1.0 / v if v else None) for k, v in sims.items()},
+        similarity=similarity,
+        median_similarity=median,
+        closeness=closeness,
         counts=counts,
         size=sum(counts.values()),
         history=svc.repo.answers_of(center_id),

@@ -2,7 +2,7 @@
 
 import { api, describe } from "./api.js";
 import { live } from "./common.js";
-import { $, $$, clear, el, isUnsure, labelText, plural, sourceBadge, throttle } from "./dom.js";
+import { $, $$, clear, el, isUnsure, labelText, localTimes, plural, sourceBadge, throttle } from "./dom.js";
 
 const data = JSON.parse($("#page-data").textContent);
 const center = data.center;
@@ -220,4 +220,5 @@ live.on("cluster.changed", (e) => {
 });
 
 $$(".member").forEach((li) => li.classList.remove("changed"));
+localTimes();
 loadLabels();

@@ -147,3 +147,15 @@ export function coalesce(fn, ms) {
   }
   return schedule;
 }
+
+// <time datetime data-local> elements in the reader's own time zone, to the second
+// ("17 Dec 2026, 13:04:31"); the UTC instant stays in the title.
+export function localTimes(root = document) {
+  const fmt = new Intl.DateTimeFormat(undefined, { dateStyle: "medium", timeStyle: "medium" });
+  for (const t of $$("time[datetime][data-local]", root)) {
+    const at = new Date(t.dateTime);
+    if (Number.isNaN(at.getTime())) continue;
+    t.title = at.toISOString().replace(/\.\d+Z$/, "Z");
+    t.textContent = fmt.format(at);
+  }
+}
