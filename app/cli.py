@@ -2,7 +2,8 @@
 
 Research: ``experiment``, ``similarity``, ``features``, ``learn-dictionaries``.
 Service: ``serve`` (the labelling service), ``push`` (stream a dataset to it as a
-robot would), ``users`` and ``keys`` (accounts and robot keys, straight in the store).
+robot would), ``export`` and ``import`` (a stream's labels out and in, over HTTP too),
+``users`` and ``keys`` (accounts and robot keys, straight in the store).
 """
 
 from __future__ import annotations
@@ -613,6 +614,10 @@ def _add_service_commands(sub: Any) -> None:
     p = sub.add_parser("push", help="stream a dataset folder to a running server")
     add_push_arguments(p)
     p.set_defaults(func=run_push)
+
+    from app.transfer import add_transfer_commands
+
+    add_transfer_commands(sub)
 
     users = sub.add_parser("users", help="supervisor accounts").add_subparsers(
         dest="users_command", required=True, metavar="ACTION"

@@ -411,13 +411,23 @@ def cluster_page(request: Request, center_id: int) -> Response:
 
 
 @router.get("/dashboard")
-def dashboard_page(request: Request) -> Response:
-    """How the stream and the labelling go: rates, queue, label sources, quality."""
+def dashboard_page(request: Request, stream: str = "") -> Response:
+    """How the stream and the labelling go: rates, queue, label sources, quality; of
+    every stream, or of ``?stream=`` only (an unknown name shows them all)."""
     who = _guard(request)
     if isinstance(who, Response):
         return who
     svc = get_services(request)
-    return _page(request, "dashboard.html", who, stats=svc.repo.stats())
+    streams = [s["name"] for s in svc.repo.streams()]
+    chosen = stream if stream in streams else None
+    return _page(
+        request,
+        "dashboard.html",
+        who,
+        stats=svc.repo.stats(chosen),
+        streams=streams,
+        stream=chosen or "",
+    )
 
 
 @router.get("/admin")

@@ -129,14 +129,25 @@ function render(t, stats) {
   $("#updated").textContent = `Updated ${when.toLocaleTimeString()} · buckets of ${bucketText}`;
 }
 
+// ?stream= shows one stream's counts and plots (its live connection listens to it only).
+const stream = document.body.dataset.stream || "";
+const only = stream ? `?stream=${encodeURIComponent(stream)}` : "";
+
 async function refresh() {
   try {
-    const [t, stats] = await Promise.all([api.get("/api/v1/metrics/timeline"), api.get("/api/v1/stats")]);
+    const [t, stats] = await Promise.all([
+      api.get(`/api/v1/metrics/timeline${only}`),
+      api.get(`/api/v1/stats${only}`),
+    ]);
     render(t, stats);
   } catch (err) {
     $("#updated").textContent = `Could not update: ${err.message || err}`;
   }
 }
+
+// Choosing a stream shows it at once (the button is there for keyboards without scripts).
+const select = $("#stream-select");
+if (select) select.addEventListener("change", () => select.form.submit());
 
 const soon = throttle(refresh, 2000);
 live.on("event", soon);

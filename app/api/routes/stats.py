@@ -7,6 +7,7 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
+from ...errors import NotFound
 from ...services.labelset import LabelSet
 from ..deps import Services, SignedIn, StreamFilter
 from ..schemas import StatsPublic
@@ -45,10 +46,16 @@ async def healthz(svc: Services) -> JSONResponse:
 
 
 @router.get("/api/v1/stats")
-def stats(svc: Services, who: SignedIn) -> StatsPublic:
-    """Objects, clusters, queries asked/answered/pending/withdrawn, labels by source."""
+def stats(svc: Services, who: SignedIn, stream: StreamFilter = None) -> StatsPublic:
+    """Objects, clusters, queries asked/answered/pending/withdrawn, labels by source:
+    of every stream, or of ``stream`` only (404 for a stream that does not exist;
+    ``last_event_id`` is then that stream's newest event)."""
+    if stream is not None and stream not in svc.writer.stream_names():
+        raise NotFound(f"no stream {stream!r}")
     return StatsPublic(
-        **svc.repo.stats(), writer_backlog=svc.writer.backlog, websocket_clients=svc.hub.clients
+        **svc.repo.stats(stream),
+        writer_backlog=svc.writer.backlog,
+        websocket_clients=svc.hub.clients,
     )
 
 

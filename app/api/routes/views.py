@@ -367,7 +367,9 @@ def get_cluster(
 
 
 @router.get("/metrics/timeline")
-def timeline(request: Request, svc: Services, who: SignedIn) -> dict[str, Any]:
+def timeline(
+    request: Request, svc: Services, who: SignedIn, stream: StreamFilter = None
+) -> dict[str, Any]:
     """The history per time bucket, replayed from the event log (cached by last event id).
 
     Each bucket has the objects posted (and per minute), queries asked, answered,
@@ -377,10 +379,16 @@ def timeline(request: Request, svc: Services, who: SignedIn) -> dict[str, Any]:
     ``v_measure`` (clusters against truths). Beside the buckets: ``answers`` (human
     answers given so far) and ``by_answers``, the accuracy against them
     (``[{answers, accuracy}]``, one point per answer count, at most 300).
+    ``?stream=`` replays that stream's events only (each stream's timeline is kept).
     """
-    tl: Timeline = _app_state(request, "oscl_timeline", Timeline)
+    if stream is not None and stream not in svc.writer.stream_names():
+        raise NotFound(f"no stream {stream!r}")
+    timelines: dict[str | None, Timeline] = _app_state(request, "oscl_timelines", dict)
+    with _state_lock:
+        tl = timelines.setdefault(stream, Timeline())
     with tl.lock:
         tl.advance(
-            lambda after, limit: svc.repo.events_after(after, limit), svc.repo.ground_truths_between
+            lambda after, limit: svc.repo.events_after(after, limit, stream),
+            svc.repo.ground_truths_between,
         )
         return tl.series()
