@@ -417,3 +417,19 @@ class KeyPublic(BaseModel):
 
 class KeyCreated(KeyPublic):
     key: str = Field(description="shown once; only its hash is stored")
+
+
+class ObjectLabel(_Strict):
+    object_id: int = Field(ge=-(2**63), le=2**63 - 1)
+    label: LabelText
+
+
+class LabelsCreate(_Strict):
+    """Human labels for several objects at once (split a mixed cluster): all or none."""
+
+    labels: list[ObjectLabel] = Field(min_length=1, max_length=500)
+
+
+class LabelsPublic(BaseModel):
+    objects: list[dict[str, object]] = Field(description="each object as it is now, in order")
+    changed: int = Field(description="how many objects' labels changed, in all")

@@ -807,6 +807,82 @@ class Repository:
             ).all()
         return [(int(r[0]), None if r[1] is None else float(r[1])) for r in rows]
 
+    def media_sizes(self, ids: Sequence[int], name: str) -> dict[int, int]:
+        """Bytes of each object's ``name`` media, without reading it (a cloud's size)."""
+        m = media_t
+        out: dict[int, int] = {}
+        with self.engine.connect() as conn:
+            for i in range(0, len(ids), 500):
+                rows = conn.execute(
+                    select(m.c.object_id, func.length(m.c.data)).where(
+                        m.c.object_id.in_([int(x) for x in ids[i : i + 500]]), m.c.name == name
+                    )
+                ).all()
+                out.update((int(r[0]), int(r[1] or 0)) for r in rows)
+        return out
+
+    def typical_delta(self, stream: str) -> float | None:
+        """The median stored δ of a stream's satellites (None before any satellite)."""
+        o, s = objects_t, streams_t
+        base = (
+            select(o.c.stored_delta)
+            .join(s, s.c.id == o.c.stream_id)
+            .where(s.c.name == stream, o.c.role != 1, o.c.stored_delta.is_not(None))
+        )
+        with self.engine.connect() as conn:
+            n = int(conn.execute(select(func.count()).select_from(base.subquery())).scalar() or 0)
+            if n == 0:
+                return None
+            mid = conn.execute(base.order_by(o.c.stored_delta).offset(n // 2).limit(1)).scalar()
+        return None if mid is None else float(mid)
+
+    def answers_by_user(
+        self, user_id: int, limit: int, stream: str | None = None
+    ) -> list[dict[str, Any]]:
+        """A user's answers and relabels, newest first, with each object's label now and
+        the latest human action on it (``latest_action``, ``latest_id``: was it undone or
+        changed since?)."""
+        a, o, s = answers_t, objects_t, streams_t
+        latest = (
+            select(a.c.object_id, func.max(a.c.id).label("latest_id"))
+            .group_by(a.c.object_id)
+            .subquery()
+        )
+        stmt = (
+            select(
+                a.c.id,
+                a.c.object_id,
+                a.c.query_id,
+                a.c.action,
+                a.c.label,
+                a.c.created_at,
+                o.c.kind,
+                o.c.label.label("current_label"),
+                o.c.label_source.label("current_source"),
+                s.c.name.label("stream"),
+                latest.c.latest_id,
+            )
+            .join(o, o.c.id == a.c.object_id)
+            .join(s, s.c.id == o.c.stream_id)
+            .join(latest, latest.c.object_id == a.c.object_id)
+            .where(a.c.user_id == user_id, a.c.action.in_(("answer", "relabel")))
+            .order_by(a.c.id.desc())
+            .limit(limit)
+        )
+        if stream is not None:
+            stmt = stmt.where(s.c.name == stream)
+        with self.engine.connect() as conn:
+            rows = [dict(r) for r in conn.execute(stmt).mappings()]
+            later = {int(r["latest_id"]) for r in rows if r["latest_id"] != r["id"]}
+            actions = {}
+            if later:
+                actions = dict(
+                    conn.execute(select(a.c.id, a.c.action).where(a.c.id.in_(later))).all()
+                )
+        for r in rows:
+            r["latest_action"] = actions.get(r["latest_id"], r["action"])
+        return rows
+
     def objects_by_id(self, ids: Sequence[int]) -> list[dict[str, Any]]:
         """Several objects as :meth:`get_object` returns them, in id order."""
         with self.engine.connect() as conn:

@@ -37,6 +37,8 @@ from ..deps import (
 from ..schemas import (
     LabelCreate,
     LabelPublic,
+    LabelsCreate,
+    LabelsPublic,
     ObjectBatchCreate,
     ObjectCreate,
     ObjectPublic,
@@ -283,6 +285,25 @@ async def create_objects(request: Request, svc: Services, robot: Robot) -> Objec
         for r, it, o in zip(recs, items, body.objects, strict=True)
     ]
     return ObjectsPublic(data=data, count=len(data))
+
+
+@router.post("/labels", openapi_extra=request_body(LabelsCreate))
+async def relabel_many(
+    svc: Services,
+    who: Supervisor,
+    body: Annotated[LabelsCreate, Depends(json_body(LabelsCreate))],
+) -> LabelsPublic:
+    """Human labels for several objects in one action, all or none (one writer command):
+    how a supervisor splits a mixed cluster. Each is what ``POST /objects/{id}/label``
+    does; 404 names a missing object, 409 a center another supervisor holds."""
+    seen: set[int] = set()
+    for item in body.labels:
+        if item.object_id in seen:
+            raise InvalidInputError(f"object {item.object_id} is listed twice")
+        seen.add(item.object_id)
+    pairs = [(item.object_id, item.label) for item in body.labels]
+    result = await asyncio.wrap_future(svc.writer.label_many(pairs, who.id))
+    return LabelsPublic(**result)
 
 
 @router.get("")
