@@ -506,18 +506,17 @@ def _cmd_users_add(args: argparse.Namespace) -> int:
     import re
 
     from app.api.schemas import NAME_PATTERN
-    from app.security import password_problem
+    from oscl_core.exceptions import InvalidInputError
 
     if not re.fullmatch(NAME_PATTERN, args.name):
         print("oscl: error: a user name has only letters, digits and . _ @ -", file=sys.stderr)
         return 2
     password = sys.stdin.readline().rstrip("\r\n")
-    problem = password_problem(password, args.name)
-    if problem is not None and not args.allow_short:
-        print(f"oscl: error: {problem}", file=sys.stderr)
-        return 2
     try:
         user_id = _auth_service(args).add_user(args.name, args.role, password)
+    except InvalidInputError as exc:  # the password policy (AuthService.add_user)
+        print(f"oscl: error: {exc}", file=sys.stderr)
+        return 2
     except ServiceError as exc:
         print(f"oscl: error: {exc}", file=sys.stderr)
         return 1
@@ -626,7 +625,6 @@ def _add_service_commands(sub: Any) -> None:
     p.add_argument("name")
     p.add_argument("--role", choices=("admin", "supervisor"), default="supervisor")
     p.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
-    p.add_argument("--allow-short", action="store_true", help=argparse.SUPPRESS)
     data_dir(p)
     p.set_defaults(func=_cmd_users_add)
     p = users.add_parser("list", help="list accounts")

@@ -24,6 +24,8 @@ from typing import Literal
 
 from starlette.concurrency import run_in_threadpool
 
+from oscl_core.exceptions import InvalidInputError
+
 from ..db.repository import Repository, aware, utcnow
 from ..errors import AuthError, Conflict, Unavailable
 from ..security import (
@@ -32,6 +34,7 @@ from ..security import (
     hash_password,
     new_api_key,
     new_token,
+    password_problem,
     verify_password,
 )
 from ..settings import Settings
@@ -131,10 +134,13 @@ class AuthService:
 
     # --------------------------------------------------------- accounts
     def add_user(self, name: str, role: str, password: str) -> int:
+        """Create an account; the password policy (:func:`~app.security.password_problem`)
+        is held here, for the API, the command line and every other caller alike."""
         if role not in USER_ROLES:
             raise Conflict(f"role must be one of {', '.join(USER_ROLES)}, not {role!r}")
-        if not password:
-            raise AuthError("the password is empty")
+        problem = password_problem(password, name)
+        if problem is not None:
+            raise InvalidInputError(problem)
         return self.repo.add_user(name, role, hash_password(password))
 
     def add_key(self, name: str, key: str | None = None) -> tuple[int, str]:
@@ -145,7 +151,8 @@ class AuthService:
     def ensure_dev(self) -> None:
         """Dev mode only: the account dev/dev (admin) and the robot key 'oscl-dev-key'."""
         if self.repo.user_by_name(DEV_USER) is None:
-            self.add_user(DEV_USER, "admin", DEV_PASSWORD)
+            # The one account outside the password policy: documented, and --dev only.
+            self.repo.add_user(DEV_USER, "admin", hash_password(DEV_PASSWORD))
         if self.repo.key_by_hash(digest(DEV_KEY)) is None:
             self.add_key("dev", DEV_KEY)
 

@@ -305,7 +305,7 @@ class Writer:
         archived: bool | None = None,
     ) -> Future[dict[str, Any]]:
         """Create a stream with its own learner, budget and label set, or change a
-        stream's budget, label set (:meth:`set_labels`) or archived state."""
+        stream's budget, label set or archived state."""
         return self.submit(
             "configure",
             stream=stream,

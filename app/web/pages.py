@@ -1,10 +1,10 @@
-"""The page routes: sign-in, labelling, clusters, dashboard, admin.
+"""The page routes: sign-in, labelling, clusters, dashboard, streams, admin.
 
 Pages are server-rendered shells (Jinja2, autoescaped); the scripts in ``static/js``
 then talk to the REST API and the WebSocket with the session cookie (and the CSRF
 token from the ``oscl_csrf`` cookie on unsafe requests). A page request without a
 valid session is redirected to ``/login?next=<page>``; pages need the role
-``supervisor`` or ``admin``, and ``/admin`` needs ``admin``.
+``supervisor`` or ``admin``, and ``/admin`` and ``/streams`` need ``admin``.
 """
 
 from __future__ import annotations
@@ -428,6 +428,20 @@ def dashboard_page(request: Request, stream: str = "") -> Response:
         streams=streams,
         stream=chosen or "",
     )
+
+
+@router.get("/streams")
+def streams_page(request: Request, stream: str = "") -> Response:
+    """Streams and their label sets (admins only): create, archive, edit, rename, merge."""
+    who = _guard(request, "admin")
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    names = {r["name"] for r in svc.repo.streams()}
+    # (Not ``stream`` in the context: the base template would make the page's live
+    # connection listen to that stream only, and this page lists them all.)
+    page_data = {"selected": stream if stream in names else None}
+    return _page(request, "streams.html", who, page_data=page_data)
 
 
 @router.get("/admin")

@@ -36,7 +36,7 @@ from app.main import create_app
 from app.services.writer import Writer
 from app.settings import Settings
 
-PASSWORD = "password1"
+PASSWORD = "fixture password 1"  # the policy: 12 characters or more
 DIM = 4
 
 # Well separated cluster means (L1 distance ≥ 40 between any two). Exact

@@ -28,7 +28,7 @@ from app.cli import main
 from app.db.repository import tokens_t
 from app.errors import AuthError, PayloadTooLarge
 from app.services import auth as auth_module
-from app.services.auth import TooManyAttempts
+from app.services.auth import DEV_PASSWORD, DEV_USER, TooManyAttempts
 from oscl_core.exceptions import InvalidInputError
 from tests.app.conftest import PASSWORD, Service, ServiceFactory, make_settings, vec
 
@@ -304,7 +304,7 @@ def test_password_checks_beyond_the_slots_are_a_fast_503(
     with ThreadPoolExecutor(2) as pool:
         busy = [pool.submit(svc.state.auth.login, f"n{i}", "x", "bearer") for i in range(2)]
         deadline = time.monotonic() + 5
-        while svc.state.auth._checks._value and time.monotonic() < deadline:  # type: ignore[attr-defined]
+        while svc.state.auth._checks._value and time.monotonic() < deadline:
             time.sleep(0.01)
         r = svc.client.post("/api/v1/auth/token", data={"username": "sup1", "password": PASSWORD})
         assert r.status_code == 503, r.text
@@ -516,6 +516,34 @@ def test_the_password_policy(svc: Service, password: str, needle: str | None) ->
     assert r.status_code == 422, r.text
     assert r.json()["detail"][0]["loc"] == ["body", "password"]
     assert needle in json.dumps(r.json()["detail"])
+
+
+@pytest.mark.parametrize(
+    ("password", "needle"),
+    [
+        ("password1", "at least 12"),
+        (" " * 14, "whitespace"),
+        ("x" * 14, "repeated"),
+        ("Carol-Account", "name"),
+        ("a long pass\x07word", "control"),
+    ],
+)
+def test_the_service_layer_holds_every_new_password_to_the_policy(
+    svc: Service, password: str, needle: str
+) -> None:
+    # Whoever calls it (the API, the CLI, a script): the same policy, nothing stored.
+    with pytest.raises(InvalidInputError, match=needle):
+        svc.state.auth.add_user("carol-account", "supervisor", password)
+    assert svc.state.repo.user_by_name("carol-account") is None
+
+
+def test_only_the_dev_account_is_outside_the_password_policy(
+    make_service: ServiceFactory,
+) -> None:
+    svc = make_service(dev=True)
+    r = svc.client.post("/api/v1/auth/token", data={"username": DEV_USER, "password": DEV_PASSWORD})
+    assert r.status_code == 200, r.text
+    assert len(DEV_PASSWORD) < 12
 
 
 def test_an_admin_cannot_disable_themself_nor_the_last_admin(svc: Service) -> None:
