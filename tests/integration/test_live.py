@@ -385,7 +385,8 @@ def writes_refused(live: Live, server: LiveServer) -> Iterator[None]:
     """The store refuses every new event row (so every insert and answer), until exit.
 
     A trigger, added from outside the server: its next group commit fails as on a
-    full disk, and the writer must rebuild its learners from the store.
+    full disk, and the writer must rebuild its learners from the store. (Not a
+    constraint, which refuses one command's values: that command alone would fail.)
     """
     url = server.env.get("OSCL_DATABASE_URL")
     if url is None:
@@ -393,7 +394,7 @@ def writes_refused(live: Live, server: LiveServer) -> Iterator[None]:
         try:
             db.execute(
                 "CREATE TRIGGER refuse BEFORE INSERT ON events "
-                "BEGIN SELECT RAISE(ABORT, 'refused by the test'); END"
+                "BEGIN INSERT INTO refused_by_the_test VALUES (1); END"
             )
             yield
             db.execute("DROP TRIGGER refuse")
