@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import io
+from typing import Any
 
 import numpy as np
 
 from tests.app.conftest import MEANS, Service, ServiceFactory, b64, rgbd_crop, vec
 
 
-def _cluster(svc: Service, robot: dict[str, str]) -> list[dict[str, object]]:
+def _cluster(svc: Service, robot: dict[str, str]) -> list[dict[str, Any]]:
     """Five objects near mean A (ω = 2): the fourth becomes a center with the third and
     the fifth as satellites, the fifth 50 times less similar than the third."""
     return [
@@ -143,7 +144,8 @@ def test_split_is_all_or_none_and_refuses_bad_lists(
     r = svc.client.post("/api/v1/objects/labels", json=twice, headers=sup)
     assert r.status_code == 422
     assert "listed twice" in r.json()["detail"]
-    for body in ({"labels": []}, {"labels": [{"object_id": sat, "label": ""}]}, {}):
+    bad: list[dict[str, Any]] = [{"labels": []}, {"labels": [{"object_id": sat, "label": ""}]}, {}]
+    for body in bad:
         assert svc.client.post("/api/v1/objects/labels", json=body, headers=sup).status_code == 422
 
 
