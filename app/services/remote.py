@@ -205,7 +205,13 @@ class RemoteFeatureService:
     def _run(self) -> None:
         asyncio.set_event_loop(self._loop)
         self._loop.create_task(self._housekeeping())
+        self._loop.create_task(self._connect_early())
         self._loop.run_forever()
+
+    async def _connect_early(self) -> None:
+        """Connect at start-up, so the first post does not wait for it (a failure waits)."""
+        with contextlib.suppress(Unavailable):
+            await self._connect()
 
     async def _connect(self) -> tuple[AbstractChannel, AbstractQueue]:
         async with self._connecting:

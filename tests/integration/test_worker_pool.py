@@ -1,0 +1,579 @@
+"""Feature extraction on the RabbitMQ worker pool, over real HTTP and a real broker.
+
+Live ``oscl serve`` processes with ``OSCL_BROKER_URL`` and ``oscl worker`` processes
+share a queue of their own (a fresh name per test) on the RabbitMQ at
+``127.0.0.1:5672`` (guest/guest). Without a reachable RabbitMQ these tests are
+skipped, unless ``OSCL_REQUIRE_RABBITMQ=1`` (CI), where they fail.
+
+* Two workers turn the robots' RGB-D PNGs and point clouds into exactly the offline
+  features (the equality of ``test_raw_input.py``), one set of dictionaries loaded
+  once per worker, and a replaced dictionaries file is used without a restart.
+* A robot's posts are inserted in the order they arrived, whatever order the
+  workers finish them in.
+* A worker SIGKILLed mid-job: the job is delivered again and the object
+  acknowledged (and stored) exactly once.
+* The broker unreachable: posts get 503 (the one waiting too) and nothing that was
+  acknowledged is lost; once it is back, posts are taken again. A full queue: 503
+  with ``Retry-After``.
+* A crafted point cloud that runs past the job time limit on two deliveries ends as
+  a 422 for that object, and the worker serves the next one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from oscl_core.features import FeatureExtractor
+from oscl_core.hmp import HMPDictionaries
+
+from .conftest import REPO, Backend, Live, LiveServer
+from .support import OBJECTS, ok
+from .test_raw_input import (  # noqa: F401 - the module's dictionaries fixture
+    _lidar_objects,
+    _reference,
+    _rgbd_objects,
+    dictionaries,
+)
+
+pytestmark = pytest.mark.slow
+
+BROKER = "amqp://guest:guest@127.0.0.1:5672/"
+WAIT_S = 120.0
+
+
+# ------------------------------------------------------------------ the broker
+def _rabbitmq_unreachable() -> str | None:
+    import aio_pika
+
+    async def probe() -> None:
+        connection = await aio_pika.connect(BROKER, timeout=5)
+        await connection.close()
+
+    try:
+        asyncio.run(probe())
+    except Exception as exc:
+        return (
+            f"RabbitMQ at 127.0.0.1:5672 (guest/guest) is unreachable: {type(exc).__name__}: {exc}"
+        )
+    return None
+
+
+@pytest.fixture(scope="module")
+def rabbitmq() -> str:
+    reason = _rabbitmq_unreachable()
+    if reason is not None:
+        if os.environ.get("OSCL_REQUIRE_RABBITMQ") == "1":
+            pytest.fail(f"OSCL_REQUIRE_RABBITMQ=1 but {reason}")
+        pytest.skip(reason)
+    return BROKER
+
+
+def _queue_depths(name: str) -> tuple[int, int]:
+    """(ready jobs in the queue, in its dead-letter queue); (0, 0) before they exist."""
+    import aio_pika
+
+    async def depths() -> tuple[int, int]:
+        connection = await aio_pika.connect(BROKER, timeout=5)
+        try:
+            channel = await connection.channel()
+            q = await channel.declare_queue(name, passive=True)
+            d = await channel.declare_queue(f"{name}.dead", passive=True)
+            return (
+                int(q.declaration_result.message_count or 0),
+                int(d.declaration_result.message_count or 0),
+            )
+        finally:
+            await connection.close()
+
+    try:
+        return asyncio.run(depths())
+    except aio_pika.exceptions.ChannelNotFoundEntity:
+        return 0, 0
+
+
+def _delete_queues(name: str) -> None:
+    import aio_pika
+
+    async def delete() -> None:
+        connection = await aio_pika.connect(BROKER, timeout=5)
+        try:
+            channel = await connection.channel()
+            for q in (name, f"{name}.dead"):
+                await channel.queue_delete(q)
+        finally:
+            await connection.close()
+
+    with contextlib.suppress(Exception):
+        asyncio.run(delete())
+
+
+@pytest.fixture
+def queue(rabbitmq: str) -> Iterator[str]:
+    name = f"oscl.test.{secrets.token_hex(6)}"
+    yield name
+    _delete_queues(name)
+
+
+# ------------------------------------------------------------------ workers
+class Worker:
+    """One ``oscl worker`` subprocess (its own process group) logging to a file."""
+
+    def __init__(self, log: Path, env: dict[str, str]) -> None:
+        self.log = log
+        with log.open("wb") as fh:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "app.cli", "worker"],
+                cwd=REPO,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.wait_for("worker ready")
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+    def count(self, needle: str) -> int:
+        return self.text().count(needle)
+
+    def wait_for(self, needle: str, times: int = 1, timeout: float = WAIT_S) -> None:
+        deadline = time.monotonic() + timeout
+        while self.count(needle) < times:
+            if self.proc.poll() is not None:
+                raise AssertionError(
+                    f"oscl worker exited with {self.proc.returncode}:\n{self.text()}"
+                )
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the worker never logged {needle!r} x{times}:\n{self.text()}")
+            time.sleep(0.05)
+
+    def kill9(self) -> None:
+        """SIGKILL the worker and its extraction process, no goodbye to the broker."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(30)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.kill9()
+
+
+class Pool:
+    """A test's workers on its queue; all SIGKILLed at teardown."""
+
+    def __init__(self, root: Path, queue: str, **settings: str) -> None:
+        self.root = root
+        base = {k: v for k, v in os.environ.items() if not k.startswith("OSCL_")}
+        self.env = {
+            **base,
+            "OSCL_BROKER_URL": BROKER,
+            "OSCL_BROKER_QUEUE": queue,
+            "OSCL_LOG_FORMAT": "text",
+            "OSCL_LOG_LEVEL": "INFO",
+            **{f"OSCL_{k.upper()}": v for k, v in settings.items()},
+        }
+        self.workers: list[Worker] = []
+
+    def start(self) -> Worker:
+        w = Worker(self.root / f"worker-{len(self.workers) + 1}.log", self.env)
+        self.workers.append(w)
+        return w
+
+    def close(self) -> None:
+        for w in self.workers:
+            w.close()
+
+
+@pytest.fixture
+def pool(tmp_path: Path, queue: str) -> Iterator[Callable[..., Pool]]:
+    made: list[Pool] = []
+
+    def make(**settings: str) -> Pool:
+        p = Pool(tmp_path, queue, **settings)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.close()
+
+
+@pytest.fixture
+def live(tmp_path: Path) -> Iterator[Live]:
+    holder = Live(Backend("sqlite"), tmp_path)
+    try:
+        yield holder
+    finally:
+        for s in holder.servers:
+            s.close()
+
+
+def _server(live: Live, queue: str, path: Path, **settings: str) -> LiveServer:
+    base = {"broker_url": BROKER, "broker_queue": queue, "dictionaries": str(path)}
+    return live.server(sqlite=True, **{**base, **settings})
+
+
+# --------------------------------------------------------------- the inputs
+def _sphere(n: int, seed: int = 5) -> np.ndarray:
+    """``n`` points all around the sensor: a range image of the whole sphere (slow)."""
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return (v * rng.uniform(2.0, 30.0, (n, 1))).astype(np.float32)
+
+
+def _cloud_doc(points: np.ndarray, stream: str, ref: str) -> dict[str, Any]:
+    raw = np.ascontiguousarray(points, dtype="<f4").tobytes()
+    return {
+        "points_f32": base64.b64encode(raw).decode(),
+        "point_fields": points.shape[1],
+        "stream": stream,
+        "source_ref": ref,
+    }
+
+
+def _post_later(
+    server: LiveServer, key: str, doc: dict[str, Any], done: dict[str, Any]
+) -> threading.Thread:
+    def post() -> None:
+        with httpx.Client(base_url=server.url, headers={"X-API-Key": key}, timeout=WAIT_S) as c:
+            try:
+                r = c.post(OBJECTS, json=doc)
+                done["status"], done["body"] = r.status_code, r.json()
+            except httpx.HTTPError as exc:
+                done["error"] = exc
+            done["at"] = time.monotonic()
+
+    t = threading.Thread(target=post)
+    t.start()
+    return t
+
+
+def _objects(server: LiveServer, key: str, stream: str) -> list[dict[str, Any]]:
+    with server.robot(key) as c:
+        data: list[dict[str, Any]] = ok(c.get(OBJECTS, params={"stream": stream, "limit": 500}))[
+            "data"
+        ]
+        return data
+
+
+# -------------------------------------------------------------------- tests
+def test_two_workers_cluster_raw_input_as_the_offline_features(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811 - the fixture imported above
+    tmp_path: Path,
+) -> None:
+    # A copy the test replaces later (the fixture's file is the module's).
+    dict_path = tmp_path / "dictionaries.npz"
+    shutil.copy(dictionaries, dict_path)
+    workers = pool()
+    a, b = workers.start(), workers.start()
+    server = _server(live, queue, dict_path)
+    key = server.add_key("robot")
+    server.start()
+    lidar, rgbd = _lidar_objects(), _rgbd_objects()
+    acked: dict[str, list[dict[str, Any]]] = {"lidar": [], "rgbd": []}
+    with server.robot(key) as robot:
+        for doc, _ in lidar:
+            acked["lidar"].append(ok(robot.post(OBJECTS, json=doc), 201))
+        # RGB-D in batches of 4: the two workers finish a batch's jobs in any order.
+        docs = [doc for doc, _ in rgbd]
+        for i in range(0, len(docs), 4):
+            body = ok(robot.post(f"{OBJECTS}/batch", json={"objects": docs[i : i + 4]}), 201)
+            acked["rgbd"].extend(body["data"])
+        listed = {
+            name: ok(robot.get(OBJECTS, params={"stream": name, "limit": 500}))["data"]
+            for name in acked
+        }
+
+    fx = FeatureExtractor(HMPDictionaries.load(dict_path))
+    with threadpool_limits(1):
+        offline = {
+            "lidar": [fx.lidar(points) for _, points in lidar],
+            "rgbd": [fx.rgbd(*crop) for _, crop in rgbd],
+        }
+    for name, acks in acked.items():
+        assert [a["vertex"] for a in acks] == list(range(len(acks)))
+        vertex_of = {a["id"]: a["vertex"] for a in acks}
+        after, final = _reference(offline[name])
+        got = [(a["role"], vertex_of[a["cluster"]]) for a in acks]
+        assert got == after, f"stream {name}: the pool clustered other features"
+        by_vertex = sorted(listed[name], key=lambda o: o["vertex"])
+        assert [vertex_of[o["cluster"]] for o in by_vertex] == final
+    # Both workers took jobs; each loaded the dictionaries once for all of them.
+    for w in (a, b):
+        assert w.count("job done") > 0, w.text()
+        assert "dictionary_loads=2" not in w.text()
+
+    # A new dictionaries file (the same shapes, other atoms): used without a restart.
+    with np.load(dict_path) as z:
+        arrays = {k: z[k] for k in z.files}
+    for k in arrays:
+        if k.endswith("_first"):
+            arrays[k] = arrays[k][:, ::-1].copy()
+    replacement = tmp_path / "new.npz"
+    np.savez(replacement, **arrays)
+    os.replace(replacement, dict_path)
+    doc, crop = rgbd[3]
+    with server.robot(key) as robot:
+        for _ in range(2):  # both workers (round robin) see a job with the new digest
+            ok(robot.post(OBJECTS, json={**doc, "stream": "rgbd-new"}), 201)
+    new = FeatureExtractor(HMPDictionaries.load(dict_path))
+    with threadpool_limits(1):
+        x_new, x_old = new.rgbd(*crop), offline["rgbd"][3]
+    assert not np.allclose(x_new, x_old)
+    assert sum(w.count("dictionary_loads=2") for w in (a, b)) >= 1
+    # Both posts got the same (new) feature: the second is the first's satellite.
+    stored = _objects(server, key, "rgbd-new")
+    roles = [o["role"] for o in sorted(stored, key=lambda o: o["vertex"])]
+    assert roles == ["center", "satellite"]
+
+
+def test_a_robots_posts_are_inserted_in_the_order_they_arrived(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    workers = pool()
+    a, b = workers.start(), workers.start()
+    server = _server(live, queue, dictionaries)
+    key = server.add_key("robot")
+    server.start()
+    slow: dict[str, Any] = {}
+    t = _post_later(server, key, _cloud_doc(_sphere(150_000), "order", "slow"), slow)
+
+    def a_or_b() -> int:
+        return a.count("job started") + b.count("job started")
+
+    deadline = time.monotonic() + WAIT_S
+    while a_or_b() < 1 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert a_or_b() == 1, "the slow job never started"
+    # Posted after the slow one reached a worker; coded at once by the other worker.
+    _, points = _lidar_objects()[0]
+    with server.robot(key) as robot:
+        fast = ok(robot.post(OBJECTS, json=_cloud_doc(points, "order", "fast")), 201)
+        fast_at = time.monotonic()
+    t.join(WAIT_S)
+    assert slow.get("status") == 201, slow
+    assert (slow["body"]["vertex"], fast["vertex"]) == (0, 1)
+    assert slow["at"] <= fast_at, "the fast post was answered before the earlier slow one"
+    # The fast job really was finished first, by the other worker.
+    assert a.count("job done") + b.count("job done") == 2
+    assert min(a.count("job done"), b.count("job done")) == 1
+
+
+def test_a_worker_killed_mid_job_the_job_is_delivered_again_and_stored_once(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    workers = pool()
+    first = workers.start()
+    server = _server(live, queue, dictionaries)
+    key = server.add_key("robot")
+    server.start()
+    points = _sphere(150_000)
+    done: dict[str, Any] = {}
+    t = _post_later(server, key, _cloud_doc(points, "kill", "k-1"), done)
+    first.wait_for("job started")
+    first.kill9()
+    assert "job done" not in first.text()
+    second = workers.start()
+    t.join(WAIT_S)
+    assert done.get("status") == 201, done
+    second.wait_for("job done")
+    assert "delivery=2" in second.text(), second.text()
+    stored = _objects(server, key, "kill")
+    assert [(o["id"], o["source_ref"]) for o in stored] == [(done["body"]["id"], "k-1")]
+    assert _queue_depths(queue) == (0, 0)
+    # The feature is the one computed offline: the same cloud again is its satellite.
+    with server.robot(key) as robot:
+        again = ok(robot.post(OBJECTS, json=_cloud_doc(points, "kill", "k-2")), 201)
+    assert (again["role"], again["cluster"]) == ("satellite", done["body"]["id"])
+    assert len(_objects(server, key, "kill")) == 2
+
+
+class _Proxy:
+    """A TCP relay on loopback to RabbitMQ: the broker, as far as a server can tell."""
+
+    def __init__(self, port: int = 0) -> None:
+        self._listener = socket.create_server(("127.0.0.1", port))
+        self.port = self._listener.getsockname()[1]
+        self._socks: list[socket.socket] = []
+        self._lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self._listener.accept()
+            except OSError:
+                return
+            try:
+                upstream = socket.create_connection(("127.0.0.1", 5672))
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._socks += [client, upstream]
+            for src, dst in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pipe, args=(src, dst), daemon=True).start()
+
+    @staticmethod
+    def _pipe(src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+            src.close()
+
+    def close(self) -> None:
+        # shutdown() wakes the thread blocked in accept(); close() alone would not,
+        # and the socket would go on listening.
+        with contextlib.suppress(OSError):
+            self._listener.shutdown(socket.SHUT_RDWR)
+        self._listener.close()
+        with self._lock:
+            for s in self._socks:
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+                s.close()
+            self._socks.clear()
+
+
+def test_broker_down_posts_get_503_and_nothing_acknowledged_is_lost(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    proxy = _Proxy()
+    port = proxy.port
+    server = _server(live, queue, dictionaries, broker_url=f"amqp://guest:guest@127.0.0.1:{port}/")
+    key = server.add_key("robot")
+    server.start()
+    lidar = [
+        _cloud_doc(points, "down", f"d-{i}") for i, (_, points) in enumerate(_lidar_objects()[:8])
+    ]
+    workers = pool()
+    workers.start()
+    acked = []
+    with server.robot(key) as robot:
+        for doc in lidar[:3]:
+            acked.append(ok(robot.post(OBJECTS, json=doc), 201))
+        # With no worker, a post waits in the queue; the broker then goes away.
+        workers.close()
+        waiting: dict[str, Any] = {}
+        t = _post_later(server, key, lidar[3], waiting)
+        deadline = time.monotonic() + WAIT_S
+        while _queue_depths(queue)[0] < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proxy.close()
+        t.join(WAIT_S)
+        assert waiting.get("status") == 503, waiting
+        r = robot.post(OBJECTS, json=lidar[4])
+        assert r.status_code == 503, r.text
+        assert "broker" in r.json()["detail"], r.text
+        assert int(r.headers["Retry-After"]) >= 1
+        # Objects with a feature vector need no broker.
+        ok(robot.post(OBJECTS, json={"features": [1.0, 2.0], "stream": "vectors"}), 201)
+        # The broker back (at the same address): posts are taken again.
+        proxy = _Proxy(port)
+        workers.start()
+        try:
+            deadline = time.monotonic() + WAIT_S
+            while True:
+                r = robot.post(OBJECTS, json=lidar[5])
+                if r.status_code == 201 or time.monotonic() > deadline:
+                    break
+                assert r.status_code == 503, r.text
+                time.sleep(0.5)
+            acked.append(ok(r, 201))
+        finally:
+            proxy.close()
+    stored = _objects(server, key, "down")
+    assert [o["source_ref"] for o in stored] == [a["source_ref"] for a in acked]
+    assert [o["vertex"] for o in stored] == [0, 1, 2, 3]
+
+
+def test_a_full_queue_answers_503_with_retry_after(
+    live: Live,
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    # No worker at all: two jobs wait, the third post is refused at once.
+    server = _server(live, queue, dictionaries, broker_max_queue="2")
+    key = server.add_key("robot")
+    server.start()
+    docs = [
+        _cloud_doc(points, "full", f"f-{i}") for i, (_, points) in enumerate(_lidar_objects()[:3])
+    ]
+    waiting = [{}, {}]  # type: list[dict[str, Any]]
+    threads = [_post_later(server, key, d, w) for d, w in zip(docs[:2], waiting, strict=True)]
+    deadline = time.monotonic() + WAIT_S
+    while _queue_depths(queue)[0] < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    with server.robot(key) as robot:
+        r = robot.post(OBJECTS, json=docs[2])
+    assert r.status_code == 503, r.text
+    assert "bound is 2" in r.json()["detail"]
+    assert int(r.headers["Retry-After"]) >= 1
+    server.close()  # the waiting posts end with the server; nothing was stored
+    for t in threads:
+        t.join(WAIT_S)
+
+
+def test_a_crop_that_crashes_extraction_twice_ends_as_a_422(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    # A full-sphere cloud at 0.1°: a 3600 × 1800 range image, seconds of coding,
+    # beyond the worker's 1 s time limit on both deliveries.
+    workers = pool(job_time_limit_s="1")
+    w = workers.start()
+    server = _server(live, queue, dictionaries, resolution_deg="0.1")
+    key = server.add_key("robot")
+    server.start()
+    with server.robot(key) as robot:
+        r = robot.post(OBJECTS, json=_cloud_doc(_sphere(150_000), "poison", "p-1"))
+        assert r.status_code == 422, r.text
+        assert "crashed a feature worker twice" in r.json()["detail"]
+        assert w.count("job crashed its extraction process") == 2, w.text()
+        assert _queue_depths(queue) == (0, 0), "the poison job is still queued"
+        # The worker goes on with the next object.
+        _, points = _lidar_objects()[0]
+        ok(robot.post(OBJECTS, json=_cloud_doc(points, "poison", "p-2")), 201)
+    assert [o["source_ref"] for o in _objects(server, key, "poison")] == ["p-2"]
