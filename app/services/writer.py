@@ -1148,7 +1148,9 @@ class Writer:
         out = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
         for oid, label, kind in items:
             st, v = self._where[oid]
-            known = human.setdefault(st.name, st.learner.human_labels())
+            known = human.get(st.name)
+            if known is None:  # copied once per stream, not per row
+                known = human[st.name] = st.learner.human_labels()
             try:
                 if kind == "suggestion":
                     self._preannotate(ws, st, v, label, user_id)
