@@ -450,6 +450,21 @@ class Repository:
                 ).scalars()
             )
 
+    def media_names_of(self, object_ids: Sequence[int]) -> dict[int, list[str]]:
+        """:meth:`media_names` of several objects in one query (an object without any: [])."""
+        out: dict[int, list[str]] = {int(i): [] for i in object_ids}
+        if not out:
+            return out
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(media_t.c.object_id, media_t.c.name)
+                .where(media_t.c.object_id.in_(list(out)))
+                .order_by(media_t.c.object_id, media_t.c.name)
+            ).all()
+        for oid, name in rows:
+            out[int(oid)].append(str(name))
+        return out
+
     def get_query(self, query_id: int) -> dict[str, Any] | None:
         rows = self._queries(queries_t.c.id == query_id, limit=1, offset=0)
         return rows[0] if rows else None

@@ -384,6 +384,12 @@ def test_point_clouds_are_accepted(featured: Service, width: int) -> None:
     back = np.load(io.BytesIO(got.content), allow_pickle=False)
     assert back.shape == (300, width)
     np.testing.assert_array_equal(back, pts)
+    # Every listing of the object names the media it has, not only GET /objects/{id}.
+    listed = featured.get(robot, "/api/v1/objects", stream="lidar")["data"]
+    members = featured.get(robot, f"/api/v1/objects/{rec['cluster']}/cluster")["data"]
+    for rows in (listed, members):
+        assert {o["id"]: o["media"] for o in rows}[rec["id"]] == ["points"]
+    assert featured.obj(robot, rec["id"])["media"] == ["points"]
 
 
 def test_points_f32_is_the_same_cloud_as_json_numbers(featured: Service) -> None:

@@ -316,7 +316,13 @@ def list_objects(
     label_source: str | None = Query(None, pattern="^(human|propagated|predicted|pending)$"),
 ) -> ObjectsPublic:
     rows = svc.repo.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
-    return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))
+    return _with_media(svc, rows)
+
+
+def _with_media(svc: ServiceState, rows: list[dict[str, Any]]) -> ObjectsPublic:
+    """A page of objects, each with the names of its media (one query for the page)."""
+    media = svc.repo.media_names_of([r["id"] for r in rows])
+    return ObjectsPublic(data=[object_public(r, media[r["id"]]) for r in rows], count=len(rows))
 
 
 def _existing(svc: ServiceState, object_id: int) -> dict[str, Any]:
@@ -344,7 +350,7 @@ def get_cluster(
     """The members of the object's cluster (its center first if ``after`` is 0)."""
     center = _existing(svc, object_id)["center_id"]
     rows = svc.repo.cluster_members(center, limit, after)
-    return ObjectsPublic(data=[object_public(r) for r in rows], count=len(rows))
+    return _with_media(svc, rows)
 
 
 MediaName = Annotated[str, Path(pattern=r"^[a-z0-9_]{1,40}$", description="rgb, depth, …")]
