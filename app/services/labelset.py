@@ -55,7 +55,6 @@ PALETTE = (
 )
 _COLOUR = re.compile(r"^#[0-9a-fA-F]{6}$")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
-MAX_LABELS = 500
 MAX_ALIASES = 50
 
 
@@ -102,8 +101,6 @@ class LabelSet:
     _index: dict[str, int] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if len(self.labels) > MAX_LABELS:
-            raise InvalidInputError(f"a label set holds at most {MAX_LABELS} labels")
         keys: dict[int, str] = {}
         for i, d in enumerate(self.labels):
             if len(d.aliases) > MAX_ALIASES:
@@ -125,7 +122,10 @@ class LabelSet:
     # ------------------------------------------------------------ building
     @classmethod
     def parse(cls, labels: Sequence[Mapping[str, Any]], closed: bool = False) -> LabelSet:
-        """A set from plain data (an API body, the stored JSON); refuses bad entries by name."""
+        """A set from plain data (an API body, the stored JSON); refuses bad entries by name.
+
+        (No bound on the number of labels here: a set grown from answers has as many as
+        were given; the API bounds a set given whole.)"""
         out = []
         for i, raw in enumerate(labels):
             name = _text(raw.get("name"), f"label {i + 1}'s name")
