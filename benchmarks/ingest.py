@@ -2,6 +2,7 @@
 
     python benchmarks/ingest.py --kind rgbd --feature-workers 1 2 --json ingest.json
     python benchmarks/ingest.py --kind lidar
+    python benchmarks/ingest.py --kind lidar --feature-workers 2 --workers-remote 1 2
 
 Starts ``oscl serve`` (SQLite, default dictionaries) once per ``--feature-workers``
 value, and ``--robots`` closed-loop robots post ``--n`` objects one per request:
@@ -12,6 +13,15 @@ The server decodes them, computes the HMP feature in its worker processes
 (42,000 or 21,000 dims), inserts and acknowledges. Reported: objects/s end to end,
 acknowledgement latency, and the server's CPU seconds per object (all its
 processes). ``benchmarks/features.py`` is the same extraction without HTTP.
+
+``--workers-remote K …`` runs the same load with ``OSCL_BROKER_URL`` set and K
+``oscl worker`` processes (RabbitMQ at ``--broker-url``, a fresh queue per run), the
+CPU counted over the server and its workers; then, in this process, a
+:class:`~app.services.remote.RemoteFeatureService` with one worker times
+``--probe`` jobs one after the other: the broker's overhead per job is the round
+trip less the worker's extraction time (encoding, publishing with its
+confirmation, delivery, the worker's hand-off to its extraction process, the
+confirmed reply).
 """
 
 from __future__ import annotations
@@ -21,8 +31,15 @@ import asyncio
 import base64
 import io
 import json
+import os
+import secrets
+import signal
+import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +73,21 @@ def _png(array: np.ndarray) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
+def clouds(seed: int) -> list[np.ndarray]:
+    """The KITTI drive-0001 crops' points, or synthetic boxes without the data."""
+    if (KITTI / "derived_object_crops" / "index.csv").exists():
+        from oscl_core.readers import iter_kitti_crops
+
+        return [c.points for c in iter_kitti_crops(KITTI)]
+    rng = np.random.default_rng(seed)
+    crops = []
+    for _ in range(64):  # a 4 × 1.8 × 1.5 m box face 10–40 m ahead
+        pts = rng.uniform([-2, -0.9, 0], [2, 0.9, 1.5], size=(rng.integers(50, 800), 3))
+        pts[:, 0] = rng.uniform(10, 40)
+        crops.append(pts.astype(np.float32))
+    return crops
+
+
 def bodies(kind: str, n: int, seed: int, encoding: str = "f32") -> list[bytes]:
     """The request bodies, encoded before any clock starts."""
     docs: list[dict[str, Any]] = []
@@ -63,17 +95,7 @@ def bodies(kind: str, n: int, seed: int, encoding: str = "f32") -> list[bytes]:
         for rgb, depth in synthetic_scenes(n, size=100, seed=seed):
             docs.append({"rgb": _png(rgb), "depth": _png(depth), "loc": [200, 270]})
     else:
-        if (KITTI / "derived_object_crops" / "index.csv").exists():
-            from oscl_core.readers import iter_kitti_crops
-
-            crops = [c.points for c in iter_kitti_crops(KITTI)]
-        else:
-            rng = np.random.default_rng(seed)
-            crops = []
-            for _ in range(64):  # a 4 × 1.8 × 1.5 m box face 10–40 m ahead
-                pts = rng.uniform([-2, -0.9, 0], [2, 0.9, 1.5], size=(rng.integers(50, 800), 3))
-                pts[:, 0] = rng.uniform(10, 40)
-                crops.append(pts.astype(np.float32))
+        crops = clouds(seed)
         for i in range(n):
             pts = crops[i % len(crops)][:, :3].astype("<f4")
             if encoding == "f32":
@@ -110,30 +132,173 @@ async def robots(server: Any, work: list[bytes], n_robots: int) -> dict[str, Any
     return {"wall_s": wall, "latencies": latencies, "counts": counts}
 
 
-def run(kind: str, workers: int, args: argparse.Namespace) -> dict[str, Any]:
+@contextmanager
+def remote_workers(k: int, env: dict[str, str], timeout: float) -> Iterator[list[int]]:
+    """``k`` ``oscl worker`` processes (their pids), stopped with SIGTERM on exit."""
+    procs = []
+    with tempfile.TemporaryDirectory(prefix="oscl-workers-") as tmp:
+        try:
+            for i in range(k):
+                log = Path(tmp) / f"worker-{i}.log"
+                with log.open("wb") as fh:
+                    procs.append(
+                        (
+                            subprocess.Popen(
+                                [sys.executable, "-m", "app.cli", "worker"],
+                                cwd=ROOT.parent,
+                                env={**os.environ, **env, "OSCL_LOG_LEVEL": "INFO"},
+                                stdout=fh,
+                                stderr=subprocess.STDOUT,
+                                start_new_session=True,
+                            ),
+                            log,
+                        )
+                    )
+            deadline = time.monotonic() + timeout
+            for proc, log in procs:
+                while "worker ready" not in log.read_text(errors="replace"):
+                    if proc.poll() is not None or time.monotonic() > deadline:
+                        raise BenchError(f"oscl worker did not start:\n{log.read_text()[-2000:]}")
+                    time.sleep(0.1)
+            yield [proc.pid for proc, _ in procs]
+        finally:
+            for proc, _ in procs:
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+            for proc, _ in procs:
+                try:
+                    proc.wait(30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(30)
+
+
+def broker_pids() -> list[int]:
+    """RabbitMQ's Erlang VM on this machine (``beam.smp``), to count its CPU too."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and (entry / "comm").read_text().strip() == "beam.smp":
+                out.append(int(entry.name))
+        except OSError:
+            continue
+    return out
+
+
+def _delete_queue(url: str, queue: str) -> None:
+    import aio_pika
+
+    async def delete() -> None:
+        connection = await aio_pika.connect(url, timeout=5)
+        try:
+            channel = await connection.channel()
+            for q in (queue, f"{queue}.dead"):
+                await channel.queue_delete(q)
+        finally:
+            await connection.close()
+
+    asyncio.run(delete())
+
+
+def run(kind: str, workers: int, args: argparse.Namespace, remote: bool = False) -> dict[str, Any]:
     work = bodies(kind, args.n, args.seed, args.points)
     warm = bodies(kind, WARM_UP * workers, args.seed + 1, args.points)
     env = {"OSCL_FEATURE_WORKERS": str(workers)}
-    with start_server(env=env, startup_timeout=args.startup_timeout) as server:
-        assert server.process is not None
-        pid = server.process.pid
-        asyncio.run(robots(server, warm, workers))
-        cpu0 = server_cpu(pid)
-        done = asyncio.run(robots(server, work, args.robots))
-        cpu = server_cpu(pid) - cpu0
+    queue = f"oscl.bench.{secrets.token_hex(4)}"
+    if remote:
+        env = {"OSCL_BROKER_URL": args.broker_url, "OSCL_BROKER_QUEUE": queue}
+    try:
+        with (
+            remote_workers(workers if remote else 0, env, args.startup_timeout) as pids,
+            start_server(env=env, startup_timeout=args.startup_timeout) as server,
+        ):
+            assert server.process is not None
+            tree = [server.process.pid, *pids]
+            rabbit = broker_pids() if remote else []
+            asyncio.run(robots(server, warm, workers))
+            cpu0 = sum(map(server_cpu, tree))
+            rabbit0 = sum(cpu_seconds(p) or 0.0 for p in rabbit)
+            done = asyncio.run(robots(server, work, args.robots))
+            cpu = sum(map(server_cpu, tree)) - cpu0
+            rabbit_cpu = sum(cpu_seconds(p) or 0.0 for p in rabbit) - rabbit0
+    finally:
+        if remote:
+            _delete_queue(args.broker_url, queue)
     lat = latency_stats(done["latencies"])
     return {
         "kind": kind,
         "points": args.points if kind == "lidar" else None,
+        "pool": "remote" if remote else "local",
         "feature_workers": workers,
         "robots": args.robots,
         "objects": done["counts"].objects,
         "objects_per_s": done["counts"].objects / done["wall_s"],
         "ack_ms": lat,
         "server_cpu_ms_per_object": 1e3 * cpu / max(1, done["counts"].objects),
+        # RabbitMQ's CPU (all of the machine's broker, whoever else uses it meanwhile).
+        "broker_cpu_ms_per_object": 1e3 * rabbit_cpu / max(1, done["counts"].objects),
         "request_kib": sum(map(len, work)) / len(work) / 1024,
         "retried_503": done["counts"].retried_503,
     }
+
+
+def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Jobs one at a time through RemoteFeatureService and one worker: the per-job overhead."""
+    from app.services.remote import RemoteFeatureService
+    from app.settings import Settings
+
+    queue = f"oscl.bench.{secrets.token_hex(4)}"
+    env = {"OSCL_BROKER_URL": args.broker_url, "OSCL_BROKER_QUEUE": queue}
+    if kind == "rgbd":
+        scenes = synthetic_scenes(args.probe + WARM_UP, size=100, seed=args.seed)
+        jobs = [("rgbd", (rgb, depth, (200, 270))) for rgb, depth in scenes]
+    else:
+        crops = clouds(args.seed)
+        n = args.probe + WARM_UP
+        jobs = [("lidar", (crops[i % len(crops)][:, :3].copy(),)) for i in range(n)]
+    rtt = []
+    try:
+        with remote_workers(1, env, args.startup_timeout):
+            svc = RemoteFeatureService(Settings(broker_url=args.broker_url, broker_queue=queue))
+            try:
+                for i, (what, inputs) in enumerate(jobs):
+                    if i == WARM_UP:
+                        svc.overhead_ms.clear()
+                    t0 = time.perf_counter()
+                    getattr(svc, what)(*inputs).result(args.startup_timeout)
+                    if i >= WARM_UP:
+                        rtt.append(1e3 * (time.perf_counter() - t0))
+                overhead = np.array(svc.overhead_ms)
+            finally:
+                svc.close()
+    finally:
+        _delete_queue(args.broker_url, queue)
+    round_trip = np.array(rtt)
+    extract = round_trip - overhead
+    return {
+        "kind": kind,
+        "probe_jobs": len(rtt),
+        "round_trip_ms_p50": float(np.median(round_trip)),
+        "extract_ms_p50": float(np.median(extract)),
+        "overhead_ms_p50": float(np.median(overhead)),
+        "overhead_ms_p90": float(np.percentile(overhead, 90)),
+        "overhead_share_p50": float(np.median(overhead / extract)),
+    }
+
+
+def _print(r: dict[str, Any]) -> None:
+    a = r["ack_ms"]
+    where = "oscl worker process(es)" if r["pool"] == "remote" else "local feature worker(s)"
+    print(
+        f"{r['kind']}{'' if r['points'] is None else ' (' + r['points'] + ')'}, "
+        f"{r['feature_workers']} {where}, {r['robots']} robots: "
+        f"{r['objects']} objects, {r['objects_per_s']:.1f}/s; ack p50 {a['p50_ms']:.0f} "
+        f"/ p99 {a['p99_ms']:.0f} / max {a['max_ms']:.0f} ms; CPU "
+        f"{r['server_cpu_ms_per_object']:.0f} ms/object"
+        + (f" (+ RabbitMQ {r['broker_cpu_ms_per_object']:.1f})" if r["pool"] == "remote" else "")
+        + f"; {r['request_kib']:.0f} KiB per request",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -149,7 +314,18 @@ def main() -> None:
     )
     p.add_argument("--n", type=int, default=300, help="objects per run (default 300)")
     p.add_argument("--robots", type=int, default=4, help="concurrent robots (default 4)")
-    p.add_argument("--feature-workers", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--feature-workers", type=int, nargs="*", default=[1, 2])
+    p.add_argument(
+        "--workers-remote",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also run with OSCL_BROKER_URL and K `oscl worker` processes, per K given",
+    )
+    p.add_argument("--broker-url", default="amqp://guest:guest@127.0.0.1:5672/")
+    p.add_argument(
+        "--probe", type=int, default=100, help="jobs of the broker-overhead probe (default 100)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--startup-timeout", type=float, default=120.0)
     p.add_argument("--json", type=Path)
@@ -157,16 +333,20 @@ def main() -> None:
     reports = []
     try:
         for workers in args.feature_workers:
-            r = run(args.kind, workers, args)
-            reports.append(r)
-            a = r["ack_ms"]
+            reports.append(run(args.kind, workers, args))
+            _print(reports[-1])
+        for k in args.workers_remote:
+            reports.append(run(args.kind, k, args, remote=True))
+            _print(reports[-1])
+        if args.workers_remote:
+            o = broker_overhead(args.kind, args)
+            reports.append(o)
             print(
-                f"{r['kind']}{'' if r['points'] is None else ' (' + r['points'] + ')'}, "
-                f"{workers} feature worker(s), {r['robots']} robots: "
-                f"{r['objects']} objects, {r['objects_per_s']:.1f}/s; ack p50 {a['p50_ms']:.0f} "
-                f"/ p99 {a['p99_ms']:.0f} / max {a['max_ms']:.0f} ms; server CPU "
-                f"{r['server_cpu_ms_per_object']:.0f} ms/object; {r['request_kib']:.0f} KiB "
-                f"per request"
+                f"broker overhead per {o['kind']} job ({o['probe_jobs']} jobs one at a time, "
+                f"1 worker): p50 {o['overhead_ms_p50']:.2f} ms, p90 {o['overhead_ms_p90']:.2f} "
+                f"ms; extraction p50 {o['extract_ms_p50']:.1f} ms, so the overhead is "
+                f"{100 * o['overhead_share_p50']:.1f} % of it",
+                flush=True,
             )
     except BenchError as exc:
         raise SystemExit(f"ingest: {exc}") from None

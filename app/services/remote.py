@@ -29,6 +29,7 @@ import os
 import threading
 import time
 import uuid
+from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import Future
 from contextlib import asynccontextmanager
@@ -109,6 +110,9 @@ class RemoteFeatureService:
         self._depth = 0  # ready jobs in the broker's queue, as last polled
         self._consumers = 0
         self._job_s = 0.1  # a running mean of the time from publish to reply
+        #: The last replies' round trip less the worker's extraction time, in ms: what the
+        #: broker, the encoding and the worker's own hand-offs cost per job.
+        self.overhead_ms: deque[float] = deque(maxlen=1000)
         self._dict_lock = threading.Lock()
         self._path: Path | None = None
         self._stat: tuple[int, int, int] | None = None
@@ -122,6 +126,7 @@ class RemoteFeatureService:
         self._down = ""
         self._loop = asyncio.new_event_loop()
         self._connecting = asyncio.Lock()
+        self._tasks: list[asyncio.Task[None]] = []
         self._thread = threading.Thread(target=self._run, name="oscl-broker", daemon=True)
         self._thread.start()
 
@@ -204,8 +209,10 @@ class RemoteFeatureService:
     # ------------------------------------------------------------ broker loop
     def _run(self) -> None:
         asyncio.set_event_loop(self._loop)
-        self._loop.create_task(self._housekeeping())
-        self._loop.create_task(self._connect_early())
+        self._tasks = [
+            self._loop.create_task(self._housekeeping()),
+            self._loop.create_task(self._connect_early()),
+        ]
         self._loop.run_forever()
 
     async def _connect_early(self) -> None:
@@ -271,6 +278,9 @@ class RemoteFeatureService:
         headers = dict(message.headers or {})
         status = headers.get("status")
         if status == 200:
+            extract_ms = headers.get("extract_ms")
+            if isinstance(extract_ms, int | float):
+                self.overhead_ms.append(1e3 * (time.monotonic() - p.t0) - float(extract_ms))
             p.future.set_result(np.frombuffer(message.body, dtype="<f4").astype(np.float32))
         elif status == 422:
             p.future.set_exception(InvalidInputError(_text(headers.get("error"))))
@@ -304,6 +314,9 @@ class RemoteFeatureService:
                 self._consumers = int(result.consumer_count or 0)
 
     async def _shutdown(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
         connection, self._connection = self._connection, None
         if connection is not None:
             await connection.close()

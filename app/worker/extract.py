@@ -17,6 +17,7 @@ import contextlib
 import hashlib
 import os
 import tempfile
+import time
 from collections import OrderedDict
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -136,7 +137,7 @@ def _extract(fx: FeatureExtractor, job: Job) -> tuple[int, Any]:
 def serve_jobs(conn: Connection) -> None:
     """The process's loop: ``(body, headers)`` in; ``("started",)`` once the dictionaries
     are loaded (the time limit runs from there), then ``("done", status, bytes or
-    message, dictionary loads so far)``.
+    message, dictionary loads so far, milliseconds of extraction)``.
 
     Ends when the worker closes its end of the pipe (or dies).
     """
@@ -151,9 +152,10 @@ def serve_jobs(conn: Connection) -> None:
             return
         prepared = _prepare(cache, body, headers)
         if isinstance(prepared[0], int):
-            conn.send(("done", prepared[0], prepared[1], cache.loads))
+            conn.send(("done", prepared[0], prepared[1], cache.loads, 0.0))
             continue
         fx, job = prepared
         conn.send(("started",))
+        t0 = time.perf_counter()
         status, payload = _extract(fx, job)
-        conn.send(("done", status, payload, cache.loads))
+        conn.send(("done", status, payload, cache.loads, 1e3 * (time.perf_counter() - t0)))

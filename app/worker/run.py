@@ -73,43 +73,76 @@ class ExtractionProcess:
                 proc.kill()
             proc.join(10)
 
-    def run(self, body: bytes, headers: dict[str, Any], limit_s: float) -> tuple[int, Any, int]:
-        """(status, feature bytes or message, dictionary loads so far); raises :class:`Crashed`."""
+    async def run(
+        self, body: bytes, headers: dict[str, Any], limit_s: float
+    ) -> tuple[int, Any, int, float]:
+        """(status, feature bytes or message, dictionary loads so far, extraction ms).
+
+        The event loop itself waits on the pipe (no thread in between: each hand-off
+        costs a scheduling delay on a busy machine). Raises :class:`Crashed`.
+        """
         conn = self._conn if self._proc is not None and self._proc.is_alive() else None
         if conn is None:
             self._stop()
-            conn = self._start()
+            conn = await asyncio.to_thread(self._start)
         try:
             conn.send((body, headers))
             # Loading a new set of dictionaries is not the job's time.
-            if not conn.poll(LOAD_TIMEOUT_S):
+            if not await _readable(conn, LOAD_TIMEOUT_S):
                 self._stop()
                 raise Crashed(f"loading its dictionaries took over {LOAD_TIMEOUT_S:g} s")
             reply = conn.recv()
             if reply[0] == "started":
-                if not conn.poll(limit_s):
+                if not await _readable(conn, limit_s):
                     self._stop()
                     raise Crashed(f"ran past the time limit of {limit_s:g} s")
                 reply = conn.recv()
-            _, status, payload, loads = reply
+            _, status, payload, loads, ms = reply
         except (EOFError, OSError, BrokenPipeError) as exc:
             code = self._proc.exitcode if self._proc is not None else None
             self._stop()
             raise Crashed(f"the extraction process died (exit code {code})") from exc
-        return int(status), payload, int(loads)
+        return int(status), payload, int(loads), float(ms)
 
     def close(self) -> None:
         self._stop()
 
 
+async def _readable(conn: Connection, timeout: float) -> bool:
+    """Whether ``conn`` has something to read (or was closed) within ``timeout`` s."""
+    if conn.poll():
+        return True
+    loop = asyncio.get_running_loop()
+    ready: asyncio.Future[None] = loop.create_future()
+    fd = conn.fileno()
+
+    def wake() -> None:
+        if not ready.done():
+            ready.set_result(None)
+
+    loop.add_reader(fd, wake)
+    try:
+        await asyncio.wait_for(ready, timeout)
+        return True
+    except TimeoutError:
+        return False
+    finally:
+        loop.remove_reader(fd)
+
+
 async def _reply(
-    channel: AbstractChannel, job: AbstractIncomingMessage, status: int, payload: Any
+    channel: AbstractChannel,
+    job: AbstractIncomingMessage,
+    status: int,
+    payload: Any,
+    extract_ms: float = 0.0,
 ) -> None:
     """Publish the job's reply and wait for the broker's confirmation."""
     if not job.reply_to:
         return
     if status == 200:
-        msg = aio_pika.Message(payload, headers={"status": 200}, correlation_id=job.correlation_id)
+        headers: dict[str, Any] = {"status": 200, "extract_ms": round(extract_ms, 3)}
+        msg = aio_pika.Message(payload, headers=headers, correlation_id=job.correlation_id)
     else:
         msg = aio_pika.Message(
             b"",
@@ -142,9 +175,7 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
             )
             t0 = time.perf_counter()
             try:
-                status, payload, loads = await asyncio.to_thread(
-                    extractor.run, job.body, headers, limit
-                )
+                status, payload, loads, ms = await extractor.run(job.body, headers, limit)
             except Crashed as exc:
                 log.warning(
                     "job crashed its extraction process; given back to the queue",
@@ -152,7 +183,7 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                 )
                 await job.reject(requeue=True)
                 return
-            await _reply(channel, job, status, payload)
+            await _reply(channel, job, status, payload, ms)
             await job.ack()
             done += 1
             log.info(
@@ -162,6 +193,7 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                     "status": status,
                     "delivery": delivery + 1,
                     "ms": round(1e3 * (time.perf_counter() - t0), 1),
+                    "extract_ms": round(ms, 1),
                     "dictionary_loads": loads,
                     "jobs_done": done,
                 },
