@@ -24,10 +24,47 @@ services:
     environment:
       OSCL_DATABASE_URL: postgresql+psycopg://oscl:${OSCL_DB_PASSWORD}@db:5432/oscl
       OSCL_LOG_FORMAT: json
+      # The scaled profile: features on the `worker` replicas instead of this container.
+      OSCL_BROKER_URL: ${OSCL_BROKER_URL:-}
     ports:
       - "127.0.0.1:8000:8000"
     volumes:
       - appdata:/srv/oscl/data
+  # The scaled profile (feature extraction on a worker pool, README "Feature workers"):
+  #   OSCL_DB_PASSWORD=... OSCL_BROKER_PASSWORD=... \
+  #   OSCL_BROKER_URL=amqp://oscl:$OSCL_BROKER_PASSWORD@rabbitmq:5672/ \
+  #   docker compose --profile scaled up --build --scale worker=4
+  # Workers use the image's default dictionaries (the same file, so the same digest, as
+  # the app's); with OSCL_DICTIONARIES, mount the file at the same path in both.
+  rabbitmq:
+    image: rabbitmq:3.13
+    profiles: ["scaled"]
+    environment:
+      RABBITMQ_DEFAULT_USER: oscl
+      RABBITMQ_DEFAULT_PASS: ${OSCL_BROKER_PASSWORD:?set OSCL_BROKER_PASSWORD}
+    volumes:
+      - rabbitdata:/var/lib/rabbitmq
+    healthcheck:
+      test: ["CMD", "rabbitmq-diagnostics", "-q", "ping"]
+      interval: 5s
+      timeout: 10s
+      retries: 30
+  worker:
+    build: .
+    profiles: ["scaled"]
+    command: ["oscl", "worker"]
+    depends_on:
+      rabbitmq:
+        condition: service_healthy
+    environment:
+      OSCL_BROKER_URL: amqp://oscl:${OSCL_BROKER_PASSWORD}@rabbitmq:5672/
+      OSCL_LOG_FORMAT: json
+    # SIGTERM: the running job is finished and answered before the worker exits.
+    stop_grace_period: 90s
+    restart: unless-stopped
+    deploy:
+      replicas: 2
 volumes:
   pgdata:
   appdata:
+  rabbitdata:
