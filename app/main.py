@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -19,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
-from .api.bodies import BodyLimit
+from .api.bodies import BodyLimit, warm_up
 from .api.deps import ServiceState
 from .api.docs import install_docs
 from .api.errors import install_error_handlers
@@ -117,6 +118,8 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         writer = Writer(repo, settings, publish=hub.publish_threadsafe)
         writer.load()
         writer.start()
+        # Off the start-up path: the first robot body would otherwise wait for it.
+        threading.Thread(target=warm_up, name="oscl-warm-up", daemon=True).start()
         log.info(
             "graph loaded",
             extra={"streams": len(writer.stream_names()), "load_s": round(writer.loaded_s, 3)},

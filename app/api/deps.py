@@ -76,7 +76,13 @@ def get_services(conn: HTTPConnection) -> ServiceState:
     return state
 
 
-Services = Annotated[ServiceState, Depends(get_services)]
+async def _services(conn: HTTPConnection) -> ServiceState:
+    # A coroutine: FastAPI runs a plain function dependency in the thread pool, and
+    # that hop (a GIL hand-over each way) was most of a fast refusal's time under load.
+    return get_services(conn)
+
+
+Services = Annotated[ServiceState, Depends(_services)]
 
 
 def client_address(conn: HTTPConnection) -> str | None:

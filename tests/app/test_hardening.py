@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import random
 import threading
 import time
 from collections.abc import Iterator, MutableMapping
@@ -207,6 +208,66 @@ def test_json_bounds_skip_strings_and_count_by_depth() -> None:
     b.feed(b'["\\\\')
     with pytest.raises(PayloadTooLarge):
         b.feed(b'", 1, 2, 3]')
+
+
+def _random_json(rng: random.Random, depth: int = 0) -> Any:
+    """A JSON value whose strings hold brackets, commas, quotes and backslashes."""
+    roll = rng.random()
+    if depth >= 4 or roll < 0.3:
+        return rng.choice([0, -1.5, True, None, "", '"[', "\\", ',]}{"', 'a\\"b'])
+    n = rng.randrange(0, 6)
+    if roll < 0.65:
+        return [_random_json(rng, depth + 1) for _ in range(n)]
+    return {
+        f"k{i}{rng.choice(['', '[', ',', chr(34)])}": _random_json(rng, depth + 1) for i in range(n)
+    }
+
+
+def _shape(
+    value: Any, depth: int = 1, widest: dict[int, int] | None = None
+) -> tuple[int, dict[int, int]]:
+    """(values as JsonBounds counts them: containers + commas, widest container per depth)."""
+    widest = {} if widest is None else widest
+    if not isinstance(value, list | dict):
+        return 0, widest
+    items = list(value.values()) if isinstance(value, dict) else value
+    widest[depth] = max(widest.get(depth, 0), len(items))
+    count = 1 + max(0, len(items) - 1)
+    for item in items:
+        count += _shape(item, depth + 1, widest)[0]
+    return count, widest
+
+
+def test_json_bounds_are_exact_on_random_json_in_random_chunks() -> None:
+    rng = random.Random(15)
+    for _ in range(300):
+        value = _random_json(rng)
+        if not isinstance(value, list | dict):
+            continue
+        text = json.dumps(value).encode()
+        values, widest = _shape(value)
+        limits = [max(1, widest.get(k, 1)) for k in range(1, max(widest) + 1)]
+        cuts = sorted(rng.sample(range(1, len(text)), min(5, len(text) - 1)))
+        chunks = [text[i:j] for i, j in zip([0, *cuts], [*cuts, len(text)], strict=True)]
+
+        exact = _fed(JsonBounds(limits, values), chunks)
+        assert exact.values == values, text
+        for k, limit in enumerate(limits, 1):
+            if widest.get(k, 0) >= 2 and limit == widest[k]:
+                tight = JsonBounds([*limits[: k - 1], limit - 1, *limits[k:]], values)
+                with pytest.raises(PayloadTooLarge, match=f"more than {limit - 1} "):
+                    _fed(tight, chunks)
+        if len(limits) > 1:
+            with pytest.raises(InvalidInputError, match="nested"):
+                _fed(JsonBounds(limits[:-1], values), chunks)
+        with pytest.raises(PayloadTooLarge, match=f"more than {values - 1} values"):
+            _fed(JsonBounds(limits, values - 1), chunks)
+
+
+def _fed(bounds: JsonBounds, chunks: list[bytes]) -> JsonBounds:
+    for c in chunks:
+        bounds.feed(c)
+    return bounds
 
 
 # ------------------------------------------------------------------ 2. control characters
