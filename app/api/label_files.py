@@ -42,6 +42,7 @@ import csv
 import io
 import json
 import math
+import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -90,6 +91,9 @@ EXPORT_COLUMNS = (
 IMPORT_KINDS = ("human", "suggestion")
 MAX_IMPORT_ROWS = 100_000
 _LABEL: TypeAdapter[str] = TypeAdapter(LabelText)
+# What a source_ref may not hold (as the objects route refuses it: PostgreSQL cannot
+# even bind a NUL).
+_CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
 def _iso(t: Any) -> str | None:
@@ -288,9 +292,19 @@ def _records(body: bytes, fmt: str) -> Iterator[tuple[int, dict[str, Any] | str]
             except json.JSONDecodeError as exc:
                 yield n, f"not JSON: {exc.msg} at column {exc.colno}"
                 continue
+            except RecursionError:
+                yield n, "JSON nested too deep"
+                continue
             yield (n, rec) if isinstance(rec, dict) else (n, "not a JSON object")
         return
     reader = csv.DictReader(io.StringIO(text, newline=""), restkey="\0extra")
+    try:
+        yield from _csv_records(reader)
+    except csv.Error as exc:  # a NUL, a cell beyond csv.field_size_limit()
+        raise InvalidInputError(f"not CSV at line {reader.line_num}: {exc}") from exc
+
+
+def _csv_records(reader: csv.DictReader[str]) -> Iterator[tuple[int, dict[str, Any] | str]]:
     if not reader.fieldnames:
         raise InvalidInputError("the CSV is empty: it needs a header line")
     names = {f.strip() for f in reader.fieldnames}
@@ -343,6 +357,8 @@ def _check(rec: Mapping[str, Any], default_kind: str) -> ImportRow | str | None:
         object_id = int(raw_id)
     if object_id is None and ref is None:
         return "needs object_id or source_ref"
+    if ref is not None and (len(ref) > 200 or _CONTROL_RE.search(ref)):
+        return "source_ref: at most 200 characters, no control characters"
     if label is None:
         return "needs a label"
     try:

@@ -29,12 +29,8 @@ def _csv(svc: Service, headers: dict[str, str], path: str = EXPORT) -> list[dict
 def _import(
     svc: Service, headers: dict[str, str], body: str, status: int = 200, **params: Any
 ) -> dict[str, Any]:
-    r = svc.client.post(
-        IMPORT,
-        content=body.encode(),
-        headers={**headers, "Content-Type": "text/csv"},
-        params=params,
-    )
+    # No Content-Type: the route tells JSON Lines from CSV by the first byte.
+    r = svc.client.post(IMPORT, content=body.encode(), headers=headers, params=params)
     assert r.status_code == status, r.text
     out: dict[str, Any] = r.json()
     return out
@@ -251,6 +247,9 @@ def test_a_suggestion_survives_a_restart(make_service: Any) -> None:
         ("object_id,source_ref,label\n{a},twin,mug\n", 2, "has source_ref None"),
         ("object_id,label\n{a},mu\x01g\n", 2, "control characters"),
         ("object_id,label\n{a},mug,extra\n", 2, "more cells"),
+        ('{{"source_ref": "r\\u0000", "label": "mug"}}\n', 1, "no control characters"),
+        ('{{"object_id": {a}, "label": "mug"}}\n' + "[" * 100_000 + "\n", 2, "nested too deep"),
+        ('{{"object_id": {a}, "label": ["mug"]}}\n', 1, "'label' must be text"),
     ],
 )
 def test_a_bad_row_is_a_422_naming_it_and_nothing_is_applied(
@@ -283,6 +282,8 @@ def test_partial_applies_the_good_rows_and_lists_the_bad(
         (b"foo,bar\n1,2\n", "needs a 'label' column"),
         (b"\xff\xfe", "not UTF-8"),
         (b"label,object_id\n", "holds no rows"),
+        (b"object_id,label\n1,m\x00ug\n", "control characters"),
+        (b"object_id,label\n1," + b"x" * 200_000 + b"\n", "not CSV at line"),
     ],
 )
 def test_a_file_that_is_no_import_is_a_422(

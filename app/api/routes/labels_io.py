@@ -202,10 +202,9 @@ def _resolve(
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {
-                "text/csv": {"schema": {"type": "string"}},
-                "application/x-ndjson": {"schema": {"type": "string"}},
-            },
+            "description": "CSV with a header, or JSON Lines (application/x-ndjson, or "
+            "any body whose first byte is '{')",
+            "content": {"text/csv": {"schema": {"type": "string"}}},
         }
     },
     response_model=LabelsImported,
