@@ -34,6 +34,7 @@ __all__ = [
     "VIEWS",
     "View",
     "depth_colour",
+    "dot_size",
     "extent",
     "feature_map",
     "load_points",
@@ -130,11 +131,23 @@ def extent(points: NDArray[np.float32]) -> tuple[float, float, float]:
     return (float(size[0]), float(size[1]), float(size[2]))
 
 
+def dot_size(n: int, size: int = 240) -> int:
+    """The side in pixels of one point's dot in a ``size`` px view of ``n`` points:
+    about a quarter of the spacing of n points spread over the picture, 1 to 8 px.
+
+    >>> [dot_size(n) for n in (6, 50, 600, 4000, 100_000)]
+    [8, 8, 2, 1, 1]
+    """
+    if n <= 0:
+        return 1
+    return int(min(8, max(1, round(size / (4 * math.sqrt(n))))))
+
+
 def point_view(points: NDArray[np.float32], view: View, size: int = 240) -> bytes:
     """One orthographic view of a point cloud as a ``size`` × ``size`` RGBA PNG.
 
-    A z-buffer keeps the nearest point of each pixel; small clouds get 2 × 2 dots
-    so that a few hundred LiDAR returns still read as a shape.
+    A z-buffer keeps the nearest point of each pixel. Dots grow as clouds shrink
+    (:func:`dot_size`), so that a 6-point crop reads as a shape, not as 1-pixel specks.
     """
     img = np.zeros((size, size, 4), dtype=np.uint8)
     if len(points) == 0:
@@ -153,7 +166,9 @@ def point_view(points: NDArray[np.float32], view: View, size: int = 240) -> byte
     depth_span = float(hi[d_ax] - lo[d_ax])
     near = (d_sign * p[:, d_ax]) / depth_span + 0.5 if depth_span > 0 else np.full(len(p), 1.0)
     zbuf = np.full(size * size, -np.inf)
-    offsets = [(0, 0), (1, 0), (0, 1), (1, 1)] if len(points) < 4000 else [(0, 0)]
+    dot = dot_size(len(points), size)
+    lo_off = -(dot // 2)
+    offsets = [(du, dv) for du in range(lo_off, lo_off + dot) for dv in range(lo_off, lo_off + dot)]
     for du, dv in offsets:
         uu, vv = np.clip(u + du, 0, size - 1), np.clip(v + dv, 0, size - 1)
         np.maximum.at(zbuf, vv * size + uu, near)

@@ -15,6 +15,7 @@
 import { ApiError, api, describe } from "./api.js";
 import { live } from "./common.js";
 import { $, announce, clear, coalesce, confidenceText, el, isUnsure, plural, sourceBadge } from "./dom.js";
+import { createViewer } from "./pointviewer.js";
 
 const boot = JSON.parse($("#boot").textContent);
 const stream = boot.stream || undefined;
@@ -39,6 +40,12 @@ const ui = {
   satTitle: $("#sat-title"),
   satNote: $("#sat-note"),
   strip: $("#strip"),
+  mix: $("#sat-mix"),
+  splitForm: $("#split-form"),
+  splitInput: $("#split-input"),
+  splitCount: $("#split-count"),
+  splitLabels: $("#split-labels"),
+  splitClear: $("#split-clear"),
   form: $("#answer-form"),
   input: $("#label-input"),
   options: $("#label-options"),
@@ -51,6 +58,8 @@ const ui = {
   shortcuts: $("#shortcuts"),
   shortcutsEmpty: $("#shortcuts-empty"),
   pending: $("#pending-count"),
+  mine: $("#mine"),
+  mineEmpty: $("#mine-empty"),
   session: $("#session-count"),
 };
 
@@ -74,6 +83,8 @@ const S = {
   emptyAt: 0, // when the server last said no query is free
   answered: 0,
   noticeTimer: null,
+  selected: new Set(), // member ids selected in the mosaic (to label them differently)
+  history: [], // my recent answers as the server has them (GET /me/answers)
 };
 
 // ------------------------------------------------------------------ loading
@@ -95,6 +106,7 @@ function loadCard(queryId, { fresh = false } = {}) {
     p = api.get(`/api/v1/queries/${queryId}/card`, { sample: SAMPLE }).then(async (card) => {
       await preload([
         ...card.center.views.map((v) => v.url),
+        ...(card.members.best ? [card.members.best.views[0].url] : []),
         ...card.members.sample.map((m) => m.preview),
       ]);
       return card;
@@ -283,25 +295,82 @@ const CAPTIONS = {
   features: "Feature vector (no picture sent)",
 };
 
+// One viewer for the page (a WebGL context each card would soon hit the browser's limit).
+const viewerRoot = el("div", { class: "viewer", id: "viewer" });
+const viewer = createViewer(viewerRoot);
+const viewerPick = el("div", { class: "viewer-pick", role: "group", "aria-label": "Show in 3D" });
+
+/** The similarity in words, against the cluster's own (the median member's). */
+export function closeness(similarity, typical) {
+  if (similarity === null || similarity === undefined || !typical) return null;
+  const ratio = similarity / typical;
+  if (ratio >= 0.8) return "close";
+  if (ratio >= 0.5) return "fairly close";
+  return "far";
+}
+
+function num(x) {
+  return Number(x).toPrecision(3);
+}
+
+function figure(v, extra = "") {
+  return el(
+    "figure",
+    { class: `view view-${v.name}${extra}` },
+    el("img", { src: v.url, alt: v.alt, width: 240, height: 240, decoding: "async" }),
+    el("figcaption", {}, CAPTIONS[v.name] || v.name),
+  );
+}
+
+function show3d(kind, url, title, button) {
+  for (const b of viewerPick.querySelectorAll("button")) b.setAttribute("aria-pressed", String(b === button));
+  viewer.show(url, kind, title);
+}
+
 function renderViews(card) {
   const c = card.center;
+  const best = card.members.best;
   clear(ui.views);
-  ui.views.dataset.count = String(c.views.length);
   ui.views.dataset.kind = c.kind;
-  for (const v of c.views) {
+  if (c.cloud) {
+    clear(viewerPick);
+    const own = el("button", { type: "button", class: "small", "aria-pressed": "true" }, `Center #${c.id}`);
+    own.addEventListener("click", () => show3d(c.kind, c.cloud, `Object ${c.id} in 3D`, own));
+    viewerPick.append(own);
+    if (best && best.views.length && c.kind === best.kind) {
+      const url = c.kind === "points" ? `/api/v1/objects/${best.id}/media/points` : `/api/v1/objects/${best.id}/cloud.npy`;
+      const b = el("button", { type: "button", class: "small", "aria-pressed": "false" }, `Member #${best.id}`);
+      b.addEventListener("click", () => show3d(c.kind, url, `Object ${best.id} in 3D`, b));
+      viewerPick.append(b);
+    }
+    ui.views.append(
+      el("figure", { class: "view view-3d" }, viewerRoot, el("figcaption", {}, "3D · ", viewerPick)),
+    );
+    viewer.show(c.cloud, c.kind, `Object ${c.id} in 3D`);
+  }
+  for (const v of c.views) ui.views.append(figure(v));
+  if (best && best.views.length) {
+    const v = best.views[0];
+    const words = closeness(best.similarity, card.members.typical_similarity);
+    const bits = [`Most informative member #${best.id}`];
+    if (best.points !== null && best.points !== undefined) bits.push(plural(best.points, "point"));
+    if (best.similarity !== null) bits.push(`similarity ${num(best.similarity)}${words ? ` (${words})` : ""}`);
     ui.views.append(
       el(
         "figure",
-        { class: `view view-${v.name}` },
-        el("img", { src: v.url, alt: v.alt, width: 240, height: 240, decoding: "async" }),
-        el("figcaption", {}, CAPTIONS[v.name] || v.name),
+        { class: `view view-${v.name} view-best`, dataset: { id: best.id } },
+        el("img", { src: v.url, alt: `${v.alt}: the cluster's most informative member`, width: 240, height: 240, decoding: "async" }),
+        el("figcaption", {}, bits.join(" · "), el("span", { class: "why" }, ` — ${best.why}`)),
       ),
     );
   }
+  const facts = [];
+  if (c.points !== null && c.points !== undefined) facts.push(`The center has ${plural(c.points, "point")}`);
   if (c.extent) {
     const [x, y, z] = c.extent.map((d) => d.toFixed(2));
-    ui.views.append(el("p", { class: "extent" }, `Size (x × y × z): ${x} × ${y} × ${z}`));
+    facts.push(`size (x × y × z) ${x} × ${y} × ${z} m`);
   }
+  if (facts.length) ui.views.append(el("p", { class: "extent" }, facts.join(" · ")));
 }
 
 function renderMembers(card) {
@@ -313,11 +382,20 @@ function renderMembers(card) {
   let note =
     m.satellites === 0
       ? "The center alone: no satellites yet"
-      : `The center and ${plural(m.satellites, "satellite")}`;
+      : `The center and ${plural(m.satellites, "satellite")}, nearest first`;
   if (own > 0 && m.satellites > 0) note += `; ${own} already carry a human label and keep it`;
   const guessed = m.by_source.predicted || 0;
   if (guessed > 0 && m.satellites > 0) note += `; ${guessed} predicted by the learner`;
-  ui.satNote.textContent = `${note}.`;
+  ui.satNote.textContent = `${note}. Select members to label them differently.`;
+  clear(ui.mix);
+  const mixed = m.far > 0 || m.labels.length > 1;
+  ui.mix.hidden = !mixed && m.labels.length === 0;
+  if (mixed) ui.mix.append(el("strong", {}, "This cluster may be mixed: "));
+  const parts = [];
+  if (m.far > 0) parts.push(`${plural(m.far, "member")} far from the center (flagged)`);
+  if (m.labels.length) parts.push(`labelled now ${m.labels.map((x) => `${x.label} ${x.count}`).join(" · ")}`);
+  ui.mix.append(parts.join("; "), parts.length ? "." : "");
+  S.selected = new Set([...S.selected].filter((id) => m.sample.some((s) => s.id === id)));
   clear(ui.strip);
   m.sample.forEach((s, i) => {
     const rank =
@@ -326,16 +404,29 @@ function renderMembers(card) {
         : m.sample.length > 1 && i === m.sample.length - 1
           ? "farthest"
           : null;
-    const item = el(
-      "li",
-      { class: "sat", dataset: { id: s.id, rank: rank || "" } },
+    const words = closeness(s.similarity, m.typical_similarity);
+    const tile = el(
+      "button",
+      {
+        type: "button",
+        class: "sat-pick",
+        "aria-pressed": String(S.selected.has(s.id)),
+        title: s.similarity === null ? `Object ${s.id}` : `Object ${s.id}: similarity ${num(s.similarity)}${words ? ` (${words})` : ""}`,
+        onclick: () => toggleMember(s.id, tile),
+      },
       el("img", {
         src: s.preview,
-        alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}`,
+        alt: `Satellite ${s.id}${rank ? `, the ${rank}` : ""}${s.far ? ", far from the center" : ""}`,
         width: 72,
         height: 72,
         decoding: "async",
       }),
+      s.far ? el("span", { class: "far-flag" }, "far") : null,
+    );
+    const item = el(
+      "li",
+      { class: `sat${s.far ? " far" : ""}`, dataset: { id: s.id, rank: rank || "" } },
+      tile,
       el("span", { class: "sat-caption" }),
       el("span", { class: "sat-source" }),
     );
@@ -356,6 +447,69 @@ function renderMembers(card) {
       ),
     );
   }
+  setSplit();
+}
+
+function toggleMember(id, tile) {
+  if (S.selected.has(id)) S.selected.delete(id);
+  else S.selected.add(id);
+  tile.setAttribute("aria-pressed", String(S.selected.has(id)));
+  setSplit();
+}
+
+function setSplit() {
+  const n = S.selected.size;
+  ui.splitForm.hidden = n === 0;
+  ui.splitCount.textContent = `${plural(n, "member")} selected`;
+  clear(ui.splitLabels);
+  for (const x of S.labels.slice(0, 30)) ui.splitLabels.append(el("option", { value: x.label }));
+}
+
+/** Label the selected members (one action, all or none); the card stays for the rest. */
+async function split() {
+  const label = ui.splitInput.value.trim();
+  const ids = [...S.selected];
+  if (!S.current || !ids.length) return;
+  if (!label) {
+    ui.splitInput.focus();
+    say("Type the label for the selected members first.");
+    return;
+  }
+  const card = S.current;
+  say("Saving ", el("strong", { class: "label-text" }, label), ` for ${plural(ids.length, "member")}…`);
+  let res;
+  try {
+    res = await api.post("/api/v1/objects/labels", { labels: ids.map((id) => ({ object_id: id, label })) });
+  } catch (err) {
+    say(`Not saved: ${describe(err)}.`);
+    showNotice(`The selected members were not labelled: ${describe(err)}`);
+    return;
+  }
+  S.selected.clear();
+  ui.splitInput.value = "";
+  bumpLabel(label, ids.length);
+  say(
+    `Labelled ${plural(ids.length, "member")} as `,
+    el("strong", { class: "label-text" }, label),
+    `. Now answer for the rest of the cluster.`,
+  );
+  refreshMine();
+  if (S.current !== card) return;
+  try {
+    const fresh = await loadCard(card.query.id, { fresh: true });
+    if (S.current && S.current.query.id === fresh.query.id) {
+      const keep = ui.input.value;
+      const pristine = S.pristine;
+      show({ ...fresh, query: { ...fresh.query, leased_by: card.query.leased_by } });
+      if (!pristine) {
+        ui.input.value = keep;
+        S.pristine = false;
+      }
+    }
+  } catch {
+    /* the live events keep the captions right */
+  }
+  void res;
 }
 
 /** A satellite's caption: its label, and how it got it ("predicted 34 %"), unsure flagged. */
@@ -403,10 +557,21 @@ function renderSuggestion(q) {
   const s = q.suggested;
   clear(ui.note);
   if (s) {
+    const typical = S.current ? S.current.members.typical_similarity : null;
+    const words = closeness(s.similarity, typical);
+    const how =
+      s.similarity === null || s.similarity === undefined
+        ? ""
+        : ` similarity ${num(s.similarity)}${typical ? `, this cluster's members ${num(typical)}` : ""}`;
     ui.note.append(
       "Suggested ",
       el("strong", { class: "label-text" }, s.label),
-      ` — the label of the most similar answered object (#${s.from_object}). Enter accepts it; / to type over.`,
+      words ? " — " : "",
+      words ? el("strong", { class: `closeness closeness-${words.replace(" ", "-")}` }, words) : "",
+      how ? ` (${how.trim()})` : "",
+      ` — the label of the most similar answered object (#${s.from_object}).`,
+      words === "far" ? " Look before you accept it." : "",
+      " Enter accepts it; / to type over.",
     );
   } else if (S.slots.some(Boolean)) {
     ui.note.textContent = "No suggestion. Press 1–9 for a frequent label, or / to type one.";
@@ -484,7 +649,7 @@ function setButtons() {
   const has = Boolean(S.current);
   ui.answerBtn.disabled = !has;
   ui.skipBtn.disabled = !has;
-  ui.undoBtn.disabled = S.undo.length === 0;
+  ui.undoBtn.disabled = S.undo.length === 0 && !S.history.some((a) => a.state === "holds");
 }
 
 function setPending(n) {
@@ -555,6 +720,7 @@ function answer(raw) {
         el("kbd", {}, "u"),
         " undoes it.",
       );
+      refreshMine();
       return res;
     },
     (err) => {
@@ -590,36 +756,60 @@ function skip() {
   advance();
 }
 
+/** Undo the last answer given here, else (after a reload) the newest one that holds. */
 async function undo() {
-  const entry = S.undo.pop();
+  let entry = S.undo.pop();
   setButtons();
   if (!entry) {
-    say("Nothing to undo.");
-    return;
+    const last = S.history.find((a) => a.state === "holds");
+    if (!last) {
+      say("Nothing to undo.");
+      return;
+    }
+    entry = fromHistory(last);
   }
+  await undoEntry(entry);
+}
+
+function fromHistory(a) {
+  return { queryId: a.query_id, objectId: a.object_id, label: a.label, done: Promise.resolve() };
+}
+
+async function undoEntry(entry) {
   try {
     await entry.done;
   } catch {
     say(`Nothing to undo: ${entry.label} was never saved.`);
     return;
   }
+  S.undo = S.undo.filter((e) => e.objectId !== entry.objectId);
+  setButtons();
   let res;
   try {
     res = await api.del(`/api/v1/objects/${entry.objectId}/label`);
   } catch (err) {
+    say(`Not undone: ${describe(err)}.`);
     showNotice(`Could not undo: ${describe(err)}`);
+    refreshMine();
     return;
   }
-  S.gone.delete(entry.queryId);
+  refreshMine();
   S.mine.delete(entry.queryId);
   S.answered = Math.max(0, S.answered - 1);
   ui.session.textContent = String(S.answered);
   bumpLabel(entry.label, -1);
+  const back = entry.queryId !== null && entry.queryId !== undefined;
   const said = [
     "Undid ",
     el("strong", { class: "label-text" }, entry.label),
-    `: ${plural(res.changed, "label")} withdrawn; query #${entry.queryId} is back.`,
+    `: ${plural(res.changed, "label")} withdrawn`,
+    back ? `; query #${entry.queryId} is back.` : ".",
   ];
+  if (!back) {
+    say(...said);
+    return;
+  }
+  S.gone.delete(entry.queryId);
   try {
     const card = await loadCard(entry.queryId, { fresh: true });
     if (S.current && S.current.query.id !== entry.queryId) S.next = S.current;
@@ -628,6 +818,109 @@ async function undo() {
     showNotice(`Could not reload query ${entry.queryId}: ${describe(err)}`);
   }
   say(...said);
+}
+
+// ------------------------------------------------------------- my answers
+const refreshMine = coalesce(async () => {
+  let res;
+  try {
+    res = await api.get("/api/v1/me/answers", { stream, limit: 10 });
+  } catch {
+    return;
+  }
+  renderMine(res.data);
+}, 400);
+
+const STATES = { undone: "undone", changed: "changed since" };
+
+function renderMine(list) {
+  S.history = list;
+  setButtons();
+  clear(ui.mine);
+  ui.mineEmpty.hidden = list.length > 0;
+  for (const a of list) {
+    const holds = a.state === "holds";
+    const item = el(
+      "li",
+      { class: `mine-item state-${a.state}`, dataset: { id: a.id, object: a.object_id } },
+      el("img", { src: a.preview, alt: "", width: 36, height: 36, decoding: "async" }),
+      el(
+        "span",
+        { class: "mine-text" },
+        el("strong", { class: "label-text" }, a.label),
+        el("span", { class: "muted" }, ` · #${a.object_id}`),
+        holds ? "" : el("span", { class: "mine-state" }, ` · ${STATES[a.state]}`),
+        a.state === "changed" && a.label_now ? el("span", { class: "muted" }, ` (now ${a.label_now})`) : "",
+      ),
+    );
+    if (holds) {
+      const actions = el(
+        "span",
+        { class: "mine-actions" },
+        el(
+          "button",
+          {
+            type: "button",
+            class: "small ghost",
+            "aria-label": `Undo ${a.label} on object ${a.object_id}`,
+            onclick: () => undoEntry(fromHistory(a)),
+          },
+          "Undo",
+        ),
+        el(
+          "button",
+          {
+            type: "button",
+            class: "small ghost",
+            "aria-label": `Correct ${a.label} on object ${a.object_id}`,
+            onclick: () => correctForm(item, a),
+          },
+          "Correct",
+        ),
+      );
+      item.append(actions);
+    }
+    ui.mine.append(item);
+  }
+}
+
+function correctForm(item, a) {
+  if (item.querySelector("form")) return;
+  const input = el("input", {
+    type: "text",
+    maxlength: 200,
+    value: a.label,
+    "aria-label": `New label for object ${a.object_id}`,
+    list: "split-labels",
+  });
+  const form = el(
+    "form",
+    { class: "mine-correct", novalidate: true },
+    input,
+    el("button", { type: "submit", class: "small" }, "Save"),
+  );
+  form.addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const label = input.value.trim();
+    if (!label) return;
+    try {
+      const res = await api.post(`/api/v1/objects/${a.object_id}/label`, { label });
+      bumpLabel(label, 1);
+      bumpLabel(a.label, -1);
+      say(
+        `Corrected object #${a.object_id} to `,
+        el("strong", { class: "label-text" }, label),
+        `: ${plural(res.changed, "label")} changed.`,
+      );
+    } catch (err) {
+      say(`Not corrected: ${describe(err)}.`);
+    }
+    refreshMine();
+    ui.stage.focus({ preventScroll: true });
+  });
+  item.append(form);
+  input.focus();
+  input.select();
 }
 
 // ------------------------------------------------------------------ labels
@@ -786,6 +1079,15 @@ ui.form.addEventListener("submit", (ev) => {
 ui.skipBtn.addEventListener("click", () => skip());
 ui.undoBtn.addEventListener("click", () => undo());
 ui.revisit.addEventListener("click", () => revisit());
+ui.splitForm.addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  split();
+});
+ui.splitClear.addEventListener("click", () => {
+  S.selected.clear();
+  for (const b of ui.strip.querySelectorAll(".sat-pick")) b.setAttribute("aria-pressed", "false");
+  setSplit();
+});
 
 function revisit() {
   S.skipped = [];
@@ -904,6 +1206,7 @@ window.addEventListener("pagehide", () => {
 
 // ------------------------------------------------------------------ start
 renderShortcuts();
+refreshMine();
 if (typeof boot.pending === "number") setPending(boot.pending);
 showLoading();
 lease();
