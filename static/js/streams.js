@@ -182,6 +182,8 @@ function renderEditor() {
     from.append(el("option", { value: d.name }, d.name));
     options.append(el("option", { value: d.name }));
   }
+  $("#budget-form").hidden = s.learner !== "active";
+  if (s.learner === "active") $("#edit-budget").value = String(s.budget);
   const toggle = $("#archive-toggle");
   toggle.textContent = s.archived ? "Un-archive" : "Archive";
   toggle.classList.toggle("danger", !s.archived);
@@ -206,7 +208,7 @@ function select(name) {
   url.searchParams.set("stream", name);
   history.replaceState(null, "", url);
   renderStreams();
-  loadEditor().then(() => {
+  return loadEditor().then(() => {
     // One column (a tablet): the editor is below the list; bring it into view.
     const box = $("#editor");
     if (!box.hidden && box.getBoundingClientRect().top > innerHeight) box.scrollIntoView();
@@ -250,8 +252,8 @@ $("#labels-form").addEventListener("submit", async (ev) => {
   const name = S.selected;
   try {
     await request("PUT", `${path(name)}/labels`, { body: collect() });
-    say(`Labels of ${name} saved.`);
     await loadEditor();
+    say(`Labels of ${name} saved.`);
     refreshStreams();
   } catch (err) {
     say(`Not saved: ${describe(err)}`);
@@ -271,12 +273,12 @@ async function rename(merge) {
   S.own = { stream: name, cause: verb, until: Date.now() + 10000 };
   try {
     const res = await api.post(`${path(name)}/labels:${verb}`, { label, to });
+    $("#rename-to").value = "";
+    await loadEditor();
     say(
       `${merge ? `Merged ${label} into ${to}` : `Renamed ${label} to ${to}`}: ` +
         `${plural(res.changed, "object")} relabelled.`,
     );
-    $("#rename-to").value = "";
-    await loadEditor();
     refreshStreams();
   } catch (err) {
     say(`Not ${merge ? "merged" : "renamed"}: ${describe(err)}`);
@@ -296,18 +298,31 @@ $("#archive-toggle").addEventListener("click", (ev) => {
   const act = async () => {
     try {
       await request("PATCH", path(s.name), { body: { archived: !s.archived } });
+      await Promise.all([loadEditor(), loadStreams()]);
       say(
         s.archived
           ? `Stream ${s.name} un-archived: it takes objects again.`
           : `Stream ${s.name} archived: it refuses new objects and is hidden from lists.`,
       );
-      await Promise.all([loadEditor(), loadStreams()]);
     } catch (err) {
       say(`Not changed: ${describe(err)}`);
     }
   };
   if (s.archived) act();
   else armed(ev.currentTarget, "Confirm archive", act);
+});
+
+$("#budget-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  if (!ev.currentTarget.reportValidity()) return;
+  const name = S.selected;
+  try {
+    const s = await request("PATCH", path(name), { body: { budget: Number($("#edit-budget").value) } });
+    say(`Stream ${name} now asks about ${Math.round(s.budget * 1000) / 10} % of its objects.`);
+    refreshStreams();
+  } catch (err) {
+    say(`Budget not set: ${describe(err)}`);
+  }
 });
 
 // ----------------------------------------------------------------- create
@@ -335,10 +350,10 @@ $("#create-form").addEventListener("submit", async (ev) => {
   body.label_set = { labels, closed: $("#new-closed").checked };
   try {
     await api.post("/api/v1/streams", body);
-    say(`Stream ${name} created.`);
     form.reset();
     await loadStreams();
-    select(name);
+    await select(name);
+    say(`Stream ${name} created.`);
   } catch (err) {
     say(`Not created: ${describe(err)}`);
   }

@@ -73,9 +73,12 @@ def test_an_admin_creates_a_stream_with_a_label_set_edits_it_and_archives_it(
     page.get_by_label("Name of the new label").fill("Van")
     page.get_by_role("button", name="Save labels").click()
     page.wait_for_selector(f"#outcome:has-text('Labels of {new} saved.')")
+    page.get_by_label("Budget (share of objects asked)").fill("0.25")
+    page.get_by_role("button", name="Set budget").click()
+    page.wait_for_selector(f"#outcome:has-text('Stream {new} now asks about 25 %')")
     with server.user("root") as api:
         s = api.get(f"/api/v1/streams/{new}").json()
-    assert (s["learner"], s["budget"]) == ("active", 0.2)
+    assert (s["learner"], s["budget"]) == ("active", 0.25)
     got = [(d["name"], d["aliases"], d["key"]) for d in s["label_set"]["labels"]]
     assert got == [
         ("Car", ["auto"], 1),
