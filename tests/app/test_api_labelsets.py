@@ -13,7 +13,7 @@ from alembic.config import Config
 from sqlalchemy import text
 
 from app.db.engine import MIGRATIONS, make_engine
-from tests.app.conftest import Service, ServiceFactory, vec
+from tests.app.conftest import PASSWORD, Service, ServiceFactory, vec
 
 STREAMS = "/api/v1/streams"
 
@@ -294,3 +294,32 @@ def test_the_migration_grows_a_set_from_the_labels_in_use(tmp_path: Path) -> Non
         ("C1", ["c1"], 1),
         ("tram", [], 2),
     ]
+
+
+def test_the_streams_page_is_for_admins_and_opens_the_chosen_stream(
+    make_service: ServiceFactory,
+) -> None:
+    svc = make_service()
+    svc.add_user("root", "admin")
+    svc.add_user("sup")
+    robot = svc.robot()
+    _post(svc, robot, "s", "AA")
+
+    def page(user: str, **params: str) -> Any:
+        svc.client.cookies.clear()
+        r = svc.client.post("/api/v1/auth/session", data={"username": user, "password": PASSWORD})
+        assert r.status_code in (200, 204), r.text
+        return svc.client.get("/streams", params=params)
+
+    r = page("sup")
+    assert r.status_code == 403
+    assert "This page is for admin" in r.text
+    r = page("root", stream="s")
+    assert r.status_code == 200
+    assert '{"selected": "s"}' in r.text
+    assert "data-stream=" not in r.text  # the page listens to every stream
+    assert 'href="/streams" aria-current="page"' in r.text
+    assert '{"selected": null}' in page("root", stream="nope").text
+    svc.client.cookies.clear()
+    r = svc.client.get("/streams", follow_redirects=False)
+    assert (r.status_code, r.headers["location"]) == (303, "/login?next=/streams")
