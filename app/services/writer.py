@@ -238,6 +238,11 @@ class Writer:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="oscl-writer", daemon=True)
         self._thread.start()
+        # Streams from before label sets (migration 0004) may carry several spellings of
+        # one label: the first command relabels them to their label's name, as a set edit.
+        for st in list(self._streams.values()):
+            if st.labels.mapping(st.learner.human_labels().values()):
+                self.configure(st.name, labels=st.labels)
 
     def stop(self, timeout: float = 30.0) -> None:
         """Finish what is queued, then stop the thread."""

@@ -4,6 +4,7 @@ merge (every object follows, pushed, kept across a restart), archived streams.""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -323,3 +324,34 @@ def test_the_streams_page_is_for_admins_and_opens_the_chosen_stream(
     svc.client.cookies.clear()
     r = svc.client.get("/streams", follow_redirects=False)
     assert (r.status_code, r.headers["location"]) == (303, "/login?next=/streams")
+
+
+def test_spellings_from_before_the_label_set_are_relabelled_on_start(
+    make_service: ServiceFactory,
+) -> None:
+    svc = make_service()
+    robot, sup = svc.robot(), svc.user("sup")
+    _post(svc, robot, "s", "AABB")
+    _answer_centers(svc, sup, "s", {"A": "C1", "B": "tram"})
+    # As migration 0004 leaves a store whose answers spelt one label two ways: the set
+    # names "tram" (and "c1") aliases of C1 while objects still carry "tram".
+    b = [
+        o["id"]
+        for o in svc.get(sup, "/api/v1/objects", stream="s")["data"]
+        if o["ground_truth"] == "B"
+    ]
+    engine = svc.state.repo.engine
+    svc.client.__exit__(None, None, None)
+    doc = {"closed": False, "labels": [{"name": "C1", "aliases": ["c1", "tram"], "key": 1}]}
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE streams SET label_set = :d"), {"d": json.dumps(doc)})
+    again = Service(type(svc.client)(svc.client.app), svc.settings)
+    with again.client:
+        sup = again.login("sup")
+        deadline = time.monotonic() + 30
+        while {lab for lab, _ in _labels(again, sup, "s").values()} != {"C1"}:
+            assert time.monotonic() < deadline, _labels(again, sup, "s")
+            time.sleep(0.05)
+        assert {again.obj(sup, i)["label"] for i in b} == {"C1"}
+        [e] = [e for e in _events(again, "labels.changed") if e["data"]["cause"] == "label_set"]
+        assert e["data"]["renamed"] == {"tram": "C1"}
