@@ -11,7 +11,8 @@ relabels. ``streams.archived_at`` marks a stream that takes no new objects.
 
 Existing streams get a set grown from their human labels, most frequent first (keys
 1–9 to the first nine); a label that differs from an earlier one only in case becomes
-that one's alias, and the service relabels its objects when the set is next edited.
+that one's alias, and the service relabels its objects to that label's name when it
+starts (``Writer.start``).
 """
 
 from __future__ import annotations
