@@ -1157,7 +1157,9 @@ class Writer:
             if known is None:  # copied once per stream, not per row
                 known = human[st.name] = st.learner.human_labels()
             try:
-                if kind == "suggestion":
+                if kind == "suggestion" and v in known:
+                    out["unchanged"] += 1  # a person said what it is: no guess needed
+                elif kind == "suggestion":
                     self._preannotate(ws, st, v, label, user_id)
                     out["suggestions"] += 1
                 elif known.get(v) == label:

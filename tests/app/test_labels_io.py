@@ -218,6 +218,10 @@ def test_suggestions_become_the_guess_of_the_query(
     assert svc.obj(robot, a["id"])["label_source"] == "pending"  # a guess is not a label
     exported = {int(r["id"]): r for r in _csv(svc, sup)}
     assert exported[a["id"]]["suggestion"] == "mug"
+    # A guess for an object a person labelled already is not stored.
+    out = _import(svc, sup, f"object_id,label,kind\n{b['id']},cup,suggestion\n")
+    assert (out["suggestions"], out["unchanged"]) == (0, 1)
+    assert {int(r["id"]): r for r in _csv(svc, sup)}[b["id"]]["suggestion"] == "bowl"
 
 
 def test_a_suggestion_survives_a_restart(make_service: Any) -> None:

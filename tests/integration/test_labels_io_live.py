@@ -37,7 +37,9 @@ def _oscl(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess[s
 def test_export_then_import_into_a_fresh_server_reproduces_the_labels(
     live: Live, tmp_path: Path
 ) -> None:
-    a, b = live.server("a", omega="3"), live.server("b", omega="3")
+    # A on the test's backend; B, fresh, on SQLite (a backend's database is one per
+    # test): on PostgreSQL the labels travel from one kind of store to the other.
+    a, b = live.server("a", omega="3"), live.server("b", sqlite=True, omega="3")
     keys = [credentials(a), credentials(b)]
     a.start()
     b.start()
