@@ -674,8 +674,10 @@ function say(...parts) {
 function advance() {
   const n = S.next;
   S.next = null;
-  if (n && usable(n.query)) show(n);
-  else showLoading();
+  if (n && usable(n.query)) {
+    show(n);
+    leaseOf(n); // asked for now, so that an answer given at once waits for it
+  } else showLoading();
   lease();
 }
 

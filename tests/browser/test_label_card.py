@@ -109,6 +109,11 @@ def test_the_label_page_never_scrolls_sideways(server: Server, open_page: Any) -
                 assert box is not None, (what, sel)
                 assert box["x"] >= 0, (what, sel, box)
                 assert box["x"] + box["width"] <= size["width"], (what, sel, box)
+            # The answer is in reach without scrolling, however tall the card.
+            for sel in ("#label-input", "#answer-btn"):
+                box = page.locator(sel).bounding_box()
+                assert box is not None
+                assert 0 <= box["y"] <= size["height"] - box["height"], (what, sel, box)
         page.locator(".help summary").click()
         assert "r" in page.locator(".keys kbd").all_inner_texts()
         assert "revisit" in page.inner_text(".keys")

@@ -172,7 +172,7 @@ def test_pictures_of_rgbd_and_lidar_objects(server: Server, open_page: Any) -> N
         img.wait_for()
         assert img.evaluate("i => i.complete && i.naturalWidth") == 240
     size = re.search(
-        r"Size \(x × y × z\): ([\d.]+) × ([\d.]+) × ([\d.]+)", page.inner_text("#views")
+        r"size \(x × y × z\) ([\d.]+) × ([\d.]+) × ([\d.]+) m", page.inner_text("#views")
     )
     assert size is not None
     assert [float(v) for v in size.groups()] == pytest.approx([4.0, 1.8, 1.5], abs=0.1)
@@ -249,7 +249,7 @@ def test_usable_at_1280x800_and_on_a_tablet(server: Server, open_page: Any) -> N
         page.goto("/?stream=fit")
         page.wait_for_selector("#stage[data-query-id]")
         _no_sideways_scroll(page)
-        for sel in ("#label-input", "#answer-btn", "#skip-btn", ".view img"):
+        for sel in ("#label-input", "#answer-btn", "#skip-btn", ".views .view:first-child img"):
             _in_view(page, sel)
         # Every control is named for assistive technology.
         unnamed = page.evaluate(
