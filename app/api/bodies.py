@@ -42,14 +42,26 @@ F = TypeVar("F", bound=Callable[..., Any])
 # The endpoints that may receive up to ``max_body_bytes`` (see :func:`large_body`).
 _LARGE: set[Callable[..., Any]] = set()
 
-_QUOTE, _BACKSLASH, _COMMA = ord('"'), ord("\\"), ord(",")
-_OPEN_ARRAY, _OPEN_OBJECT, _CLOSE_ARRAY, _CLOSE_OBJECT = ord("["), ord("{"), ord("]"), ord("}")
+# Each byte's class for the scan: 0 most bytes, 1 a quote, 2 a backslash, 3 an opening
+# bracket, 4 a closing one, 5 a comma (a table look-up, then one branch for most bytes).
+_QUOTE, _BACKSLASH, _OPENS, _CLOSES, _COMMA = 1, 2, 3, 4, 5
+_CLASS = np.zeros(256, np.uint8)
+for _bytes, _c in (
+    (b'"', _QUOTE),
+    (b"\\", _BACKSLASH),
+    (b"[{", _OPENS),
+    (b"]}", _CLOSES),
+    (b",", _COMMA),
+):
+    _CLASS[list(_bytes)] = _c
 # What _scan answers: the text is within bounds so far, or the first bound it passes.
 _OK, _TOO_DEEP, _TOO_MANY, _TOO_MANY_VALUES, _NOT_JSON = 0, 1, 2, 3, 4
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan(data: Any, limits: Any, commas: Any, state: Any, max_values: int) -> tuple[int, int]:
+def _scan(
+    data: Any, classes: Any, limits: Any, commas: Any, state: Any, max_values: int
+) -> tuple[int, int]:
     """One pass over ``data`` (uint8), carrying ``state`` = [in a string, after an
     escaping backslash, depth, values] and ``commas[k - 1]`` (the commas so far in the
     open container at depth k) from chunk to chunk: ``(_OK, 0)`` or the first bound
@@ -57,17 +69,21 @@ def _scan(data: Any, limits: Any, commas: Any, state: Any, max_values: int) -> t
     in_string, escaped, depth, values = state[0], state[1], state[2], state[3]
     code, where = _OK, 0
     for i in range(data.shape[0]):
-        b = data[i]
+        c = classes[data[i]]
+        if c == 0:
+            escaped = 0
+            continue
         if in_string:
             if escaped:
                 escaped = 0
-            elif b == _BACKSLASH:
+            elif c == _BACKSLASH:
                 escaped = 1
-            elif b == _QUOTE:
+            elif c == _QUOTE:
                 in_string = 0
-        elif b == _QUOTE:
+            continue
+        if c == _QUOTE:
             in_string = 1
-        elif b in (_OPEN_ARRAY, _OPEN_OBJECT):
+        elif c == _OPENS:
             depth += 1
             values += 1
             if depth > limits.shape[0]:
@@ -77,12 +93,12 @@ def _scan(data: Any, limits: Any, commas: Any, state: Any, max_values: int) -> t
             if values > max_values:
                 code = _TOO_MANY_VALUES
                 break
-        elif b in (_CLOSE_ARRAY, _CLOSE_OBJECT):
+        elif c == _CLOSES:
             depth -= 1
             if depth < 0:
                 code = _NOT_JSON
                 break
-        elif b == _COMMA:
+        elif c == _COMMA:
             values += 1
             if depth > 0:
                 commas[depth - 1] += 1
@@ -220,6 +236,7 @@ class JsonBounds:
             return
         code, k = _scan(
             np.frombuffer(chunk, np.uint8),
+            _CLASS,
             self._limits,
             self._commas,
             self._state,
