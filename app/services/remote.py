@@ -248,6 +248,8 @@ class RemoteFeatureService:
     def _on_close(self, connection: Any, exc: BaseException | None = None) -> None:
         if connection is self._connection:
             self._connection = self._channel = self._reply = None
+            with self._lock:
+                self._depth = 0  # unknown until connected again; a post says why it fails
             self._fail_all(f"lost the connection to the feature broker ({exc}); retry")
 
     async def _publish(self, ident: str, body: bytes, headers: dict[str, Any]) -> None:

@@ -8,13 +8,13 @@ skipped, unless ``OSCL_REQUIRE_RABBITMQ=1`` (CI), where they fail.
 * Two workers turn the robots' RGB-D PNGs and point clouds into exactly the offline
   features (the equality of ``test_raw_input.py``), one set of dictionaries loaded
   once per worker, and a replaced dictionaries file is used without a restart.
-* A robot's posts are inserted in the order they arrived, whatever order the
+  A robot's posts are inserted in the order they arrived, whatever order the
   workers finish them in.
 * A worker SIGKILLed mid-job: the job is delivered again and the object
   acknowledged (and stored) exactly once.
-* The broker unreachable: posts get 503 (the one waiting too) and nothing that was
-  acknowledged is lost; once it is back, posts are taken again. A full queue: 503
-  with ``Retry-After``.
+* A full queue: 503 with ``Retry-After``. The broker unreachable: posts get 503
+  (those waiting too) and nothing that was acknowledged is lost; once it is back,
+  posts are taken again.
 * A crafted point cloud that runs past the job time limit on two deliveries ends as
   a 422 for that object, and the worker serves the next one.
 """
@@ -42,6 +42,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
+from app.services.remote import POLL_EVERY_S
 from oscl_core.features import FeatureExtractor
 from oscl_core.hmp import HMPDictionaries
 
@@ -351,23 +352,15 @@ def test_two_workers_cluster_raw_input_as_the_offline_features(
     roles = [o["role"] for o in sorted(stored, key=lambda o: o["vertex"])]
     assert roles == ["center", "satellite"]
 
-
-def test_a_robots_posts_are_inserted_in_the_order_they_arrived(
-    live: Live,
-    pool: Callable[..., Pool],
-    queue: str,
-    dictionaries: Path,  # noqa: F811
-) -> None:
-    workers = pool()
-    a, b = workers.start(), workers.start()
-    server = _server(live, queue, dictionaries)
-    key = server.add_key("robot")
-    server.start()
+    # Order: a slow post, then a fast one from the same robot once the slow one is on a
+    # worker; the other worker finishes the fast one first, yet it is inserted second.
+    started = a.count("job started") + b.count("job started")
+    done_before = [w.count("job done") for w in (a, b)]
     slow: dict[str, Any] = {}
     t = _post_later(server, key, _cloud_doc(_sphere(150_000), "order", "slow"), slow)
 
     def a_or_b() -> int:
-        return a.count("job started") + b.count("job started")
+        return a.count("job started") + b.count("job started") - started
 
     deadline = time.monotonic() + WAIT_S
     while a_or_b() < 1 and time.monotonic() < deadline:
@@ -382,9 +375,8 @@ def test_a_robots_posts_are_inserted_in_the_order_they_arrived(
     assert slow.get("status") == 201, slow
     assert (slow["body"]["vertex"], fast["vertex"]) == (0, 1)
     assert slow["at"] <= fast_at, "the fast post was answered before the earlier slow one"
-    # The fast job really was finished first, by the other worker.
-    assert a.count("job done") + b.count("job done") == 2
-    assert min(a.count("job done"), b.count("job done")) == 1
+    # Each worker did one of the two jobs: the fast one was not queued behind the slow one.
+    assert [w.count("job done") - n for w, n in zip((a, b), done_before, strict=True)] == [1, 1]
 
 
 def test_a_worker_killed_mid_job_the_job_is_delivered_again_and_stored_once(
@@ -472,7 +464,7 @@ class _Proxy:
             self._socks.clear()
 
 
-def test_broker_down_posts_get_503_and_nothing_acknowledged_is_lost(
+def test_a_full_queue_or_the_broker_down_503_and_nothing_acknowledged_is_lost(
     live: Live,
     pool: Callable[..., Pool],
     queue: str,
@@ -480,7 +472,8 @@ def test_broker_down_posts_get_503_and_nothing_acknowledged_is_lost(
 ) -> None:
     proxy = _Proxy()
     port = proxy.port
-    server = _server(live, queue, dictionaries, broker_url=f"amqp://guest:guest@127.0.0.1:{port}/")
+    url = f"amqp://guest:guest@127.0.0.1:{port}/"
+    server = _server(live, queue, dictionaries, broker_url=url, broker_max_queue="2")
     key = server.add_key("robot")
     server.start()
     lidar = [
@@ -492,29 +485,37 @@ def test_broker_down_posts_get_503_and_nothing_acknowledged_is_lost(
     with server.robot(key) as robot:
         for doc in lidar[:3]:
             acked.append(ok(robot.post(OBJECTS, json=doc), 201))
-        # With no worker, a post waits in the queue; the broker then goes away.
+        # With no worker, two posts wait in the queue: it is full (the bound is 2).
         workers.close()
-        waiting: dict[str, Any] = {}
-        t = _post_later(server, key, lidar[3], waiting)
+        waiting: list[dict[str, Any]] = [{}, {}]
+        threads = [_post_later(server, key, lidar[3 + k], waiting[k]) for k in range(2)]
         deadline = time.monotonic() + WAIT_S
-        while _queue_depths(queue)[0] < 1 and time.monotonic() < deadline:
+        while _queue_depths(queue)[0] < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
+        time.sleep(2 * POLL_EVERY_S)  # the server's view of the depth
+        r = robot.post(OBJECTS, json=lidar[5])
+        assert r.status_code == 503, r.text
+        assert "bound is 2" in r.json()["detail"], r.text
+        assert int(r.headers["Retry-After"]) >= 1
+        # The broker goes away: the waiting posts and a new one get 503.
         proxy.close()
-        t.join(WAIT_S)
-        assert waiting.get("status") == 503, waiting
-        r = robot.post(OBJECTS, json=lidar[4])
+        for t in threads:
+            t.join(WAIT_S)
+        assert [w.get("status") for w in waiting] == [503, 503], waiting
+        r = robot.post(OBJECTS, json=lidar[5])
         assert r.status_code == 503, r.text
         assert "broker" in r.json()["detail"], r.text
         assert int(r.headers["Retry-After"]) >= 1
         # Objects with a feature vector need no broker.
         ok(robot.post(OBJECTS, json={"features": [1.0, 2.0], "stream": "vectors"}), 201)
-        # The broker back (at the same address): posts are taken again.
+        # The broker back (at the same address): once a worker has drained the two
+        # orphaned jobs (their replies are dropped), posts are taken again.
         proxy = _Proxy(port)
         workers.start()
         try:
             deadline = time.monotonic() + WAIT_S
             while True:
-                r = robot.post(OBJECTS, json=lidar[5])
+                r = robot.post(OBJECTS, json=lidar[6])
                 if r.status_code == 201 or time.monotonic() > deadline:
                     break
                 assert r.status_code == 503, r.text
@@ -525,33 +526,7 @@ def test_broker_down_posts_get_503_and_nothing_acknowledged_is_lost(
     stored = _objects(server, key, "down")
     assert [o["source_ref"] for o in stored] == [a["source_ref"] for a in acked]
     assert [o["vertex"] for o in stored] == [0, 1, 2, 3]
-
-
-def test_a_full_queue_answers_503_with_retry_after(
-    live: Live,
-    queue: str,
-    dictionaries: Path,  # noqa: F811
-) -> None:
-    # No worker at all: two jobs wait, the third post is refused at once.
-    server = _server(live, queue, dictionaries, broker_max_queue="2")
-    key = server.add_key("robot")
-    server.start()
-    docs = [
-        _cloud_doc(points, "full", f"f-{i}") for i, (_, points) in enumerate(_lidar_objects()[:3])
-    ]
-    waiting = [{}, {}]  # type: list[dict[str, Any]]
-    threads = [_post_later(server, key, d, w) for d, w in zip(docs[:2], waiting, strict=True)]
-    deadline = time.monotonic() + WAIT_S
-    while _queue_depths(queue)[0] < 2 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    with server.robot(key) as robot:
-        r = robot.post(OBJECTS, json=docs[2])
-    assert r.status_code == 503, r.text
-    assert "bound is 2" in r.json()["detail"]
-    assert int(r.headers["Retry-After"]) >= 1
-    server.close()  # the waiting posts end with the server; nothing was stored
-    for t in threads:
-        t.join(WAIT_S)
+    assert _queue_depths(queue) == (0, 0)
 
 
 def test_a_crop_that_crashes_extraction_twice_ends_as_a_422(
