@@ -1,6 +1,8 @@
 # The service on PostgreSQL:  OSCL_DB_PASSWORD=... docker compose up --build
-# then create accounts inside the app container:
-#   docker compose exec app sh -c 'printf "%s\n" "$PW" | oscl users add alice --role admin --password-stdin'
+# (Compose v2, the `docker compose` plugin; Debian's older package is `docker-compose`:
+# the same commands with a hyphen.) Then create accounts in the app container; the
+# password is read from your shell's $PW and piped in (-T: no terminal):
+#   printf '%s\n' "$PW" | docker compose exec -T app oscl users add alice --role admin --password-stdin
 #   docker compose exec app oscl keys add robot-1
 services:
   db:

@@ -197,10 +197,24 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
 
 def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
-    from oscl_core.dictionaries import DEFAULT_SIZES, learn_hmp_dictionaries
+    from oscl_core.dictionaries import DEFAULT_SIZES, default_dictionaries, learn_hmp_dictionaries
     from oscl_core.extraction import open_folder
     from oscl_core.features import prepare_lidar, prepare_rgbd
 
+    say = None if args.quiet else lambda m: print(m, file=sys.stderr)
+    if args.default_set:
+        # How app/data/hmp-default.npz was made (with --compact): the seeded synthetic
+        # scenes and the K-SVD settings of default_dictionaries, nothing else.
+        if args.data or args.atoms:
+            print("oscl: error: --default-set takes neither --data nor --atoms", file=sys.stderr)
+            return 2
+        d = default_dictionaries(seed=args.seed, progress=say)
+        d.save(args.out, compact=args.compact)
+        print(f"the default set (synthetic scenes, seed {args.seed}) → {args.out}")
+        return 0
+    if not args.data:
+        print("oscl: error: give --data FOLDER (or --default-set)", file=sys.stderr)
+        return 2
     folder = open_folder(args.data)
     limit = args.max_objects or len(folder)
 
@@ -226,9 +240,9 @@ def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
         layer2_per_image=args.layer2_per_image,
         n_iter=args.iterations,
         seed=args.seed,
-        progress=None if args.quiet else lambda m: print(m, file=sys.stderr),
+        progress=say,
     )
-    d.save(args.out)
+    d.save(args.out, compact=args.compact)
     print(
         f"dictionaries for {', '.join(d.channels)} from {min(limit, len(folder))} "
         f"{folder.kind} objects → {args.out}"
@@ -240,7 +254,7 @@ def _add_dictionaries(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dictionaries",
         help="HMP dictionaries (.npz from learn-dictionaries) for a dataset folder; "
-        "default: the generic set, learned once and cached",
+        "default: the generic set shipped with oscl",
     )
 
 
@@ -356,10 +370,24 @@ def build_parser() -> argparse.ArgumentParser:
         "learn-dictionaries",
         help="learn HMP dictionaries (K-SVD)",
         description="Learn layer-1 and layer-2 HMP dictionaries with K-SVD from "
-        "a dataset folder (RGB-D: gray, RGB, depth, normals; KITTI: depth, normals).",
+        "a dataset folder (RGB-D: gray, RGB, depth, normals; KITTI: depth, normals), "
+        "or the generic default set from seeded synthetic scenes (--default-set).",
     )
-    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--data", help="dataset folder")
+    p.add_argument(
+        "--default-set",
+        action="store_true",
+        help="learn the default set the package ships (synthetic scenes; the 4 K-SVD "
+        "iterations and sample sizes of oscl_core.dictionaries.default_dictionaries, "
+        "--seed is its seed); with --compact this is app/data/hmp-default.npz",
+    )
     p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument(
+        "--compact",
+        action="store_true",
+        help="store the layer-2 atoms in 8 bits with a scale per atom (3.5 MiB instead of "
+        "21.5 for the paper's sizes; features change by a cosine of about 0.99)",
+    )
     p.add_argument("--iterations", type=int, default=10, help="K-SVD iterations per layer")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

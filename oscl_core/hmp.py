@@ -141,12 +141,25 @@ class HMPDictionaries:
     def lidar_only(self) -> bool:
         return not {"gray", "rgb"} <= set(self.channels)
 
-    def save(self, path: str | Path) -> None:
-        """Plain ``.npz`` (no pickle): ``<channel>_first``, ``<channel>_second``, ``meta_*``."""
+    def save(self, path: str | Path, *, compact: bool = False) -> None:
+        """Plain ``.npz`` (no pickle): ``<channel>_first``, ``<channel>_second``, ``meta_*``.
+
+        Atoms are stored in float32. ``compact=True`` stores the layer-2 atoms (99.6 % of the
+        numbers of a paper-sized set) in 8 bits instead: ``<channel>_second`` as int8 and
+        ``<channel>_second_scale`` (float32, one per atom) with ``atom ≈ q · scale``,
+        ``scale = max|atom| / 127``; :meth:`load` renormalises the atoms. A paper-sized
+        set takes 3.5 MiB instead of 21.5 (README, "The default dictionaries").
+        """
         arrays: dict[str, NDArray[Any]] = {}
         for name, d in self.channels.items():
             arrays[f"{name}_first"] = d.first.astype(np.float32)
-            arrays[f"{name}_second"] = d.second.astype(np.float32)
+            if compact:
+                peak = np.abs(d.second).max(axis=0)
+                scale = np.where(peak > 0, peak / 127.0, 1.0)
+                arrays[f"{name}_second"] = np.rint(d.second / scale).astype(np.int8)
+                arrays[f"{name}_second_scale"] = scale.astype(np.float32)
+            else:
+                arrays[f"{name}_second"] = d.second.astype(np.float32)
         for k, v in self.meta.items():
             arrays[f"meta_{k}"] = np.array(str(v))
         np.savez_compressed(path, **arrays)  # type: ignore[arg-type]  # numpy's stub
@@ -169,6 +182,16 @@ class HMPDictionaries:
                 raise MalformedFileError(f"{p}: has {name}_first but no {name}_second")
             first = arrays[f"{name}_first"].astype(np.float64)
             second = arrays[f"{name}_second"].astype(np.float64)
+            if f"{name}_second_scale" in arrays:  # save(compact=True): 8-bit atoms
+                scale = arrays[f"{name}_second_scale"].astype(np.float64)
+                if scale.shape != (second.shape[-1],) or not np.isfinite(scale).all():
+                    raise MalformedFileError(
+                        f"{p}: {name}_second_scale must hold one finite number per atom "
+                        f"({second.shape[-1]}), has shape {scale.shape}"
+                    )
+                second = second * scale
+                norms = np.sqrt(np.einsum("ij,ij->j", second, second))
+                second /= np.where(norms > 0, norms, 1.0)
             rows = cfg.patch**2 * _DEPTH_OF[name]
             if first.ndim != 2 or first.shape[0] != rows:
                 raise MalformedFileError(

@@ -170,33 +170,22 @@ def test_rgbd_tree_features(tmp_path: Path, rgbd_folder: Path) -> None:
         assert sorted(set(z["y"].tolist())) == ["bowl", "mug"]
 
 
-@pytest.mark.slow  # learns the paper-sized default set (test_dictionaries.py: a small one)
-def test_default_dictionaries_are_learned_once_and_cached(
+@pytest.mark.slow  # paper-sized dictionaries
+def test_without_dictionaries_the_shipped_default_set_is_used(
     tmp_path: Path, kitti_folder: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from app.services.dictionaries import SHIPPED
+
     monkeypatch.delenv("OSCL_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
-    out = tmp_path / "f.npz"
-    assert (
-        main(
-            [
-                "features",
-                "--data",
-                str(kitti_folder),
-                "--out",
-                str(out),
-                "--workers",
-                "1",
-                "--quiet",
-            ]
-        )
-        == 0
-    )
-    cached = tmp_path / "cache" / "oscl" / "hmp-default-v1.npz"
-    assert cached.exists()
-    assert HMPDictionaries.load(cached)["rgb"].second.shape == (2400, 1000)
-    with np.load(out) as z:
-        assert z["X"].shape == (10, 21_000)
+    default, shipped = tmp_path / "default.npz", tmp_path / "shipped.npz"
+    for out, extra in ((default, []), (shipped, ["--dictionaries", str(SHIPPED)])):
+        argv = ["features", "--data", str(kitti_folder), "--out", str(out)]
+        assert main([*argv, "--workers", "1", "--quiet", *extra]) == 0
+    assert not (tmp_path / "cache").exists(), "nothing learned, nothing cached"
+    with np.load(default) as a, np.load(shipped) as b:
+        assert a["X"].shape == (10, 21_000)
+        np.testing.assert_array_equal(a["X"], b["X"])
 
 
 def test_experiment_and_similarity_take_a_dataset_folder(
@@ -265,3 +254,37 @@ def test_experiment_and_similarity_take_a_dataset_folder(
 def test_unknown_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["features", "--data", str(tmp_path), "--out", str(tmp_path / "x.npz")]) == 2
     assert "neither a KITTI crop folder" in capsys.readouterr().err
+
+
+def test_learn_dictionaries_makes_the_default_set_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--default-set --compact`` is how app/data/hmp-default.npz was made (a small stand-in
+    for the minutes-long learning here; its settings are default_dictionaries' own)."""
+    import oscl_core.dictionaries as core
+
+    seeds: list[int] = []
+
+    def small(seed: int = 0, progress: object = None) -> HMPDictionaries:
+        seeds.append(seed)
+        return core.learn_hmp_dictionaries(
+            {"depth": [d.astype(float) for _, d in synthetic_scenes(4, size=40)]},
+            {"depth": (6, 10)},
+            config=None,
+            n_iter=1,
+            seed=seed,
+        )
+
+    monkeypatch.setattr(core, "default_dictionaries", small)
+    out = tmp_path / "d.npz"
+    argv = ["learn-dictionaries", "--default-set", "--compact", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    assert seeds == [0]
+    assert f"the default set (synthetic scenes, seed 0) → {out}" in capsys.readouterr().out
+    with np.load(out) as z:
+        assert z["depth_second"].dtype == np.int8
+        assert z["depth_second_scale"].shape == (10,)
+    assert main([*argv, "--data", str(tmp_path)]) == 2
+    assert "--default-set takes neither --data nor --atoms" in capsys.readouterr().err
+    assert main(["learn-dictionaries", "--out", str(out)]) == 2
+    assert "give --data FOLDER (or --default-set)" in capsys.readouterr().err
