@@ -457,6 +457,9 @@ def _listen(host: str, port: int) -> Any:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    sock = _listen(args.host, args.port)  # first: before the slow imports and the store
+    if sock is None:
+        return 1
     import signal
 
     import uvicorn
@@ -467,9 +470,6 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.dev:
         extra["dev"] = True
     settings = _service_settings(args, **extra)
-    sock = _listen(args.host, args.port)
-    if sock is None:
-        return 1
     # A store that another oscl serve owns, or that cannot take writes (full, read-only,
     # unreachable), stops the start-up here with one line naming the cause, not with a
     # traceback from the lifespan. The ownership is held until the process exits.
@@ -513,12 +513,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                 print(f"oscl: {name} received, shutting down", file=sys.stderr, flush=True)
             super().handle_exit(sig, frame)
 
+        async def shutdown(self, sockets: list[Any] | None = None) -> None:
+            await super().shutdown(sockets)
+            # uvicorn then re-raises the signal: this process ends without unwinding.
+            print("oscl: stopped", file=sys.stderr, flush=True)
+
     try:
         Server(config).run(sockets=[sock])
     finally:
         sock.close()
         ownership.release()
-    print("oscl: stopped", file=sys.stderr)
     return 0
 
 
