@@ -50,7 +50,7 @@ CHROMIUM_ARGS = [
 PASSWORD = "correct horse battery"
 DESKTOP = {"width": 1280, "height": 800}
 TABLET = {"width": 820, "height": 1180}
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 180.0  # imports alone took 52 s at a load of 12 on 2 cores
 DIM = 16
 
 

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 from sklearn.metrics import v_measure_score
 
-from .conftest import TABLET, Server, clustered, shot
+from .conftest import PASSWORD, TABLET, Server, clustered, shot
 
 
 def _all_objects(api: Any) -> list[dict[str, Any]]:
@@ -267,3 +267,66 @@ def test_usable_at_1280x800_and_on_a_tablet(server: Server, open_page: Any) -> N
                 page.wait_for_load_state("networkidle")
                 _no_sideways_scroll(page)
             shot(page, "dashboard-tablet", full_page=True)
+
+
+@pytest.mark.parametrize(
+    "viewport",
+    [{"width": 1280, "height": 800}, {"width": 768, "height": 1024}],
+    ids=["1280x800", "768x1024"],
+)
+def test_no_page_scrolls_sideways_and_admin_keeps_its_buttons(
+    server: Server, open_page: Any, viewport: dict[str, int]
+) -> None:
+    size = f"{viewport['width']}x{viewport['height']}"
+    stream = f"wide{viewport['width']}"
+    server.post(stream, clustered(4, ["mug", "bowl"], seed=14))
+    name = f"dora{viewport['width']}"
+    with server.user("root") as api:
+        body = {"name": name, "role": "supervisor", "password": PASSWORD}
+        assert api.post("/api/v1/users", json=body).status_code == 201
+        assert api.post("/api/v1/keys", json={"name": f"arm{viewport['width']}"}).status_code == 201
+        clusters = api.get("/api/v1/clusters", params={"stream": stream}).json()["data"]
+        center = max(clusters, key=lambda c: c["size"])["id"]
+        # A history line on the cluster page, whose time is shown for people.
+        relabel = api.post(f"/api/v1/objects/{center}/label", json={"label": "mug"})
+        assert relabel.status_code == 200, relabel.text
+
+    def fits(page: Any, what: str) -> None:
+        extra = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+        assert extra <= 0, f"{what} at {size} scrolls sideways by {extra} px"
+
+    anonymous = open_page(viewport=viewport).page
+    anonymous.goto("/login")
+    anonymous.get_by_role("button", name="Sign in").wait_for()
+    fits(anonymous, "/login")
+    shot(anonymous, f"login-{size}")
+
+    page = open_page("root", viewport=viewport).page
+    for path, ready, shot_name in (
+        ("/admin", "#users-body", "admin"),
+        (f"/clusters?stream={stream}", "table.clusters-table tbody tr", "clusters"),
+        (f"/clusters/{center}", "#members .member", "cluster"),
+        ("/dashboard", "#updated:has-text('Updated')", "dashboard"),
+    ):
+        page.goto(path)
+        page.wait_for_selector(ready)
+        page.wait_for_load_state("networkidle")
+        fits(page, path)
+        if path.startswith("/clusters/"):
+            when = page.locator(".history time").first
+            page.wait_for_function(
+                "t => t.title.endsWith('Z')", arg=when.element_handle()
+            )  # rewritten in the browser's time zone, the UTC instant in the title
+            text = when.inner_text()
+            assert re.search(r"\d{4}", text), text
+            assert not re.search(r"\d\.\d|T\d\d:|\+00:00", text), f"a raw timestamp: {text}"
+        if path == "/admin":
+            # Below 900 px the clusters table hides its stream column; /admin keeps its actions.
+            for button in (f"Disable {name}", f"Revoke key arm{viewport['width']}"):
+                b = page.get_by_role("button", name=button)
+                assert b.is_visible(), f"{button} is hidden at {size}"
+                box = b.bounding_box()
+                assert box is not None
+                assert box["x"] >= 0
+                assert box["x"] + box["width"] <= viewport["width"], f"{button} is off-screen"
+        shot(page, f"{shot_name}-{size}", full_page=True)
