@@ -75,9 +75,9 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
     """``--data`` itself, or, for a dataset folder, its features computed into ``out``."""
     if not Path(args.data).is_dir():
         return str(args.data)
-    from oscl_core.extraction import compute_features, open_folder
+    from oscl_core.extraction import compute_features
 
-    folder = open_folder(args.data)
+    folder = _open_folder(args.data)
     out.mkdir(parents=True, exist_ok=True)
     target = out / "features.npz"
     dictionaries = _dictionaries(args)
@@ -87,6 +87,16 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
             folder, dictionaries, target, resolution_deg=args.resolution, progress=update
         )
     return str(target)
+
+
+def _open_folder(path: str) -> Any:
+    """The dataset folder, each file it leaves out said on stderr (an RGB crop without depth)."""
+    from oscl_core.extraction import open_folder
+
+    folder = open_folder(path)
+    for file, why in folder.skipped:
+        print(f"oscl: skipped {file}: {why}", file=sys.stderr)
+    return folder
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
@@ -178,9 +188,9 @@ def _dictionaries(args: argparse.Namespace) -> Any:
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
-    from oscl_core.extraction import compute_features, open_folder
+    from oscl_core.extraction import compute_features
 
-    folder = open_folder(args.data)
+    folder = _open_folder(args.data)
     dictionaries = _dictionaries(args)
     bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
@@ -198,7 +208,6 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
 def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
     from oscl_core.dictionaries import DEFAULT_SIZES, default_dictionaries, learn_hmp_dictionaries
-    from oscl_core.extraction import open_folder
     from oscl_core.features import prepare_lidar, prepare_rgbd
 
     say = None if args.quiet else lambda m: print(m, file=sys.stderr)
@@ -215,7 +224,7 @@ def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
     if not args.data:
         print("oscl: error: give --data FOLDER (or --default-set)", file=sys.stderr)
         return 2
-    folder = open_folder(args.data)
+    folder = _open_folder(args.data)
     limit = args.max_objects or len(folder)
 
     def passes() -> Any:

@@ -288,3 +288,29 @@ def test_learn_dictionaries_makes_the_default_set_again(
     assert "--default-set takes neither --data nor --atoms" in capsys.readouterr().err
     assert main(["learn-dictionaries", "--out", str(out)]) == 2
     assert "give --data FOLDER (or --default-set)" in capsys.readouterr().err
+
+
+def test_a_folder_of_loose_crops_is_read_and_what_it_skips_is_said(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Crops three folders down (the shared sample's layout), labelled by their names."""
+    folder = tmp_path / "samples" / "a" / "b" / "c"
+    folder.mkdir(parents=True)
+    scenes = synthetic_scenes(3, size=40, seed=5)
+    names = ("mug_1_1_1", "mug_1_1_2", "cell_phone_1_1_6")
+    for (rgb, depth), base in zip(scenes, names, strict=True):
+        Image.fromarray(rgb).save(folder / f"{base}_crop.png")
+        if not base.startswith("cell"):  # RGB only, as in ../shared/data/wrgbd_samples
+            Image.fromarray(depth.astype(np.uint16)).save(folder / f"{base}_depthcrop.png")
+    dicts, out = tmp_path / "d.npz", tmp_path / "f.npz"
+    root = str(tmp_path / "samples")
+    learn = ["learn-dictionaries", "--data", root, "--out", str(dicts), "--atoms", "6", "12"]
+    assert main([*learn, "--iterations", "1", "--quiet"]) == 0
+    features = ["features", "--data", root, "--out", str(out), "--dictionaries", str(dicts)]
+    assert main([*features, "--workers", "1", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    phone = folder / "cell_phone_1_1_6_crop.png"
+    skipped = f"oscl: skipped {phone}: no cell_phone_1_1_6_depthcrop.png beside it"
+    assert err.count(skipped) == 2, err
+    with np.load(out) as z:
+        assert z["y"].tolist() == ["mug", "mug"]
