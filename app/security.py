@@ -20,6 +20,7 @@ __all__ = [
     "Principal",
     "digest",
     "hash_password",
+    "needs_rehash",
     "new_api_key",
     "new_token",
     "password_problem",
@@ -29,7 +30,11 @@ __all__ = [
 
 Role = Literal["admin", "supervisor", "robot"]
 API_KEY_PREFIX = "oscl_"
-_hasher = PasswordHasher()
+# Argon2id with argon2-cffi's memory and passes (64 MiB, t = 3) in one lane: a check
+# then keeps to one core, and a sign-in never takes every core from the event loop (the
+# default four lanes made the fast refusals around one check wait for it). A hash made
+# with other parameters is verified as it is and replaced at its next sign-in.
+_hasher = PasswordHasher(parallelism=1)
 MIN_PASSWORD = 12
 MAX_PASSWORD = 1000
 
@@ -47,6 +52,14 @@ class Principal:
 
 def hash_password(password: str) -> str:
     return _hasher.hash(password)
+
+
+def needs_rehash(password_hash: str) -> bool:
+    """Whether ``password_hash`` was made with other parameters than today's."""
+    try:
+        return _hasher.check_needs_rehash(password_hash)
+    except InvalidHashError:
+        return False
 
 
 def verify_password(password_hash: str, password: str) -> bool:

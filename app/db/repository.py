@@ -656,6 +656,13 @@ class Repository:
             row = conn.execute(select(users_t).where(users_t.c.name == name)).mappings().first()
         return None if row is None else dict(row)
 
+    def set_password_hash(self, user_id: int, password_hash: str) -> None:
+        """Replace an account's hash (the same password, hashed with today's parameters)."""
+        with self.engine.begin() as conn:
+            conn.execute(
+                update(users_t).where(users_t.c.id == user_id).values(password_hash=password_hash)
+            )
+
     def list_users(self) -> list[dict[str, Any]]:
         u = users_t
         with self.engine.connect() as conn:

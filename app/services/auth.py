@@ -32,6 +32,7 @@ from ..security import (
     Principal,
     digest,
     hash_password,
+    needs_rehash,
     new_api_key,
     new_token,
     password_problem,
@@ -202,6 +203,9 @@ class AuthService:
             good = verify_password(stored, password)
             took = time.perf_counter() - t0
             self.check_s = took if not self.check_s else 0.8 * self.check_s + 0.2 * took
+            if good and user is not None and needs_rehash(stored):
+                # Still within the check's slot: the new hash costs as much memory.
+                self.repo.set_password_hash(user["id"], hash_password(password))
         finally:
             self._checks.release()
         if not good or user is None or user["disabled"]:

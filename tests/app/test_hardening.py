@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from argon2 import PasswordHasher
 from sqlalchemy import update
 from starlette.websockets import WebSocketDisconnect
 
@@ -427,6 +428,26 @@ def test_a_throttled_refusal_waits_as_long_as_a_check(
     r = svc.client.post("/api/v1/auth/token", data={"username": "nobody", "password": "x"})
     assert r.status_code == 429
     assert 0.45 < waits[-1] <= 0.5  # no check was made: it waits nearly all of one
+
+
+def test_a_password_check_keeps_to_one_core() -> None:
+    """Finding 3's 503s waited for the one admitted check: four Argon2 lanes took every
+    core of the machine from the event loop. The real hasher (not the tests' fast one)."""
+    made = security.hash_password("a long password")
+    assert made.startswith("$argon2id$v=19$m=65536,t=3,p=1$")
+    assert not security.needs_rehash(made)
+
+
+def test_a_hash_of_other_parameters_is_replaced_at_sign_in(svc: Service) -> None:
+    old = PasswordHasher(time_cost=1, memory_cost=64, parallelism=2).hash(PASSWORD)
+    uid = svc.state.repo.add_user("sup1", "supervisor", old)
+    assert security.needs_rehash(old)
+    svc.login("sup1")
+    new = svc.state.repo.user_by_name("sup1")["password_hash"]  # type: ignore[index]
+    assert new != old
+    assert not security.needs_rehash(new)
+    assert svc.login("sup1")  # the same password, the new hash
+    assert svc.state.repo.user_by_name("sup1")["id"] == uid  # type: ignore[index]
 
 
 # ------------------------------------------------------------------ 5. sockets
