@@ -394,7 +394,8 @@ function renderMembers(card) {
   const parts = [];
   if (m.far > 0) parts.push(`${plural(m.far, "member")} far from the center (flagged)`);
   if (m.labels.length) parts.push(`labelled now ${m.labels.map((x) => `${x.label} ${x.count}`).join(" · ")}`);
-  ui.mix.append(parts.join("; "), parts.length ? "." : "");
+  const text = parts.join("; ");
+  ui.mix.append(mixed ? text : text.charAt(0).toUpperCase() + text.slice(1), parts.length ? "." : "");
   S.selected = new Set([...S.selected].filter((id) => m.sample.some((s) => s.id === id)));
   clear(ui.strip);
   m.sample.forEach((s, i) => {
@@ -412,7 +413,11 @@ function renderMembers(card) {
         class: "sat-pick",
         "aria-pressed": String(S.selected.has(s.id)),
         title: s.similarity === null ? `Object ${s.id}` : `Object ${s.id}: similarity ${num(s.similarity)}${words ? ` (${words})` : ""}`,
-        onclick: () => toggleMember(s.id, tile),
+        onclick: (ev) => {
+          toggleMember(s.id, tile);
+          // A click leaves the keys to the page (Enter answers); Space on a focused tile keeps it.
+          if (ev.detail > 0) ui.stage.focus({ preventScroll: true });
+        },
       },
       el("img", {
         src: s.preview,
