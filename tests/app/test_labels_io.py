@@ -347,3 +347,34 @@ def test_parse_import_rows_and_limits(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(label_files, "MAX_IMPORT_ROWS", 2)
     with pytest.raises(Exception, match="more than 2 rows"):
         parse_import(b"object_id,label\n1,a\n2,b\n3,c\n", "csv")
+
+
+def test_an_active_streams_export_imports_into_a_fresh_server_label_for_label(
+    make_service: Any,
+) -> None:
+    """The default learner: its predicted labels come back from the human ones alone,
+    whatever order the answers were given in."""
+    rng = np.random.default_rng(3)
+    names = rng.choice(list("ABCDE"), 60)
+    noisy = [[float(v) for v in np.asarray(vec(str(n))) + rng.normal(0, 0.3, 4)] for n in names]
+    a, b = make_service(learner="active", budget=0.3), make_service(learner="active", budget=0.3)
+    ra, rb = a.robot(), b.robot()
+    sa, sb = a.user("sup1"), b.user("sup1")
+    for k, x in enumerate(noisy):
+        a.post(ra, x, source_ref=f"o{k}", ground_truth=str(names[k]))
+        b.post(rb, x, source_ref=f"o{k}", ground_truth=str(names[k]))
+    # A answers its queue from the last question to the first (B gets them in id order).
+    pending = a.queries(sa, status="pending", limit=500)
+    assert len(pending) >= 5
+    for q in reversed(pending):
+        truth = a.obj(sa, q["object_id"])["ground_truth"]
+        a.answer(sa, q["id"], truth.lower())
+    exported = a.client.get(EXPORT, headers=sa).text
+    out = _import(b, sb, exported)
+    assert out["human"] == len(pending)
+    want = {r["source_ref"]: r for r in _csv(a, sa)}
+    got = {r["source_ref"]: r for r in _csv(b, sb)}
+    assert {k: (r["label"], r["source"]) for k, r in got.items()} == {
+        k: (r["label"], r["source"]) for k, r in want.items()
+    }
+    assert {r["source"] for r in got.values()} >= {"human", "predicted"}
