@@ -226,22 +226,29 @@ class RemoteFeatureService:
                 assert self._reply is not None
                 return self._channel, self._reply
             if time.monotonic() < self._retry_at:
-                raise Unavailable(f"the feature broker is unreachable: {self._down}")
+                raise Unavailable(self._down)
             try:
                 connection = await aio_pika.connect(
                     self.settings.broker_url, timeout=CONNECT_TIMEOUT_S
                 )
             except (OSError, TimeoutError, aio_pika.exceptions.AMQPError) as exc:
                 self._retry_at = time.monotonic() + RECONNECT_EVERY_S
-                self._down = f"{type(exc).__name__}: {exc}"
-                raise Unavailable(f"the feature broker is unreachable: {self._down}") from exc
-            connection.close_callbacks.add(self._on_close)
-            channel = await connection.channel(publisher_confirms=True)
+                self._down = f"the feature broker is unreachable: {type(exc).__name__}: {exc}"
+                raise Unavailable(self._down) from exc
             name = self.settings.broker_queue
-            await channel.declare_queue(name, durable=True, arguments=job_queue_arguments(name))
-            await channel.declare_queue(dead_queue(name), durable=True)
-            reply = await channel.declare_queue(exclusive=True, auto_delete=True)
-            await reply.consume(self._on_reply, no_ack=True)
+            try:
+                channel = await connection.channel(publisher_confirms=True)
+                await channel.declare_queue(name, durable=True, arguments=job_queue_arguments(name))
+                await channel.declare_queue(dead_queue(name), durable=True)
+                reply = await channel.declare_queue(exclusive=True, auto_delete=True)
+                await reply.consume(self._on_reply, no_ack=True)
+            except aio_pika.exceptions.AMQPError as exc:
+                # e.g. a queue of that name declared otherwise (not a quorum queue).
+                await connection.close()
+                self._retry_at = time.monotonic() + RECONNECT_EVERY_S
+                self._down = f"cannot use the queue {name!r}: {type(exc).__name__}: {exc}"
+                raise Unavailable(self._down) from exc
+            connection.close_callbacks.add(self._on_close)
             self._connection, self._channel, self._reply = connection, channel, reply
             return channel, reply
 

@@ -552,3 +552,32 @@ def test_a_crop_that_crashes_extraction_twice_ends_as_a_422(
         _, points = _lidar_objects()[0]
         ok(robot.post(OBJECTS, json=_cloud_doc(points, "poison", "p-2")), 201)
     assert [o["source_ref"] for o in _objects(server, key, "poison")] == ["p-2"]
+
+
+def test_a_queue_of_that_name_declared_otherwise_is_a_503_naming_it(
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    import aio_pika
+
+    from app.errors import Unavailable
+    from app.services.remote import RemoteFeatureService
+    from app.settings import Settings
+
+    async def classic() -> None:
+        connection = await aio_pika.connect(BROKER, timeout=5)
+        try:
+            await (await connection.channel()).declare_queue(queue, durable=True)
+        finally:
+            await connection.close()
+
+    asyncio.run(classic())
+    svc = RemoteFeatureService(
+        Settings(broker_url=BROKER, broker_queue=queue, dictionaries=dictionaries)
+    )
+    try:
+        _, points = _lidar_objects()[0]
+        with pytest.raises(Unavailable, match=f"cannot use the queue '{queue}'"):
+            svc.lidar(points).result(WAIT_S)
+    finally:
+        svc.close()
