@@ -539,7 +539,7 @@ def test_a_read_that_fails_on_the_store_is_503_and_a_bug_stays_500(
     repo = svc.state.repo
     lost = _wrapped(_pg_refused())
 
-    def unreachable() -> dict[str, Any]:
+    def unreachable(stream: str | None = None) -> dict[str, Any]:
         raise lost
 
     monkeypatch.setattr(repo, "stats", unreachable)
@@ -548,7 +548,7 @@ def test_a_read_that_fails_on_the_store_is_503_and_a_bug_stays_500(
     assert r.json()["detail"].startswith("the database is unavailable: unreachable (")
     assert "Retry-After" in r.headers
 
-    def bug() -> dict[str, Any]:
+    def bug(stream: str | None = None) -> dict[str, Any]:
         raise IntegrityError("SELECT", {}, sqlite3.IntegrityError("not a storage fault"))
 
     monkeypatch.setattr(repo, "stats", bug)
