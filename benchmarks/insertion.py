@@ -8,9 +8,9 @@ The stream is generated like the conformance streams (Gaussian classes with a
 rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
 the clusterer's own copy of the vectors is held (streams up to 1 GiB are
 generated before the timed loop, larger ones chunk by chunk with single-threaded
-BLAS). Prints per-insertion
-mean / p50 / p99 / max ms, total seconds, peak resident memory and the raw
-feature bytes; ``--json FILE`` writes the same figures. ``--method active`` is the
+BLAS). Prints per-insertion mean / p50 / p99 / max ms, total seconds (and the CPU
+seconds of the loop: on a shared machine, with ``NUMBA_NUM_THREADS=1``, the steadier
+figure), peak resident memory and the raw feature bytes; ``--json FILE`` writes the same figures. ``--method active`` is the
 default learner (its exemplar clusterer plus its own queries and labels); a scripted
 supervisor answers each of its questions at once with the stream's class, and the
 answers' cost is reported beside the insertions'.
@@ -89,6 +89,7 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
     seconds = np.empty(args.n)
     answers: list[float] = []
     i = 0
+    cpu0 = time.process_time()
     for X, y in _single_threaded_blas(chunks):
         for x, label in zip(X, y, strict=True):
             t0 = time.perf_counter()
@@ -103,8 +104,10 @@ def run(args: argparse.Namespace, backend: str) -> dict[str, float]:
                 break
         if args.limit_s and seconds[:i].sum() > args.limit_s:
             break
+    cpu_s = time.process_time() - cpu0
     seconds = seconds[:i]
     out = timing_summary(seconds)
+    out["cpu_s"] = cpu_s  # insertions and answers, every thread of this process
     if answers:
         a = timing_summary(np.array(answers))
         out.update({"answer_mean_ms": a["mean_ms"], "answer_p99_ms": a["p99_ms"]})
@@ -167,6 +170,7 @@ def main() -> None:
         print(
             f"  {backend:<6} mean {r['mean_ms']:.3f} ms  p50 {r['p50_ms']:.3f}"
             f"  p99 {r['p99_ms']:.3f}  max {r['max_ms']:.1f}  total {r['total_s']:.2f} s"
+            f" (CPU {r['cpu_s']:.2f} s)"
             f"  clusters {r['clusters']:.0f}  queries {r['queries']:.0f}"
             f"  RSS growth {r['rss_growth_bytes'] / mib:.0f} MiB"
             f" ({r['rss_growth_over_raw']:.2f}× raw)  peak RSS {r['peak_rss_bytes'] / mib:.0f} MiB"
