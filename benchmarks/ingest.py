@@ -249,6 +249,7 @@ def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
 
     queue = f"oscl.bench.{secrets.token_hex(4)}"
     env = {"OSCL_BROKER_URL": args.broker_url, "OSCL_BROKER_QUEUE": queue}
+    jobs: list[tuple[str, tuple[Any, ...]]]
     if kind == "rgbd":
         scenes = synthetic_scenes(args.probe + WARM_UP, size=100, seed=args.seed)
         jobs = [("rgbd", (rgb, depth, (200, 270))) for rgb, depth in scenes]
