@@ -54,6 +54,7 @@ from app import security
 from app.api.deps import ServiceState
 from app.errors import AuthError
 from app.main import create_app
+from app.services.features import FeatureService
 from app.settings import Settings
 from oscl_core.features import prepare_lidar, prepare_rgbd
 
@@ -135,6 +136,10 @@ class CheapFeatures:
         x = rng.random(dim).astype(np.float32)
         out: NDArray[np.float32] = x / np.linalg.norm(x)
         return out
+
+    def in_order(self, robot: int) -> Any:
+        """As the local service's: objects are inserted as their features are ready."""
+        return FeatureService.in_order(self, robot)  # type: ignore[arg-type]
 
     def lidar(self, points: NDArray[np.float32]) -> Future[NDArray[np.float32]]:
         TALLY.features["points"] += 1
