@@ -941,35 +941,50 @@ function bumpLabel(label, by) {
 }
 
 function renderShortcuts() {
+  // A stream with a label set (GET /labels?stream= gives each label's key and colour):
+  // each label on its own key, in its colour. Otherwise the nine most frequent labels,
+  // kept on their keys while they stay frequent. The set is kept while a local count
+  // change drops one of its labels (an unused one), until the server says otherwise.
+  const own = renderShortcuts;
+  const told = S.labels.some((x) => "key" in x);
+  const lost = (own.set || []).some((d) => !S.labels.some((x) => x.label === d.label));
+  if (stream && (lost || !told) && !own.asking) {
+    own.asking = true;
+    refreshLabels();
+  } else {
+    own.asking = false;
+    if (told) own.set = S.labels.filter((x) => x.key);
+  }
+  const set = stream ? own.set || [] : [];
   const top = S.labels.slice(0, 9).map((x) => x.label);
   const keep = [];
   for (let i = 0; i < 9; i += 1) keep.push(S.slots[i] && top.includes(S.slots[i]) ? S.slots[i] : null);
   const missing = top.filter((l) => !keep.includes(l));
   for (let i = 0; i < 9 && missing.length; i += 1) if (!keep[i]) keep[i] = missing.shift();
+  if (set.length) keep.fill(null);
+  for (const d of set) keep[d.key - 1] = d.label;
   S.slots = keep;
   clear(ui.shortcuts);
   const counts = new Map(S.labels.map((x) => [x.label, x.count]));
+  const colours = new Map(set.map((d) => [d.label, d.colour]));
   keep.forEach((label, i) => {
     if (!label) return;
-    ui.shortcuts.append(
-      el(
-        "li",
-        {},
-        el(
-          "button",
-          {
-            type: "button",
-            class: "shortcut",
-            dataset: { slot: i + 1 },
-            "aria-label": `Answer ${label} (key ${i + 1})`,
-            onclick: () => answer(label),
-          },
-          el("kbd", {}, String(i + 1)),
-          el("span", { class: "label-text" }, label),
-          el("span", { class: "shortcut-count" }, String(counts.get(label) || 0)),
-        ),
-      ),
+    const button = el(
+      "button",
+      {
+        type: "button",
+        class: "shortcut",
+        dataset: { slot: i + 1 },
+        "aria-label": `Answer ${label} (key ${i + 1})`,
+        onclick: () => answer(label),
+      },
+      el("kbd", {}, String(i + 1)),
+      el("span", { class: "label-text" }, label),
+      el("span", { class: "shortcut-count" }, String(counts.get(label) || 0)),
     );
+    // (Through the CSSOM: the Content-Security-Policy refuses style attributes.)
+    if (colours.get(label)) button.style.borderLeft = `6px solid ${colours.get(label)}`;
+    ui.shortcuts.append(el("li", {}, button));
   });
   ui.shortcutsEmpty.hidden = keep.some(Boolean);
 }

@@ -151,5 +151,15 @@ def test_a_label_merge_reaches_a_second_browser_and_the_label_page(
     )
     with server.user("alice") as api:
         objs = api.get("/api/v1/objects", params={"stream": stream, "limit": 100}).json()["data"]
+        label_set = api.get(f"/api/v1/streams/{stream}").json()["label_set"]
     assert {o["label"] for o in objs if o["ground_truth"] in ("car", "tram")} == {"Car"}
+    # The label page puts each label of the set on the set's own key, in its colour
+    # (not on the key its frequency would give it).
+    for d in label_set["labels"]:
+        button = c.locator(f"#shortcuts .shortcut[data-slot='{d['key']}']")
+        button.wait_for()
+        assert button.locator(".label-text").inner_text() == d["name"]
+        colour = button.evaluate("(b) => getComputedStyle(b).borderLeftColor")
+        r, g, b_ = (int(d["colour"][i : i + 2], 16) for i in (1, 3, 5))
+        assert colour == f"rgb({r}, {g}, {b_})"
     shot(b, "streams-merged-second-browser-768x1024", full_page=True)
