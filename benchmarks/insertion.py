@@ -4,13 +4,13 @@
     python benchmarks/insertion.py --method exemplar --n 5000 --d 2000 --compare-numpy
     python benchmarks/insertion.py --method active --budget 0.1 --n 20000 --d 2000
 
-The stream is generated like the conformance streams (Gaussian classes with a
-rank-5 covariance plus noise, L2-normalised, float32) in chunks, so that only
-the clusterer's own copy of the vectors is held (streams up to 1 GiB are
-generated before the timed loop, larger ones chunk by chunk with single-threaded
-BLAS). Prints per-insertion mean / p50 / p99 / max ms, total seconds (and the CPU
-seconds of the loop: on a shared machine, with ``NUMBA_NUM_THREADS=1``, the steadier
-figure), peak resident memory and the raw feature bytes; ``--json FILE`` writes the same figures. ``--method active`` is the
+The stream is generated like the conformance streams (Gaussian classes with a rank-5
+covariance plus noise, L2-normalised, float32) in chunks, so that only the clusterer's
+own copy of the vectors is held (streams up to 1 GiB are generated before the timed
+loop, larger ones chunk by chunk with single-threaded BLAS). Prints per-insertion mean /
+p50 / p99 / max ms, total seconds (and the CPU seconds of the loop: on a shared machine,
+with ``NUMBA_NUM_THREADS=1``, the steadier figure), peak resident memory and the raw
+feature bytes; ``--json FILE`` writes the same figures. ``--method active`` is the
 default learner (its exemplar clusterer plus its own queries and labels); a scripted
 supervisor answers each of its questions at once with the stream's class, and the
 answers' cost is reported beside the insertions'.
