@@ -58,8 +58,8 @@ class Settings(BaseSettings):
     dictionaries: Path | None = Field(None, description="HMP dictionaries .npz (default set)")
     cache_dir: Path = Field(
         default_factory=_xdg_cache_dir,
-        description="where the default HMP dictionaries are learned once and kept "
-        "($XDG_CACHE_HOME/oscl, else ~/.cache/oscl)",
+        description="where the default HMP dictionaries are learned once and kept if the "
+        "shipped app/data/hmp-default.npz is missing ($XDG_CACHE_HOME/oscl, else ~/.cache/oscl)",
     )
     resolution_deg: float = Field(0.2, gt=0, description="LiDAR range-image resolution")
     feature_workers: int | None = Field(

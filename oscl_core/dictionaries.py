@@ -175,7 +175,8 @@ def default_dictionaries(
     sizes: Mapping[str, tuple[int, int]] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> HMPDictionaries:
-    """The generic set the service uses until you learn your own (seeded, ~a minute)."""
+    """The generic set the service uses until you learn your own (seeded; minutes of K-SVD,
+    which is why the package ships it, app/data/hmp-default.npz, stored with ``compact=True``)."""
     from .features import prepare_rgbd
 
     scenes = synthetic_scenes(n_scenes, seed=seed)
