@@ -283,12 +283,6 @@ class Writer:
         """A human label for any object (relabel), or ``None`` to withdraw it (undo)."""
         return self.submit("set_label", object_id=object_id, label=label, user_id=user_id)
 
-    def set_labels(
-        self, labels: Sequence[tuple[int, str]], user_id: int | None
-    ) -> Future[dict[str, Any]]:
-        """Human labels for several objects in one command, all or none (split a cluster)."""
-        return self.submit("set_labels", labels=list(labels), user_id=user_id)
-
     def label_many(
         self, labels: Sequence[tuple[int, str]], user_id: int | None
     ) -> Future[dict[str, Any]]:
@@ -1194,20 +1188,6 @@ class Writer:
             q = st.queries[qid]
             q.suggestion = _Suggestion(label, float("nan"), v)
             ws.update_query(q.id, **self._suggestion_columns(st, q.suggestion))
-
-    def _do_set_labels(
-        self, ws: WriteSet, labels: list[tuple[int, str]], user_id: int | None
-    ) -> dict[str, Any]:
-        # Every check of _do_set_label first: the learners change only if all items can.
-        for object_id, _ in labels:
-            where = self._where.get(object_id)
-            if where is None:
-                raise NotFound(f"no object {object_id}")
-            st, v = where
-            if (qid := st.open_query.get(v)) is not None:
-                _check_lease(st.queries[qid], user_id)
-        done = [self._do_set_label(ws, oid, label, user_id) for oid, label in labels]
-        return {"objects": [d["object"] for d in done], "changed": sum(d["changed"] for d in done)}
 
     def _do_label_many(
         self, ws: WriteSet, labels: list[tuple[int, str]], user_id: int | None
