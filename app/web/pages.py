@@ -133,6 +133,17 @@ def _signed_in(request: Request) -> Principal | None:
         return None
 
 
+def _stream_choice(svc: ServiceState, stream: str | None) -> tuple[list[str], str | None]:
+    """A page's stream selector (archived streams hidden) and the chosen stream, which
+    may be an archived one named in the address (it then joins the selector)."""
+    streams = svc.repo.stream_names()
+    if stream is None or stream in streams:
+        return streams, stream
+    if stream in svc.repo.stream_names(archived=True):
+        return sorted([*streams, stream]), stream
+    return streams, None
+
+
 def _guard(request: Request, *roles: str) -> Principal | Response:
     """The signed-in user of a page, or the response that sends them elsewhere."""
     who = _signed_in(request)
@@ -302,8 +313,7 @@ def label_page(request: Request, stream: str | None = None) -> Response:
     if isinstance(who, Response):
         return who
     svc = get_services(request)
-    streams = [s["name"] for s in svc.repo.streams()]
-    chosen = stream if stream in streams else None
+    streams, chosen = _stream_choice(svc, stream)
     _, pending = svc.repo.list_queries(status="pending", stream=chosen, limit=1, offset=0)
     boot = {
         "stream": chosen,
@@ -329,8 +339,7 @@ def clusters_page(
     svc = get_services(request)
     sort = sort if sort in SORTS else "size"
     source = label_source if label_source in SOURCES else None
-    streams = [s["name"] for s in svc.repo.streams()]
-    chosen = stream if stream in streams else None
+    streams, chosen = _stream_choice(svc, stream)
     page = min(max(page, 1), MAX_PAGE)  # a page beyond the last shows none
     rows, total = svc.repo.list_clusters(
         stream=chosen,
@@ -418,8 +427,7 @@ def dashboard_page(request: Request, stream: str = "") -> Response:
     if isinstance(who, Response):
         return who
     svc = get_services(request)
-    streams = [s["name"] for s in svc.repo.streams()]
-    chosen = stream if stream in streams else None
+    streams, chosen = _stream_choice(svc, stream)
     return _page(
         request,
         "dashboard.html",

@@ -116,3 +116,24 @@ def test_the_history_shows_times_people_read(spread: Service) -> None:
         assert READABLE.match(text), text
         assert "." not in text
         assert iso.endswith("+00:00")  # the machine-readable instant stays exact
+
+
+def test_stream_selectors_hide_archived_streams_unless_named(
+    make_service: ServiceFactory,
+) -> None:
+    svc = make_service()
+    robot = svc.robot()
+    root = svc.user("root", role="admin")
+    for name in ("live", "more", "old"):  # the label page shows a selector from two on
+        svc.post(robot, vec("A"), stream=name)
+    r = svc.client.patch("/api/v1/streams/old", json={"archived": True}, headers=root)
+    assert r.status_code == 200, r.text
+    _browser(svc)
+    option = '<option value="{}" {}>'
+    for path in ("/", "/clusters", "/dashboard"):
+        html = _page(svc, path)
+        assert option.format("live", "") in html, path
+        assert 'value="old"' not in html, path
+        html = _page(svc, path, stream="old")  # named in the address: shown, chosen
+        assert option.format("old", "selected") in html, path
+        assert 'value="nowhere"' not in _page(svc, path, stream="nowhere")
