@@ -29,7 +29,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
@@ -849,24 +849,34 @@ class Writer:
                 },
             )
 
-    def _unlabelled(self, st: _Stream, vertex: int) -> int:
+    def _unlabelled(self, st: _Stream, vertex: int, human: Mapping[int, str] | None = None) -> int:
         """Members of a vertex's cluster without a human label: what answering a
-        center labels (for the default learner, an estimate of what an answer reaches)."""
-        human = st.learner.human_labels()
+        center labels (for the default learner, an estimate of what an answer reaches).
+        ``human``: the learner's human labels, when the caller already has them."""
+        if human is None:
+            human = st.learner.human_labels()
         center = st.clusterer.center_of(vertex)
         members = [*st.clusterer.satellites(center), center]
         return sum(1 for u in members if u not in human)
 
     def _resize(self, ws: WriteSet, st: _Stream, centers: set[int]) -> list[dict[str, int]]:
         sizes = []
+        cl = st.clusterer
         if st.active is not None:  # queries about any member of these clusters
-            members = sorted(v for v in st.open_query if st.clusterer.center_of(v) in centers)
-            qids = [st.open_query[v] for v in members]
+            # Walk the clusters' members or the open queries, whichever is fewer: every
+            # insertion comes here, and both grow with the stream.
+            live = [c for c in centers if cl.center_of(c) == c]
+            if sum(cl.cluster_size(c) for c in live) < len(st.open_query):
+                found = (v for c in live for v in (c, *cl.satellites(c)) if v in st.open_query)
+            else:
+                found = (v for v in st.open_query if cl.center_of(v) in centers)
+            qids = [st.open_query[v] for v in sorted(found)]
         else:
             qids = [st.open_query[c] for c in sorted(centers) if c in st.open_query]
+        human = st.learner.human_labels() if qids else {}
         for qid in qids:
             q = st.queries[qid]
-            size = self._unlabelled(st, q.center)
+            size = self._unlabelled(st, q.center, human)
             if size != q.cluster_size:
                 q.cluster_size = size
                 ws.update_query(qid, cluster_size=size)
