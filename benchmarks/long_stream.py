@@ -3,6 +3,7 @@
     python benchmarks/long_stream.py                       # paper scale, ~20 min, ~8 GB RAM
     python benchmarks/long_stream.py --n 3000 --d 4200     # a quick look
     python benchmarks/long_stream.py --store postgres      # the same on PostgreSQL
+    python benchmarks/long_stream.py --learner exemplar    # the paper's method
 
 Issue 6, item 5. An ``oscl serve`` with its default (paper) learning settings gets the
 synthetic stream of ``benchmarks/insertion.py``'s paper-scale run (51 Gaussian classes,
@@ -341,6 +342,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=4, help="concurrent posting clients")
     p.add_argument("--chunk", type=int, default=256, help="vectors drawn at a time")
     p.add_argument("--store", choices=("sqlite", "postgres"), default="sqlite")
+    p.add_argument(
+        "--learner",
+        choices=("active", "exemplar"),
+        default="active",
+        help="the stream's learner (OSCL_LEARNER of the server; default: the default learner)",
+    )
     p.add_argument("--data-dir", type=Path, help="keep the store here (default: a temp dir)")
     p.add_argument("--json", type=Path, help="write the figures here")
     args = p.parse_args(argv)
@@ -352,7 +359,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         args.data_dir.mkdir(parents=True, exist_ok=True)
         env = {k: v for k, v in os.environ.items() if not k.startswith("OSCL_")}
-        env.update({"OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING"})
+        env.update(
+            {"OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING", "OSCL_LEARNER": args.learner}
+        )
         pg_db = None
         if args.store == "postgres":
             pg_db = stack.enter_context(postgres_database())
