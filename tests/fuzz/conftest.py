@@ -307,7 +307,11 @@ def fuzz_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FuzzServi
     and the state the fuzzer builds up, objects and streams and answers, is part of the test).
     """
     with pytest.MonkeyPatch.context() as mp:
-        for name in [n for n in os.environ if n.startswith("OSCL_")]:
+        # (Not the test suite's own OSCL_REQUIRE_*: this lasts the whole session.)
+        settings_vars = [
+            n for n in os.environ if n.startswith("OSCL_") and not n.startswith("OSCL_REQUIRE_")
+        ]
+        for name in settings_vars:
             mp.delenv(name)
         # The production Argon2 parameters cost ~0.3 s a hash; sign-ins are fuzzed too.
         mp.setattr(security, "_hasher", PasswordHasher(time_cost=1, memory_cost=64, parallelism=1))

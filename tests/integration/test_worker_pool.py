@@ -33,9 +33,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import httpx
 import numpy as np
@@ -57,11 +57,32 @@ from .test_raw_input import (  # noqa: F401 - the module's dictionaries fixture
 
 pytestmark = pytest.mark.slow
 
+T = TypeVar("T")
 BROKER = "amqp://guest:guest@127.0.0.1:5672/"
 WAIT_S = 120.0
 
 
 # ------------------------------------------------------------------ the broker
+def _run_async(coro: Coroutine[Any, Any, T]) -> T:
+    """``asyncio.run`` on a thread of its own: the browser tests' Playwright keeps an
+    event loop running in the main thread for the rest of the session."""
+    out: list[T] = []
+    err: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            out.append(asyncio.run(coro))
+        except BaseException as exc:
+            err.append(exc)
+
+    t = threading.Thread(target=target)
+    t.start()
+    t.join()
+    if err:
+        raise err[0]
+    return out[0]
+
+
 def _rabbitmq_unreachable() -> str | None:
     import aio_pika
 
@@ -70,7 +91,7 @@ def _rabbitmq_unreachable() -> str | None:
         await connection.close()
 
     try:
-        asyncio.run(probe())
+        _run_async(probe())
     except Exception as exc:
         return (
             f"RabbitMQ at 127.0.0.1:5672 (guest/guest) is unreachable: {type(exc).__name__}: {exc}"
@@ -106,7 +127,7 @@ def _queue_depths(name: str) -> tuple[int, int]:
             await connection.close()
 
     try:
-        return asyncio.run(depths())
+        return _run_async(depths())
     except aio_pika.exceptions.ChannelNotFoundEntity:
         return 0, 0
 
@@ -124,7 +145,7 @@ def _delete_queues(name: str) -> None:
             await connection.close()
 
     with contextlib.suppress(Exception):
-        asyncio.run(delete())
+        _run_async(delete())
 
 
 @pytest.fixture
@@ -571,7 +592,7 @@ def test_a_queue_of_that_name_declared_otherwise_is_a_503_naming_it(
         finally:
             await connection.close()
 
-    asyncio.run(classic())
+    _run_async(classic())
     svc = RemoteFeatureService(
         Settings(broker_url=BROKER, broker_queue=queue, dictionaries=dictionaries)
     )
