@@ -20,6 +20,8 @@ import pytest
 from PIL import Image
 
 from app import push
+from app.push import cli as push_cli
+from app.push import transport
 from app.push import PushError, PushSummary, format_summary, iter_payloads, push_dataset
 from oscl_core.exceptions import InvalidInputError, MalformedFileError
 from oscl_core.readers import iter_kitti_crops, read_rgbd_arrays
@@ -181,7 +183,7 @@ def test_503_is_retried_with_backoff_then_succeeds(npz: Path) -> None:
     said: list[str] = []
     summary = _push(server, npz, batch=4, sleep=waits.append, notice=said.append)
     assert waits == [0.5, 1.0]
-    n = len(push._BACKOFF_S)
+    n = len(transport._BACKOFF_S)
     assert said == [
         f"server at {URL} answered 503, retrying in 0.5 s (1/{n})",
         f"server at {URL} answered 503, retrying in 1 s (2/{n})",
@@ -211,7 +213,7 @@ def test_a_store_that_stays_down_stops_the_push(npz: Path) -> None:
         _push(FakeServer(fail), npz, batch=4, sleep=waits.append)
     assert info.value.status == 503
     assert info.value.acknowledged == 4
-    assert len(waits) == len(push._BACKOFF_S)
+    assert len(waits) == len(transport._BACKOFF_S)
 
 
 def test_connection_errors_are_retried_then_reported(npz: Path) -> None:
@@ -233,13 +235,13 @@ def test_connection_errors_are_retried_then_reported(npz: Path) -> None:
             sleep=waits.append,
             notice=said.append,
         )
-    assert len(calls) == len(push._BACKOFF_S) + 1
-    assert waits == list(push._BACKOFF_S)
+    assert len(calls) == len(transport._BACKOFF_S) + 1
+    assert waits == list(transport._BACKOFF_S)
     # Every wait is announced as it starts: what failed, how long, which try of how many.
-    n = len(push._BACKOFF_S)
+    n = len(transport._BACKOFF_S)
     assert said == [
         f"server not reachable at {URL} (connection refused), retrying in {w:g} s ({k}/{n})"
-        for k, w in enumerate(push._BACKOFF_S, start=1)
+        for k, w in enumerate(transport._BACKOFF_S, start=1)
     ]
     assert f"gave up after {n + 1} tries at object 0 ({sum(waits):.0f} s of retries)" in str(
         info.value
@@ -458,7 +460,7 @@ def test_the_shared_wrgbd_sample_is_pushed_as_shipped(
     monkeypatch.setenv(push.API_KEY_ENV, KEY)
     real = push.push_dataset
     monkeypatch.setattr(
-        push,
+        push_cli,  # where run_push looks it up
         "push_dataset",
         lambda *a, **k: real(*a, **{**k, "transport": httpx.MockTransport(server)}),
     )
@@ -499,7 +501,7 @@ def test_run_push_against_an_unreachable_server(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], npz: Path
 ) -> None:
     monkeypatch.setenv(push.API_KEY_ENV, KEY)
-    monkeypatch.setattr(push, "_BACKOFF_S", (0.0,))
+    monkeypatch.setattr(transport, "_BACKOFF_S", (0.0,))
     # A port that was free a moment ago: nothing listens, the connection is refused at once.
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
