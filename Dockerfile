@@ -1,4 +1,14 @@
 # oscl service image: `docker compose up` runs it with PostgreSQL (see docker-compose.yml).
+
+# The label page's 3D viewer loads three.js from static/vendor/ (git-ignored): the same
+# pinned package scripts/vendor-js installs, fetched in a Node stage so that the service
+# image carries no Node.
+FROM node:22-slim AS vendor-js
+WORKDIR /src
+COPY package.json package-lock.json ./
+COPY scripts/vendor-js scripts/vendor-js
+RUN bash scripts/vendor-js
+
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 XDG_CACHE_HOME=/srv/oscl/cache
 WORKDIR /srv/oscl
@@ -8,6 +18,7 @@ COPY app app
 COPY migrations migrations
 COPY templates templates
 COPY static static
+COPY --from=vendor-js /src/static/vendor static/vendor
 # Editable, so that the Alembic scripts in ./migrations sit next to the package.
 RUN pip install --no-cache-dir -e '.[postgres]' \
  && python -c "import oscl_core; oscl_core.warm_up()" \
