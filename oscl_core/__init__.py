@@ -5,13 +5,20 @@ Clustering baseline, label propagation, the paper's labelling learner and the
 default one (:class:`ActiveLearner`: novelty queries under a label budget, labels
 from the nearest answers), metrics and the experiment runner. Imports numpy, scipy,
 scikit-learn and numba only (matplotlib lazily, for plots).
+
+``__all__`` is the online-learning API: the learners and clusterers, their
+propagation rules, the events and labels they return, the kernels, and every
+error and warning the library raises on purpose. The feature pipeline, the file
+readers, the metrics and the experiment runner are used as modules
+(``oscl_core.features``, ``oscl_core.readers``, ``oscl_core.metrics``, ...).
+Modules whose name starts with ``_`` (the row store, the validation tables) are
+internal.
 """
 
 from __future__ import annotations
 
 from . import exemplar as _exemplar
 from . import kernels as _kernels
-from ._store import RowStore
 from .active import ActiveLearner
 from .events import Dissolved, InsertEvent, Move, Promoted, Role
 from .exceptions import (
@@ -19,6 +26,7 @@ from .exceptions import (
     DimensionMismatchError,
     InvalidInputError,
     InvalidParameterError,
+    MalformedFileError,
     NonFiniteInputError,
     OsclError,
     OsclWarning,
@@ -27,11 +35,21 @@ from .exceptions import (
 )
 from .exemplar import ExemplarClusterer
 from .kernels import Cosine, Gaussian, InverseCityBlock, make_kernel
-from .learner import CenterCopy, GraphPropagation, Insertion, Label, LabelChange, Learner
+from .learner import (
+    PENDING,
+    CenterCopy,
+    GraphPropagation,
+    Insertion,
+    Label,
+    LabelChange,
+    Learner,
+    Propagation,
+)
 from .propagation import LabelPropagation, affinity_from_edges
 from .star import OnlineStarClustering
 
 __all__ = [
+    "PENDING",
     "ActiveLearner",
     "CenterCopy",
     "ConvergenceWarning",
@@ -50,14 +68,15 @@ __all__ = [
     "LabelChange",
     "LabelPropagation",
     "Learner",
+    "MalformedFileError",
     "Move",
     "NonFiniteInputError",
     "OnlineStarClustering",
     "OsclError",
     "OsclWarning",
     "Promoted",
+    "Propagation",
     "Role",
-    "RowStore",
     "StateError",
     "UnknownVertexError",
     "affinity_from_edges",

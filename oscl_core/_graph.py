@@ -14,8 +14,9 @@ from typing import Any, ClassVar, Protocol, Self
 import numpy as np
 from numpy.typing import NDArray
 
+from ._estimator import Estimator
 from ._store import RowStore
-from ._validation import Flag, Options, Param, as_vector, check_dtype, validate_params
+from ._validation import Flag, Options, Param, as_vector, check_dtype
 from .events import InsertEvent, Role
 from .exceptions import InvalidInputError, StateError, UnknownVertexError
 from .kernels import Kernel, make_kernel
@@ -37,6 +38,7 @@ class Clusterer(Protocol):
     def satellites(self, center: int) -> list[int]: ...
     def centers(self) -> NDArray[np.int64]: ...
     def partition(self) -> NDArray[np.int64]: ...
+    def predict(self, x: Any) -> int: ...
     def features(self) -> NDArray[Any]: ...
     def get_state(self) -> dict[str, NDArray[Any]]: ...
 
@@ -68,11 +70,20 @@ class _Growable:
         return self._a[: self.n]
 
 
-class StreamGraph:
-    """Base of the clusterers: stored vectors, star-shaped partition, state round-trip."""
+class StreamGraph(Estimator):
+    """Base of the clusterers: stored vectors, star-shaped partition, state round-trip.
+
+    A subclass stores its own hyper-parameters before calling ``__init__`` here,
+    which checks them all (:class:`~oscl_core._estimator.Estimator`).
+    """
 
     # Whether a vertex may have no center (−1) in saved state: OSC's deleted vertices.
     _allows_detached: ClassVar[bool] = False
+    # The stored vectors, the kernel and the stored dissimilarities are built for these.
+    _fixed: ClassVar[frozenset[str]] = frozenset(
+        {"kernel", "xi", "sigma", "dtype", "capacity", "backend"}
+    )
+    _attribute: ClassVar[dict[str, str]] = {"kernel": "kernel_name"}
 
     _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {
         "kernel": Options(("icb", "gaussian", "cosine")),
@@ -98,7 +109,7 @@ class StreamGraph:
         self.dtype = _dtype_name(dtype)
         self.capacity = capacity
         self.backend = backend
-        validate_params(StreamGraph._parameter_table, self._base_params())
+        self._validate()
         self.kernel: Kernel = make_kernel(kernel, xi=xi, sigma=sigma, backend=backend)
         self._dtype = check_dtype(dtype)
         self._store: RowStore | None = None
@@ -107,15 +118,6 @@ class StreamGraph:
         self._queried = _Growable(np.bool_, False)
         self._sats: dict[int, set[int]] = {}
         self._centers = np.empty(0, dtype=np.int64)  # ascending ids
-
-    def _base_params(self) -> dict[str, Any]:
-        return {
-            "kernel": self.kernel_name,
-            "xi": self.xi,
-            "sigma": self.sigma,
-            "dtype": self.dtype,
-            "capacity": self.capacity,
-        }
 
     # ----------------------------------------------------------------- reading
     def __len__(self) -> int:
@@ -199,6 +201,14 @@ class StreamGraph:
         view.flags.writeable = False
         return view
 
+    def predict(self, x: Any) -> int:
+        """The center a vector would be given now, without inserting it (−1: none yet,
+        it would start a cluster of its own); reads only. Implemented by each clusterer.
+
+        Raises :class:`~oscl_core.exceptions.InvalidInputError` as :meth:`insert` would.
+        """
+        raise NotImplementedError
+
     def iter_clusters(self) -> Iterator[tuple[int, list[int]]]:
         """(center, sorted satellites) for every cluster, centers ascending."""
         for c in self._centers.tolist():
@@ -245,13 +255,6 @@ class StreamGraph:
         self._centers = np.delete(self._centers, pos)
 
     # ------------------------------------------------------------------ state
-    def _params(self) -> dict[str, Any]:
-        """Constructor arguments that rebuild an equivalent empty clusterer."""
-        return {**self._base_params(), "backend": self.backend}
-
-    def get_params(self) -> dict[str, Any]:
-        return dict(self._params())
-
     def _extra_state(self) -> dict[str, NDArray[Any]]:
         return {}
 
@@ -270,7 +273,7 @@ class StreamGraph:
         return {
             "class": np.array(type(self).__name__),
             "version": np.array(STATE_VERSION),
-            "params": np.array(json.dumps(self._params(), sort_keys=True)),
+            "params": np.array(json.dumps(self.get_params(), sort_keys=True)),
             "X": X.copy(),
             "center": self._center.a.copy(),
             "stored": self._stored.a.copy(),

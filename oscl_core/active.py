@@ -59,9 +59,10 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from ._estimator import Estimator
 from ._graph import StreamGraph
-from ._validation import Param, validate_params
-from .exceptions import InvalidParameterError, StateError
+from ._validation import Param
+from .exceptions import StateError
 from .exemplar import ExemplarClusterer
 from .kernels import InverseCityBlock
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
@@ -75,7 +76,7 @@ _XI = 1e-6  # keeps the vote weight of an identical vector finite (as ICB's ξ)
 FIRST = 1e6  # the value of a question while nothing is answered (finite: it goes to JSON)
 
 
-class ActiveLearner:
+class ActiveLearner(Estimator):
     """Novelty-and-budget queries, k-nearest-answer labels with a confidence.
 
     Parameters
@@ -96,6 +97,8 @@ class ActiveLearner:
         "rate": Param(float, 0.0, 1.0, low_open=True),
     }
     name = "active"
+    _components: ClassVar[tuple[str, ...]] = ("clusterer",)
+    _fixed: ClassVar[frozenset[str]] = frozenset({"k"})  # the neighbour lists hold k entries
 
     def __init__(
         self,
@@ -105,15 +108,14 @@ class ActiveLearner:
         uncertainty: float = 0.0,
         rate: float = 0.05,
     ) -> None:
-        validate_params(
-            self._parameter_table,
-            {"budget": budget, "k": k, "uncertainty": uncertainty, "rate": rate},
-        )
+        self.budget = budget
+        self.k = k
+        self.uncertainty = uncertainty
+        self.rate = rate
+        self._validate()
+        self.budget, self.k = float(budget), int(k)
+        self.uncertainty, self.rate = float(uncertainty), float(rate)
         self.clusterer = clusterer
-        self.budget = float(budget)
-        self.k = int(k)
-        self.uncertainty = float(uncertainty)
-        self.rate = float(rate)
         self._metric = InverseCityBlock(xi=0.0, backend=getattr(clusterer, "backend", "numba"))
         self._human: dict[int, str] = {}
         self._codes: dict[str, int] = {}  # label → small integer, for vectorised votes
@@ -130,28 +132,8 @@ class ActiveLearner:
         self._nd = np.full((0, self.k), np.inf, dtype=np.float64)
 
     # ----------------------------------------------------------- parameters
-    def get_params(self) -> dict[str, Any]:
-        return {
-            "budget": self.budget,
-            "k": self.k,
-            "uncertainty": self.uncertainty,
-            "rate": self.rate,
-        }
-
-    def set_params(self, **params: Any) -> ActiveLearner:
-        """Change parameters in place (validated as in ``__init__``); a new budget steers
-        from the current thresholds on, nothing already asked is taken back."""
-        unknown = set(params) - set(self._parameter_table)
-        if unknown:
-            raise InvalidParameterError(f"unknown parameters: {', '.join(sorted(unknown))}")
-        merged = {**self.get_params(), **params}
-        validate_params(self._parameter_table, merged)
-        if merged["k"] != self.k:
-            raise InvalidParameterError("k is fixed once a learner exists")
-        self.budget = float(merged["budget"])
-        self.uncertainty = float(merged["uncertainty"])
-        self.rate = float(merged["rate"])
-        return self
+    # get_params / set_params / clone: Estimator. A new budget steers from the current
+    # thresholds on; nothing already asked is taken back. k is fixed (``_fixed``).
 
     def __len__(self) -> int:
         return len(self.clusterer)

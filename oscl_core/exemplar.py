@@ -65,7 +65,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._graph import StreamGraph, to_similarity
-from ._validation import Flag, Options, Param, validate_params
+from ._validation import Flag, Options, Param
 from .events import Dissolved, InsertEvent, Move, Role
 from .kernels import _FASTMATH, _PARALLEL_MIN_WORK, InverseCityBlock, _l1, all_rows
 
@@ -158,34 +158,12 @@ class ExemplarClusterer(StreamGraph):
         self.tau_q = tau_q
         self.selection = selection
         self.prune = prune
-        validate_params(
-            self._parameter_table,
-            {
-                "omega": omega,
-                "q": q,
-                "tau_omega": tau_omega,
-                "tau_q": tau_q,
-                "selection": selection,
-                "prune": prune,
-            },
-        )
-        super().__init__(
+        super().__init__(  # checks every parameter, these and the base's
             kernel=kernel, xi=xi, sigma=sigma, dtype=dtype, capacity=capacity, backend=backend
         )
         self._l1_prunable = isinstance(self.kernel, InverseCityBlock)
         self._fused = self._l1_prunable and backend == "numba"
         self._ratio = np.zeros(1024)
-
-    def _params(self) -> dict[str, Any]:
-        return {
-            **super()._params(),
-            "omega": self.omega,
-            "q": self.q,
-            "tau_omega": self.tau_omega,
-            "tau_q": self.tau_q,
-            "selection": self.selection,
-            "prune": self.prune,
-        }
 
     # ------------------------------------------------------------- schedules
     def omega_t(self, i: int) -> int:
@@ -209,6 +187,17 @@ class ExemplarClusterer(StreamGraph):
         return max(1, int(np.searchsorted(d_sorted, threshold, side="left")))
 
     # ------------------------------------------------------------- insertion
+    def predict(self, x: Any) -> int:
+        """The most similar center (the c_max of Algorithm 1; lowest id on ties), −1 while
+        the graph is empty; reads only. Inserted, the vector joins it or becomes a center.
+        """
+        xv = self._accept(x)
+        if len(self) == 0:
+            return -1
+        assert self._store is not None
+        dc = self.kernel.dissimilarity(xv, self._store.view(), self._centers)
+        return int(self._centers[int(np.argmin(dc))])  # first minimum: the lowest id
+
     def insert(self, x: Any) -> InsertEvent:
         """Insert one vector (Algorithm 1) and return what changed.
 

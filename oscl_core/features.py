@@ -32,7 +32,12 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from . import geometry
-from .exceptions import DimensionMismatchError, InvalidInputError, NonFiniteInputError
+from .exceptions import (
+    DimensionMismatchError,
+    InvalidInputError,
+    InvalidParameterError,
+    NonFiniteInputError,
+)
 from .hmp import HMPConfig, HMPDictionaries, StageTimes, channel_feature
 
 __all__ = ["FeatureExtractor", "opencv_gray", "prepare_lidar", "prepare_rgbd"]
@@ -171,7 +176,7 @@ class FeatureExtractor:
         lidar_depth_span: float = 5.0,
     ) -> None:
         if not resolution_deg > 0 or not lidar_depth_span > 0:
-            raise InvalidInputError("resolution_deg and lidar_depth_span must be positive")
+            raise InvalidParameterError("resolution_deg and lidar_depth_span must be positive")
         self.dictionaries = dictionaries
         self.config = config or HMPConfig()
         self.resolution_deg = resolution_deg

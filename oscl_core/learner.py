@@ -39,12 +39,14 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol, Self
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ._estimator import Estimator
 from ._graph import Clusterer, StreamGraph
+from ._validation import Flag, Options, Param
 from .events import InsertEvent
 from .exceptions import InvalidInputError, StateError, UnknownVertexError
 from .exemplar import ExemplarClusterer
@@ -129,6 +131,10 @@ class Propagation(Protocol):
         """``derived`` for every vertex at once (None for a deleted one)."""
         ...
 
+    def predict(self, clusterer: Clusterer, human: Mapping[int, str], x: Any) -> str | None:
+        """The label a vector not inserted would be given now (None: pending); reads only."""
+        ...
+
     def invalidate(self, answers: bool = True) -> None:
         """The answers (``answers=True``) or only the graph changed."""
         ...
@@ -140,12 +146,19 @@ class Propagation(Protocol):
 
     def params(self) -> dict[str, Any]: ...
 
+    def clone(self) -> Self: ...
 
-class CenterCopy:
+
+class CenterCopy(Estimator):
     """Sec. V-C: every satellite is linked to exactly one center, so Eq. (6) is a copy."""
 
     name = "center-copy"
     incremental = True
+
+    def predict(self, clusterer: Clusterer, human: Mapping[int, str], x: Any) -> str | None:
+        """The human label of the center the vector would join."""
+        center = clusterer.predict(x)
+        return human.get(center) if center >= 0 else None
 
     def derived(self, clusterer: Clusterer, human: Mapping[int, str], vertex: int) -> str | None:
         return human.get(clusterer.center_of(vertex))
@@ -160,7 +173,7 @@ class CenterCopy:
         return {"propagation": self.name}
 
 
-class GraphPropagation:
+class GraphPropagation(Estimator):
     """Eqs. (5)–(6) over the OSC graph from the human-labelled vertices.
 
     ``graph="threshold"`` uses every edge of G_ϑ with its similarity (the
@@ -177,6 +190,11 @@ class GraphPropagation:
 
     name = "label-propagation"
     incremental = False
+    _parameter_table: ClassVar[dict[str, Param | Options | Flag]] = {
+        **{k: v for k, v in LabelPropagation._parameter_table.items() if k != "targets"},
+        "graph": Options(("threshold", "star")),
+        "refresh_every": Param(int, 1),
+    }
 
     def __init__(
         self,
@@ -187,13 +205,14 @@ class GraphPropagation:
         max_iter: int = 1000,
         refresh_every: int = 1,
     ) -> None:
-        if graph not in ("threshold", "star"):
-            raise InvalidInputError(f"graph must be 'threshold' or 'star', got {graph!r}")
-        if not isinstance(refresh_every, int) or refresh_every < 1:
-            raise InvalidInputError(f"refresh_every must be an integer >= 1, got {refresh_every!r}")
-        self.lp = LabelPropagation(alpha=alpha, epsilon=epsilon, tol=tol, max_iter=max_iter)
+        self.alpha = alpha
+        self.epsilon = epsilon
         self.graph = graph
+        self.tol = tol
+        self.max_iter = max_iter
         self.refresh_every = refresh_every
+        self._validate()
+        self._params_changed()
         self._scores: NDArray[np.float64] | None = None  # (n_run, K) from the last run
         self._names: list[str] = []
         self._pending_inserts = 0
@@ -204,17 +223,14 @@ class GraphPropagation:
         else:
             self._pending_inserts += 1
 
+    def _params_changed(self) -> None:
+        self.lp = LabelPropagation(
+            alpha=self.alpha, epsilon=self.epsilon, tol=self.tol, max_iter=self.max_iter
+        )
+        self._scores = None  # the next read re-runs propagation with the new parameters
+
     def params(self) -> dict[str, Any]:
-        lp = self.lp.get_params()
-        return {
-            "propagation": self.name,
-            "alpha": lp["alpha"],
-            "epsilon": lp["epsilon"],
-            "graph": self.graph,
-            "tol": lp["tol"],
-            "max_iter": lp["max_iter"],
-            "refresh_every": self.refresh_every,
-        }
+        return {"propagation": self.name, **self.get_params()}
 
     def _affinity(self, clusterer: Clusterer) -> Any:
         n = len(clusterer)
@@ -247,6 +263,30 @@ class GraphPropagation:
         vertices = np.fromiter(human.keys(), dtype=np.int64, count=len(human))
         classes = np.array([index[human[int(v)]] for v in vertices], dtype=np.int64)
         self._scores = self.lp.fit(self._affinity(clusterer), vertices, classes)
+
+    def predict(self, clusterer: Clusterer, human: Mapping[int, str], x: Any) -> str | None:
+        """One Eq. (6) step from the scores of the vertices the vector would be linked to
+        (its G_ϑ neighbours with ``graph="threshold"`` on OSC, else the center it would join)."""
+        if self._scores is None or self._pending_inserts >= self.refresh_every:
+            self.refresh(clusterer, human)
+        assert self._scores is not None
+        n_run = self._scores.shape[0]
+        if isinstance(clusterer, OnlineStarClustering) and self.graph == "threshold":
+            xv = clusterer._accept(x)
+            alive = np.flatnonzero(~clusterer._deleted[: min(len(clusterer), n_run)])
+            if alive.size == 0:
+                return None
+            s = clusterer.kernel.similarity(xv, clusterer.features(), alive)
+            ids, w = alive[s > clusterer.theta], s[s > clusterer.theta]
+        else:
+            c = clusterer.predict(x)
+            if not 0 <= c < n_run:
+                return None
+            ids, w = np.array([c], dtype=np.int64), np.ones(1)
+        if ids.size == 0:
+            return None
+        w = np.where(np.isfinite(w), w, 1.0)
+        return self._pick(w @ self._scores[ids])
 
     def _pick(self, row: NDArray[np.float64]) -> str | None:
         if not self._names or not np.abs(row).max() > 0.0:
@@ -284,7 +324,7 @@ def check_label(label: Any) -> str:
     return label
 
 
-class Learner:
+class Learner(Estimator):
     """A clusterer plus human answers plus propagated labels (the online labelling loop).
 
     Parameters
@@ -292,7 +332,12 @@ class Learner:
     clusterer : an :class:`~oscl_core.exemplar.ExemplarClusterer` or
         :class:`~oscl_core.star.OnlineStarClustering` (empty or already filled).
     propagation : :class:`CenterCopy` (default) or :class:`GraphPropagation`.
+
+    Both are components with parameters of their own: :meth:`get_params` is empty,
+    :meth:`clone` clones them.
     """
+
+    _components: ClassVar[tuple[str, ...]] = ("clusterer", "propagation")
 
     def __init__(self, clusterer: StreamGraph, propagation: Propagation | None = None) -> None:
         self.clusterer = clusterer
@@ -328,6 +373,16 @@ class Learner:
 
     def human_labels(self) -> dict[int, str]:
         return dict(self._human)
+
+    def predict(self, x: Any) -> Label:
+        """The label a vector would get now, without inserting it: center copy gives the
+        human label of the center it would join, graph propagation one Eq. (6) step from
+        the vertices it would be linked to. Reads only (a lazy propagation may run).
+
+        Raises :class:`~oscl_core.exceptions.InvalidInputError` as :meth:`insert` would.
+        """
+        value = self.propagation.predict(self.clusterer, self._human, x)
+        return PENDING if value is None else Label(value, "propagated")
 
     def queried(self) -> NDArray[np.bool_]:
         """``queried()[v]`` is True if a label query was ever raised for vertex ``v``."""

@@ -37,7 +37,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ._validation import Flag, Options, Param, validate_params
+from ._estimator import Estimator
+from ._validation import Flag, Options, Param
 from .exceptions import ConvergenceWarning, DimensionMismatchError, InvalidInputError
 
 __all__ = ["LabelPropagation", "affinity_from_edges"]
@@ -67,7 +68,7 @@ def affinity_from_edges(
     return sp.csr_matrix((data, (rows, cols)), shape=(n, n))
 
 
-class LabelPropagation:
+class LabelPropagation(Estimator):
     """Semi-supervised label propagation over a sparse graph (Eqs. 5–6).
 
     Parameters
@@ -100,18 +101,9 @@ class LabelPropagation:
         self.tol = tol
         self.max_iter = max_iter
         self.targets = targets
-        validate_params(self._parameter_table, self.get_params())
+        self._validate()
         self.n_iter_ = 0
         self.converged_ = False
-
-    def get_params(self) -> dict[str, Any]:
-        return {
-            "alpha": self.alpha,
-            "epsilon": self.epsilon,
-            "tol": self.tol,
-            "max_iter": self.max_iter,
-            "targets": self.targets,
-        }
 
     def _check(
         self, W: Any, labelled: NDArray[Any], classes: NDArray[Any]

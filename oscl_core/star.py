@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._graph import StreamGraph, to_similarity
-from ._validation import Flag, Options, Param, validate_params
+from ._validation import Flag, Options, Param
 from .events import Dissolved, InsertEvent, Move, Promoted, Role
 from .exceptions import StateError
 
@@ -131,8 +131,7 @@ class OnlineStarClustering(StreamGraph):
         backend: str = "numba",
     ) -> None:
         self.theta = theta
-        validate_params(self._parameter_table, {"theta": theta})
-        super().__init__(
+        super().__init__(  # checks every parameter, theta and the base's
             kernel=kernel, xi=xi, sigma=sigma, dtype=dtype, capacity=capacity, backend=backend
         )
         self._adj: list[dict[int, float]] = []  # neighbour -> similarity
@@ -141,9 +140,6 @@ class OnlineStarClustering(StreamGraph):
         self._heap = _StdPriorityQueue()
         self._in_q: set[int] = set()
         self._before: dict[int, int] = {}
-
-    def _params(self) -> dict[str, Any]:
-        return {**super()._params(), "theta": self.theta}
 
     # ---------------------------------------------------------------- reading
     def degree(self, vertex: int) -> int:
@@ -166,6 +162,27 @@ class OnlineStarClustering(StreamGraph):
 
     def _is_deleted(self, vertex: int) -> bool:
         return bool(self._deleted[vertex])
+
+    def predict(self, x: Any) -> int:
+        """The center a vector would belong to now: its dominant adjacent center in G_ϑ
+        (maximal degree, lowest id on ties), −1 if no center is adjacent (inserted, it
+        would be promoted or wait for one); reads only.
+
+        Inserting it adds one edge to every adjacent center, so their order by degree,
+        and with it the dominant one, is the order they have now.
+        """
+        xv = self._accept(x)
+        if len(self) == 0:
+            return -1
+        assert self._store is not None
+        alive = np.flatnonzero(~self._deleted)
+        s = self.kernel.similarity(xv, self._store.view(), alive)
+        near = alive[s > self.theta]
+        best, best_deg = -1, -1
+        for c in near[self._center.a[near] == near].tolist():  # ascending ids
+            if len(self._adj[c]) > best_deg:
+                best, best_deg = c, len(self._adj[c])
+        return best
 
     # --------------------------------------------------------------- mutation
     def _touch(self, v: int) -> None:

@@ -30,7 +30,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.exc import IntegrityError
 
-from oscl_core import RowStore
+from oscl_core._store import RowStore
 
 from ..errors import Conflict, NotOwner
 from .models import (

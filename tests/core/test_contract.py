@@ -3,6 +3,7 @@ state round-trips, same input same result."""
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 
 import numpy as np
@@ -15,11 +16,13 @@ from oscl_core import (
     GraphPropagation,
     InvalidInputError,
     InvalidParameterError,
+    Label,
     Learner,
     NonFiniteInputError,
     OnlineStarClustering,
     UnknownVertexError,
 )
+from oscl_core.learner import PENDING
 from oscl_core.synthetic import make_stream
 
 FACTORIES: dict[str, Callable[[], Learner | ActiveLearner]] = {
@@ -166,3 +169,157 @@ def test_a_second_stream_dimension_is_refused(learner_factory, stream) -> None:
 def test_parameters_out_of_range_are_refused(kwargs) -> None:
     with pytest.raises(InvalidParameterError):
         ExemplarClusterer(**kwargs)
+
+
+# ------------------------------------------------------------ predict, parameters
+def test_predict_reads_only_and_refuses_what_insert_refuses(learner_factory, stream) -> None:
+    X, y = stream
+    lr = learner_factory()
+    assert lr.predict(X[0]) == PENDING  # nothing known yet
+    fill(lr, X[:80], y[:80])
+    lr.labels()  # settle a lazy propagation, so that only predict could change something
+    before = snapshot(lr)
+    labels = [lr.predict(x) for x in X[80:]]
+    assert_same_state(before, snapshot(lr))
+    assert len(lr) == 80
+    assert all(isinstance(p, Label) and p.source != "human" for p in labels)
+    assert any(p.value is not None for p in labels)
+    with pytest.raises(DimensionMismatchError):
+        lr.predict(np.zeros(63))
+    with pytest.raises(NonFiniteInputError):
+        lr.predict(np.full(64, np.nan))
+    assert_same_state(before, snapshot(lr))
+
+
+def test_predict_is_the_label_the_insertion_gives(learner_factory, stream) -> None:
+    X, y = stream
+    lr = learner_factory()
+    if isinstance(lr, Learner) and not lr.propagation.incremental:
+        pytest.skip(
+            "graph propagation re-runs over the new graph: predict is its one-step estimate"
+        )
+    fill(lr, X[:80], y[:80])
+    compared = 0
+    for x in X[80:]:
+        predicted, center = lr.predict(x), lr.clusterer.predict(x)
+        ins = lr.insert(x)
+        # Center copy: a vertex that joins the center predicted gets that center's label;
+        # the active learner's label never depends on the clusterer.
+        if isinstance(lr, ActiveLearner) or (ins.event.center == center != ins.vertex):
+            assert ins.label == predicted, ins.vertex
+            compared += 1
+    assert compared >= 10
+
+
+def test_clusterer_predict_is_the_center_a_satellite_joins() -> None:
+    oc = ExemplarClusterer(omega=1, dtype="float64", xi=0.0)
+    assert oc.predict(np.array([0.0])) == -1
+    for x in ([0.0], [0.1]):  # the module's example: 5.0 joins 0, 5.1 starts a cluster
+        oc.insert(np.array(x))
+    assert oc.predict(np.array([5.0])) == oc.insert(np.array([5.0])).center == 0
+    osc = OnlineStarClustering(theta=2.0, dtype="float64", xi=0.0)
+    for x in ([0.0], [0.1], [5.0]):
+        osc.insert(np.array(x))
+    assert osc.predict(np.array([0.05])) == 0
+    assert osc.predict(np.array([50.0])) == -1  # no center within ϑ
+
+
+def _components(lr: Learner | ActiveLearner) -> list[object]:
+    parts: list[object] = [lr, lr.clusterer]
+    if isinstance(lr, Learner):
+        parts.append(lr.propagation)
+    return parts
+
+
+def test_get_params_are_the_signature_and_clone_is_an_empty_twin(learner_factory, stream) -> None:
+    X, y = stream
+    lr = learner_factory()
+    fill(lr, X[:40], y[:40])
+    twin = lr.clone()
+    assert type(twin) is type(lr)
+    assert len(twin) == 0
+    for part, copy in zip(_components(lr), _components(twin), strict=True):
+        assert copy is not part
+        params = part.get_params()
+        assert copy.get_params() == params
+        signature = list(inspect.signature(type(part).__init__).parameters.values())[1:]
+        names = [p.name for p in signature if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+        assert set(params) == set(names) - {"clusterer", "propagation"}
+        assert set(type(part).default_params()) <= set(params)
+    fresh = learner_factory()
+    fill(twin, X, y)
+    fill(fresh, X, y)
+    assert_same_state(snapshot(fresh), snapshot(twin))
+
+
+def test_set_params_checks_like_init_and_keeps_the_state(learner_factory, stream) -> None:
+    X, y = stream
+    lr = learner_factory()
+    fill(lr, X[:40], y[:40])
+    before = snapshot(lr)
+    for part in _components(lr):
+        params = part.get_params()
+        assert part.set_params(**params) is part
+        assert part.get_params() == params
+        with pytest.raises(InvalidParameterError, match="unknown parameters: nope"):
+            part.set_params(nope=1)
+        assert part.get_params() == params
+    cl = lr.clusterer
+    for bad in ({"dtype": "float64"}, {"kernel": "gaussian"}, {"xi": 0.5}, {"capacity": -1}):
+        with pytest.raises(InvalidParameterError):
+            cl.set_params(**bad)
+    assert_same_state(before, snapshot(lr))
+    lr.insert(X[40])  # still usable
+    assert len(lr) == 41
+
+
+def test_set_params_changes_what_the_state_is_not_built_for() -> None:
+    oc = ExemplarClusterer(omega=3)
+    assert oc.set_params(omega=5, q=0.5, selection="fraction") is oc
+    assert (oc.omega, oc.q, oc.selection) == (5, 0.5, "fraction")
+    assert oc.clone().get_params() == oc.get_params()
+    with pytest.raises(InvalidParameterError):
+        oc.set_params(q=2.0)
+    assert oc.q == 0.5
+    gp = GraphPropagation()
+    gp.set_params(alpha=0.01, graph="star")
+    assert gp.lp.alpha == 0.01 and gp.params()["graph"] == "star"  # noqa: PT018
+    lr = ActiveLearner(ExemplarClusterer(), budget=0.2)
+    assert lr.set_params(budget=0.5).budget == 0.5
+    with pytest.raises(InvalidParameterError, match="k is fixed"):
+        lr.set_params(k=5)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"graph": "full"}, {"refresh_every": 0}, {"refresh_every": 1.5}, {"alpha": 1.0}],
+)
+def test_graph_propagation_parameters_out_of_range_are_refused(kwargs) -> None:
+    with pytest.raises(InvalidParameterError):
+        GraphPropagation(**kwargs)
+    assert issubclass(InvalidParameterError, ValueError)
+
+
+def test_the_paper_defaults_are_the_class_defaults() -> None:
+    assert ExemplarClusterer.default_params() == {
+        **ExemplarClusterer.default_params(),
+        "omega": 25,
+        "q": 0.9,
+        "tau_omega": 2e-4,
+        "tau_q": 2e-4,
+    }
+    assert OnlineStarClustering.default_params()["theta"] == 0.009
+    assert GraphPropagation.default_params()["alpha"] == 0.001
+    assert GraphPropagation.default_params()["epsilon"] == 0.7
+
+
+def test_the_public_names_are_deliberate() -> None:
+    import oscl_core
+
+    assert sorted(oscl_core.__all__) == sorted(set(oscl_core.__all__))
+    for name in oscl_core.__all__:
+        assert hasattr(oscl_core, name), name
+    assert "MalformedFileError" in oscl_core.__all__
+    assert not [n for n in oscl_core.__all__ if n.startswith("_") or n == "RowStore"]
+    errors = [n for n in dir(oscl_core.exceptions) if n.endswith(("Error", "Warning"))]
+    assert set(errors) <= set(oscl_core.__all__)

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from oscl_core import ExemplarClusterer, Role, RowStore
+from oscl_core import ExemplarClusterer, Role
+from oscl_core._store import RowStore
 
 # ω_t = ω from the first insertion on (τ_ω large), and q_t ≈ 0 (τ_q tiny: every center
 # is selected) or q_t = q (τ_q large), so that each rule can be set up by hand.
