@@ -24,9 +24,11 @@ from .api.bodies import BodyLimit, warm_up
 from .api.deps import ServiceState
 from .api.docs import install_docs
 from .api.errors import install_error_handlers
-from .api.routes import admin, auth, events, labels_io, objects, queries, stats, streams, views
+from .api.routes import ROUTERS
+from .db.accounts import Accounts
 from .db.engine import Checkpointer, make_engine, migrate
 from .db.ownership import Ownership
+from .db.reads import Reads
 from .db.repository import Repository
 from .logs import configure_logging
 from .services.auth import AuthService
@@ -37,6 +39,8 @@ from .services.writer import Writer
 from .settings import Settings, get_settings
 from .web import STATIC, pages
 from .web.headers import SecurityHeaders
+from .web.pictures import Pictures
+from .web.timeline import Timelines
 
 __all__ = ["create_app"]
 
@@ -110,7 +114,8 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         if checkpointer is not None:
             checkpointer.start()
         repo = Repository(engine, epoch=owner.claim(engine))
-        auth_service = AuthService(repo, settings)
+        accounts = Accounts(engine)
+        auth_service = AuthService(accounts, settings)
         if settings.dev:
             log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
             auth_service.ensure_dev()
@@ -128,7 +133,17 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
         )
         app.state.oscl = ServiceState(
-            settings, repo, auth_service, writer, features, hub, checkpointer
+            settings=settings,
+            repo=repo,
+            reads=Reads.of(engine),
+            accounts=accounts,
+            auth=auth_service,
+            writer=writer,
+            features=features,
+            hub=hub,
+            pictures=Pictures(),
+            timelines=Timelines(),
+            checkpointer=checkpointer,
         )
         try:
             yield
@@ -152,8 +167,8 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
     )
     install_docs(app)
     install_error_handlers(app)
-    for module in (objects, queries, streams, labels_io, auth, admin, stats, events, views, pages):
-        app.include_router(module.router)
+    for router in (*ROUTERS, pages.router):
+        app.include_router(router)
     # check_dir=False: a deployment without the UI's assets still serves the API.
     app.mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static")
 

@@ -1,4 +1,10 @@
-"""The dependency vocabulary of the routes: the app's services and who is calling."""
+"""The dependency vocabulary of the routes: the app's services and who is calling.
+
+The long-lived objects are built once in the lifespan (:mod:`app.main`) and kept on
+``app.state.oscl`` (:class:`ServiceState`); a route names the ones it uses as
+``Annotated`` parameters (``Services``, ``ObjectsDB``, ``AccountsDB``, ...). The
+session and CSRF cookies are set, cleared and checked here only.
+"""
 
 from __future__ import annotations
 
@@ -7,10 +13,12 @@ from dataclasses import dataclass
 from typing import Annotated, Any
 from urllib.parse import urlsplit
 
-from fastapi import Depends, Path, Query, Request
+from fastapi import Depends, Path, Query, Request, Response
 from starlette.requests import HTTPConnection
 
+from ..db.accounts import Accounts
 from ..db.engine import Checkpointer
+from ..db.reads import ClusterReads, EventReads, ObjectReads, QueryReads, Reads, StreamReads
 from ..db.repository import Repository
 from ..errors import AuthError, Forbidden
 from ..security import Principal, digest, same_digest
@@ -20,24 +28,37 @@ from ..services.notifier import Hub
 from ..services.remote import RemoteFeatureService
 from ..services.writer import Writer
 from ..settings import Settings
+from ..web.pictures import Pictures
+from ..web.timeline import Timelines
 from .schemas import STREAM_PATTERN
 
 __all__ = [
+    "CSRF_COOKIE",
     "INT64_MAX",
     "SESSION_COOKIE",
+    "AccountsDB",
     "Admin",
+    "ClustersDB",
+    "EventsDB",
+    "ObjectsDB",
     "PathId",
+    "QueriesDB",
     "Robot",
+    "ServiceState",
     "Services",
     "SignedIn",
     "StreamFilter",
+    "StreamsDB",
     "Supervisor",
     "authenticate",
+    "clear_session_cookies",
     "client_address",
     "credential_digest",
+    "csrf_matches",
     "from_this_site",
     "get_services",
     "is_https",
+    "set_session_cookies",
     "sign_in_check",
 ]
 
@@ -63,11 +84,15 @@ class ServiceState:
     """The long-lived objects built in the lifespan and kept on ``app.state.oscl``."""
 
     settings: Settings
-    repo: Repository
+    repo: Repository  # the writer's persistence
+    reads: Reads
+    accounts: Accounts
     auth: AuthService
     writer: Writer
     features: FeatureService | RemoteFeatureService
     hub: Hub
+    pictures: Pictures
+    timelines: Timelines
     checkpointer: Checkpointer | None = None  # SQLite only
 
 
@@ -83,6 +108,39 @@ async def _services(conn: HTTPConnection) -> ServiceState:
 
 
 Services = Annotated[ServiceState, Depends(_services)]
+
+
+# The store's reads, by concern (coroutines, as ``_services``).
+async def _objects(conn: HTTPConnection) -> ObjectReads:
+    return get_services(conn).reads.objects
+
+
+async def _queries(conn: HTTPConnection) -> QueryReads:
+    return get_services(conn).reads.queries
+
+
+async def _clusters(conn: HTTPConnection) -> ClusterReads:
+    return get_services(conn).reads.clusters
+
+
+async def _events(conn: HTTPConnection) -> EventReads:
+    return get_services(conn).reads.events
+
+
+async def _streams(conn: HTTPConnection) -> StreamReads:
+    return get_services(conn).reads.streams
+
+
+async def _accounts(conn: HTTPConnection) -> Accounts:
+    return get_services(conn).accounts
+
+
+ObjectsDB = Annotated[ObjectReads, Depends(_objects)]
+QueriesDB = Annotated[QueryReads, Depends(_queries)]
+ClustersDB = Annotated[ClusterReads, Depends(_clusters)]
+EventsDB = Annotated[EventReads, Depends(_events)]
+StreamsDB = Annotated[StreamReads, Depends(_streams)]
+AccountsDB = Annotated[Accounts, Depends(_accounts)]
 
 
 def client_address(conn: HTTPConnection) -> str | None:
@@ -123,6 +181,28 @@ def credential_digest(conn: HTTPConnection) -> str | None:
     return digest(session) if session else None
 
 
+def csrf_matches(sent: str | None, csrf_hash: str | None) -> bool:
+    """Whether ``sent`` is the CSRF token of the session whose stored hash is ``csrf_hash``."""
+    return bool(csrf_hash and sent and same_digest(sent, csrf_hash))
+
+
+def set_session_cookies(
+    conn: HTTPConnection, response: Response, token: str, csrf: str | None, settings: Settings
+) -> None:
+    """The HttpOnly session cookie and the CSRF cookie, ``Secure`` over HTTPS."""
+    secure = settings.cookie_secure or is_https(conn)
+    max_age = int(settings.token_ttl_s)
+    response.set_cookie(
+        SESSION_COOKIE, token, max_age=max_age, httponly=True, samesite="strict", secure=secure
+    )
+    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
+
+
+def clear_session_cookies(response: Response) -> None:
+    response.delete_cookie(SESSION_COOKIE)
+    response.delete_cookie(CSRF_COOKIE)
+
+
 def authenticate(conn: HTTPConnection, method: str) -> Principal:
     """The caller of a request or WebSocket handshake; raises :class:`AuthError`.
 
@@ -147,8 +227,7 @@ def authenticate(conn: HTTPConnection, method: str) -> Principal:
         if method not in _SAFE:
             if not from_this_site(conn):
                 raise Forbidden("a cookie-authenticated request from another site's page")
-            sent = conn.headers.get(CSRF_HEADER) or ""
-            if not csrf_hash or not sent or not same_digest(sent, csrf_hash):
+            if not csrf_matches(conn.headers.get(CSRF_HEADER), csrf_hash):
                 raise Forbidden("missing or wrong X-CSRF-Token for a cookie-authenticated request")
         return principal
     raise AuthError("sign in: send X-API-Key (robots) or Authorization: Bearer (supervisors)")

@@ -4,7 +4,7 @@ An export row is one object as the store holds it: its label, where the label co
 from (``source``: human, propagated, predicted, pending), how sure the learner is,
 who gave a human label and when, its cluster, and what the robot said about it
 (``source_ref``, ``ground_truth``). :func:`export_row` builds it from a row of
-:meth:`~app.db.repository.Repository.export_page`; :func:`csv_chunks` and
+:meth:`~app.db.reads.StreamReads.export_page`; :func:`csv_chunks` and
 :func:`jsonl_chunks` encode pages of rows as they come, so an export of any size
 holds one page in memory.
 
@@ -52,7 +52,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from oscl_core.exceptions import InvalidInputError
 
-from ..db.repository import aware
+from ..clock import iso
 from ..errors import PayloadTooLarge
 from .schemas import LabelText
 
@@ -96,11 +96,6 @@ _LABEL: TypeAdapter[str] = TypeAdapter(LabelText)
 _CONTROL_RE = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
-def _iso(t: Any) -> str | None:
-    found = aware(t)
-    return None if found is None else found.isoformat()
-
-
 def export_row(r: Mapping[str, Any]) -> dict[str, Any]:
     """One object of an export: the columns of :data:`EXPORT_COLUMNS`."""
     delta = r["stored_delta"]
@@ -119,11 +114,11 @@ def export_row(r: Mapping[str, Any]) -> dict[str, Any]:
         "source": r["label_source"],
         "confidence": r["label_confidence"],
         "labelled_by": r["labelled_by_name"] if human else None,
-        "labelled_at": _iso(r["labelled_at"]) if human else None,
+        "labelled_at": iso(r["labelled_at"]) if human else None,
         "suggestion": r["preannotation"],
         "source_ref": r["source_ref"],
         "ground_truth": r["ground_truth"],
-        "created_at": _iso(r["created_at"]),
+        "created_at": iso(r["created_at"]),
     }
 
 

@@ -10,14 +10,14 @@ from .common import _add_data_dir, _service_settings
 
 
 def _auth_service(args: argparse.Namespace) -> Any:
+    from app.db.accounts import Accounts
     from app.db.engine import make_engine, migrate
-    from app.db.repository import Repository
     from app.services.auth import AuthService
 
     settings = _service_settings(args)
     engine = make_engine(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
     migrate(engine)
-    return AuthService(Repository(engine), settings)
+    return AuthService(Accounts(engine), settings)
 
 
 def _cmd_users_add(args: argparse.Namespace) -> int:
@@ -51,7 +51,7 @@ def _cmd_users_add(args: argparse.Namespace) -> int:
 
 
 def _cmd_users_list(args: argparse.Namespace) -> int:
-    for u in _auth_service(args).repo.list_users():
+    for u in _auth_service(args).accounts.list_users():
         state = "disabled" if u["disabled"] else "active"
         print(f"{u['id']}\t{u['name']}\t{u['role']}\t{state}")
     return 0
@@ -62,13 +62,13 @@ def _cmd_users_set_disabled(args: argparse.Namespace) -> int:
     from app.errors import ServiceError
 
     disable = args.users_command == "disable"
-    repo = _auth_service(args).repo
-    user = repo.user_by_name(args.name)
+    accounts = _auth_service(args).accounts
+    user = accounts.user_by_name(args.name)
     if user is None:
         print(f"oscl: error: no user {args.name!r}", file=sys.stderr)
         return 1
     try:
-        repo.set_user_disabled(int(user["id"]), disable)
+        accounts.set_user_disabled(int(user["id"]), disable)
     except ServiceError as exc:
         print(f"oscl: error: {exc}", file=sys.stderr)
         return 1
@@ -85,14 +85,14 @@ def _cmd_keys_add(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys_list(args: argparse.Namespace) -> int:
-    for k in _auth_service(args).repo.list_keys():
+    for k in _auth_service(args).accounts.list_keys():
         state = "revoked" if k["revoked_at"] else "active"
         print(f"{k['id']}\t{k['name']}\t{k['prefix']}…\t{state}")
     return 0
 
 
 def _cmd_keys_revoke(args: argparse.Namespace) -> int:
-    if not _auth_service(args).repo.revoke_key(args.id):
+    if not _auth_service(args).accounts.revoke_key(args.id):
         print(f"oscl: error: no active key {args.id}", file=sys.stderr)
         return 1
     print(f"key {args.id} revoked")

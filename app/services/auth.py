@@ -26,7 +26,8 @@ from starlette.concurrency import run_in_threadpool
 
 from oscl_core.exceptions import InvalidInputError
 
-from ..db.repository import Repository, aware, utcnow
+from ..clock import aware, utcnow
+from ..db.accounts import Accounts
 from ..errors import AuthError, Conflict, Unavailable
 from ..security import (
     Principal,
@@ -121,8 +122,8 @@ class AuthService:
     # once; one made by another process (``oscl keys revoke``) takes effect within it.
     KEY_CACHE_S = 5.0
 
-    def __init__(self, repo: Repository, settings: Settings) -> None:
-        self.repo = repo
+    def __init__(self, accounts: Accounts, settings: Settings) -> None:
+        self.accounts = accounts
         self.settings = settings
         self.throttle = _Throttle(settings.sign_in_failures, settings.sign_in_window_s)
         self.address_throttle = _Throttle(
@@ -131,7 +132,7 @@ class AuthService:
         self._checks = threading.BoundedSemaphore(settings.sign_in_concurrency)
         self.check_s = 0.0  # a moving average of how long one password check takes
         self._keys: dict[str, tuple[float, Principal]] = {}
-        self._generation = repo.revocations
+        self._generation = accounts.revocations
 
     # --------------------------------------------------------- accounts
     def add_user(self, name: str, role: str, password: str) -> int:
@@ -142,19 +143,19 @@ class AuthService:
         problem = password_problem(password, name)
         if problem is not None:
             raise InvalidInputError(problem)
-        return self.repo.add_user(name, role, hash_password(password))
+        return self.accounts.add_user(name, role, hash_password(password))
 
     def add_key(self, name: str, key: str | None = None) -> tuple[int, str]:
         """Create a robot key; returns (id, key). The key is not stored, only its hash."""
         key = key or new_api_key()
-        return self.repo.add_key(name, digest(key), key[:10]), key
+        return self.accounts.add_key(name, digest(key), key[:10]), key
 
     def ensure_dev(self) -> None:
         """Dev mode only: the account dev/dev (admin) and the robot key 'oscl-dev-key'."""
-        if self.repo.user_by_name(DEV_USER) is None:
+        if self.accounts.user_by_name(DEV_USER) is None:
             # The one account outside the password policy: documented, and --dev only.
-            self.repo.add_user(DEV_USER, "admin", hash_password(DEV_PASSWORD))
-        if self.repo.key_by_hash(digest(DEV_KEY)) is None:
+            self.accounts.add_user(DEV_USER, "admin", hash_password(DEV_PASSWORD))
+        if self.accounts.key_by_hash(digest(DEV_KEY)) is None:
             self.add_key("dev", DEV_KEY)
 
     # ------------------------------------------------------------ login
@@ -196,7 +197,7 @@ class AuthService:
     ) -> tuple[str, datetime, str | None]:
         """The password check of an admitted attempt (gives its slot back)."""
         try:
-            user = self.repo.user_by_name(attempt.name)
+            user = self.accounts.user_by_name(attempt.name)
             # An unknown name costs a hash check too, so timing does not tell which names exist.
             stored = _dummy_hash() if user is None else user["password_hash"]
             t0 = time.perf_counter()
@@ -205,7 +206,7 @@ class AuthService:
             self.check_s = took if not self.check_s else 0.8 * self.check_s + 0.2 * took
             if good and user is not None and needs_rehash(stored):
                 # Still within the check's slot: the new hash costs as much memory.
-                self.repo.set_password_hash(user["id"], hash_password(password))
+                self.accounts.set_password_hash(user["id"], hash_password(password))
         finally:
             self._checks.release()
         if not good or user is None or user["disabled"]:
@@ -215,7 +216,7 @@ class AuthService:
         token = new_token()
         csrf = new_token() if kind == "session" else None
         expires = utcnow() + timedelta(seconds=self.settings.token_ttl_s)
-        self.repo.add_token(
+        self.accounts.add_token(
             user["id"], digest(token), kind, expires, None if csrf is None else digest(csrf)
         )
         return token, expires, csrf
@@ -244,19 +245,19 @@ class AuthService:
             raise
 
     def logout(self, token: str) -> None:
-        self.repo.revoke_token(digest(token))
+        self.accounts.revoke_token(digest(token))
 
     # ---------------------------------------------------- who is calling
     def robot(self, key: str) -> Principal:
         h = digest(key)
         now = time.monotonic()
-        if self._generation != self.repo.revocations:
+        if self._generation != self.accounts.revocations:
             self._keys.clear()
-            self._generation = self.repo.revocations
+            self._generation = self.accounts.revocations
         hit = self._keys.get(h)
         if hit is not None and now - hit[0] < self.KEY_CACHE_S:
             return hit[1]
-        row = self.repo.key_by_hash(h)
+        row = self.accounts.key_by_hash(h)
         if row is None or row["revoked_at"] is not None:
             self._keys.pop(h, None)
             raise AuthError("unknown or revoked API key")
@@ -268,7 +269,7 @@ class AuthService:
 
     def user(self, token: str, kind: Literal["bearer", "session"]) -> tuple[Principal, str | None]:
         """The user of a bearer token or session, and the session's CSRF hash."""
-        row = self.repo.token_user(digest(token))
+        row = self.accounts.token_user(digest(token))
         what = "bearer token" if kind == "bearer" else "session"
         if row is None or row["kind"] != kind:
             raise AuthError(f"unknown {what}")

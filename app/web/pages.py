@@ -26,16 +26,19 @@ from ..api.deps import (
     SESSION_COOKIE,
     ServiceState,
     authenticate,
+    clear_session_cookies,
     client_address,
+    csrf_matches,
     from_this_site,
     get_services,
+    set_session_cookies,
 )
-from ..api.routes.auth import set_session_cookies
-from ..api.routes.views import object_views
+from ..api.public import object_views
 from ..api.schemas import NAME_PATTERN
-from ..db.repository import aware
+from ..api.views_schemas import FAR_RATIO
+from ..clock import aware, iso
 from ..errors import AuthError, ServiceError, Unavailable
-from ..security import Principal, digest, same_digest
+from ..security import Principal, digest
 from ..services.auth import TooManyAttempts
 from . import STATIC, TEMPLATES
 
@@ -74,7 +77,7 @@ templates.env.globals["static"] = static_url
 
 
 def _iso(t: Any) -> str:
-    return "" if t is None else aware(t).isoformat()  # type: ignore[union-attr]
+    return iso(t) or ""
 
 
 templates.env.filters["iso"] = _iso
@@ -95,8 +98,7 @@ def _when(t: Any) -> str:
 templates.env.filters["when"] = _when
 
 # A satellite less similar to its center than FAR_RATIO x the cluster's median is "far"
-# (the label card's rule, app.api.routes.views.FAR_RATIO); "close" is at least the median.
-FAR_RATIO = 0.5
+# (the label card's rule); "close" is at least the median.
 
 
 def closeness(similarity: float | None, median: float | None) -> str | None:
@@ -169,7 +171,7 @@ def _page(
     base = {
         "user": who,
         "csrf": request.cookies.get(CSRF_COOKIE, ""),
-        "last_event_id": svc.repo.last_event_id() if who is not None else 0,
+        "last_event_id": svc.reads.events.last_event_id() if who is not None else 0,
         "path": request.url.path,
     }
     return templates.TemplateResponse(
@@ -250,7 +252,7 @@ async def login(
             error="Wrong user name or password.",
         )
     response = RedirectResponse(target, status_code=303)
-    set_session_cookies(request, response, tok, csrf, svc)  # as POST /api/v1/auth/session
+    set_session_cookies(request, response, tok, csrf, svc.settings)  # as POST /auth/session
     return response
 
 
@@ -288,7 +290,7 @@ def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") ->
         except AuthError:
             csrf_hash = None  # already signed out or expired: just clear the cookies
         else:
-            if not csrf_hash or not csrf or not same_digest(csrf, csrf_hash):
+            if not csrf_matches(csrf, csrf_hash):
                 return _page(
                     request,
                     "error.html",
@@ -300,8 +302,7 @@ def logout(request: Request, csrf: Annotated[str, Form(max_length=200)] = "") ->
             svc.auth.logout(token)
             svc.hub.end("signed out", credential=digest(token))
     response = RedirectResponse("/login", status_code=303)
-    response.delete_cookie(SESSION_COOKIE)
-    response.delete_cookie(CSRF_COOKIE)
+    clear_session_cookies(response)
     return response
 
 
@@ -314,10 +315,10 @@ def label_page(request: Request, stream: str | None = None) -> Response:
         return who
     svc = get_services(request)
     streams, chosen = _stream_choice(svc, stream)
-    _, pending = svc.repo.list_queries(status="pending", stream=chosen, limit=1, offset=0)
+    _, pending = svc.reads.queries.list_queries(status="pending", stream=chosen, limit=1, offset=0)
     boot = {
         "stream": chosen,
-        "labels": [{"label": lab, "count": n} for lab, n in svc.repo.known_labels(chosen)],
+        "labels": [{"label": lab, "count": n} for lab, n in svc.reads.objects.known_labels(chosen)],
         "user": who.name,
         "pending": pending,
     }
@@ -341,7 +342,7 @@ def clusters_page(
     source = label_source if label_source in SOURCES else None
     streams, chosen = _stream_choice(svc, stream)
     page = min(max(page, 1), MAX_PAGE)  # a page beyond the last shows none
-    rows, total = svc.repo.list_clusters(
+    rows, total = svc.reads.clusters.list_clusters(
         stream=chosen,
         label_source=source,
         sort=sort,
@@ -374,7 +375,8 @@ def cluster_page(request: Request, center_id: int) -> Response:
         return who
     svc = get_services(request)
     # Ids are 64-bit in both stores; a larger number names nothing (and cannot be bound).
-    row = svc.repo.get_object(center_id) if -(2**63) <= center_id < 2**63 else None
+    objects, clusters = svc.reads.objects, svc.reads.clusters
+    row = objects.get_object(center_id) if -(2**63) <= center_id < 2**63 else None
     if row is None:
         return _page(
             request,
@@ -387,13 +389,13 @@ def cluster_page(request: Request, center_id: int) -> Response:
     if row["role"] != 1:
         # A satellite's id: show the cluster it belongs to, scrolled to it.
         return RedirectResponse(f"/clusters/{row['center_id']}#object-{center_id}", status_code=303)
-    media = svc.repo.media_names(center_id)
+    media = objects.media_names(center_id)
     # The center, then one satellite more than a page: is there a next page?
-    satellites = svc.repo.cluster_members(center_id, MEMBERS_PER_PAGE + 2)[1:]
+    satellites = objects.cluster_members(center_id, MEMBERS_PER_PAGE + 2)[1:]
     has_more = len(satellites) > MEMBERS_PER_PAGE
     satellites = satellites[:MEMBERS_PER_PAGE]
-    counts = svc.repo.cluster_counts(center_id)
-    sims = dict(svc.repo.satellites_by_similarity(center_id))
+    counts = clusters.cluster_counts(center_id)
+    sims = dict(clusters.satellites_by_similarity(center_id))
     similarity = {k: (1.0 / v if v else None) for k, v in sims.items()}
     known = sorted(x for x in similarity.values() if x is not None)
     median = statistics.median(known) if known else None
@@ -414,7 +416,7 @@ def cluster_page(request: Request, center_id: int) -> Response:
         closeness=closeness,
         counts=counts,
         size=sum(counts.values()),
-        history=svc.repo.answers_of(center_id),
+        history=objects.answers_of(center_id),
         data=data,
     )
 
@@ -432,7 +434,7 @@ def dashboard_page(request: Request, stream: str = "") -> Response:
         request,
         "dashboard.html",
         who,
-        stats=svc.repo.stats(chosen),
+        stats=svc.reads.streams.stats(chosen),
         streams=streams,
         stream=chosen or "",
     )
@@ -459,4 +461,5 @@ def admin_page(request: Request) -> Response:
     if isinstance(who, Response):
         return who
     svc = get_services(request)
-    return _page(request, "admin.html", who, users=svc.repo.list_users(), keys=svc.repo.list_keys())
+    accounts = svc.accounts
+    return _page(request, "admin.html", who, users=accounts.list_users(), keys=accounts.list_keys())

@@ -47,11 +47,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sklearn.metrics import v_measure_score
 
-from ..db.repository import SOURCES
+from oscl_core.metrics import cluster_quality
 
-__all__ = ["Timeline"]
+from ..db.tables import SOURCES
+
+__all__ = ["Timeline", "Timelines"]
 
 _CODE = {s: i for i, s in enumerate(SOURCES)}
 _NONE = -1
@@ -154,9 +155,9 @@ class Timeline:
     ) -> None:
         """Apply every logged event newer than the last one applied.
 
-        ``events_after(after, limit)`` reads the log (``Repository.events_after``);
+        ``events_after(after, limit)`` reads the log (``EventReads.events_after``);
         ``ground_truth(after, upto)`` the ground truths of objects with ids in
-        ``(after, upto]`` (``Repository.ground_truths_between``).
+        ``(after, upto]`` (``ObjectReads.ground_truths_between``).
         """
         while True:
             rows = events_after(self.last_id, page)
@@ -282,7 +283,7 @@ class Timeline:
             ids = np.asarray(self._gt_ids, dtype=np.int64)
             truth = self._truth.data[ids]
             center = self._center.data[ids]
-            v_measure = float(v_measure_score(truth, center))
+            v_measure = cluster_quality(center, truth)["v_measure"]
         return {
             "total_objects": self._objects,
             "labels": dict(zip(SOURCES, self._labels, strict=True)),
@@ -345,3 +346,16 @@ class Timeline:
             buckets.append({**row, "objects_per_min": row["objects"] * 60.0 / dur})
         out["buckets"] = buckets
         return out
+
+
+class Timelines:
+    """One :class:`Timeline` per stream filter (``None``: every stream), made on first
+    use and kept for the app's life (built in the lifespan)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._by_stream: dict[str | None, Timeline] = {}
+
+    def of(self, stream: str | None) -> Timeline:
+        with self._lock:
+            return self._by_stream.setdefault(stream, Timeline())

@@ -372,7 +372,7 @@ def test_admin_manages_accounts(svc: Service, admin: dict[str, str], sup: dict[s
         ("post", "/api/v1/keys", {"name": "sneaky"}),
     ):
         assert _call(svc, method, path, payload, sup).status_code == 403
-    assert svc.state.repo.user_by_name("mallory") is None
+    assert svc.state.accounts.user_by_name("mallory") is None
     assert svc.get(admin, "/api/v1/keys")["data"] == []
 
 
@@ -384,8 +384,8 @@ def test_no_default_credentials_outside_dev_mode(make_service: ServiceFactory) -
     assert r.status_code == 401
     r = svc.client.post("/api/v1/auth/token", data={"username": DEV_USER, "password": DEV_PASSWORD})
     assert r.status_code == 401
-    assert svc.state.repo.list_users() == []
-    assert svc.state.repo.list_keys() == []
+    assert svc.state.accounts.list_users() == []
+    assert svc.state.accounts.list_keys() == []
 
 
 def test_dev_mode_creates_the_dev_credentials(make_service: ServiceFactory) -> None:
@@ -426,7 +426,7 @@ class TestWebSocket:
     def test_an_after_beyond_the_log_is_a_reset(self, svc: Service, robot: dict[str, str]) -> None:
         """A client from another log (the store was reset) starts over from ours."""
         svc.post(robot, vec("A"))
-        newest = svc.state.repo.last_event_id()
+        newest = svc.state.reads.events.last_event_id()
         url = "/api/v1/events?after={}"
         with svc.client.websocket_connect(url.format(newest), headers=dict(robot)) as ws:
             assert ws.receive_json() == {"type": "ready", "last_event_id": newest}
@@ -531,6 +531,6 @@ def test_secrets_are_stored_only_as_hashes(svc: Service, admin: dict[str, str]) 
         "CSRF token": csrf,
     }.items():
         assert secret.encode() not in stored, f"the {name} is stored in clear"
-    user = svc.state.repo.user_by_name("sup1")
+    user = svc.state.accounts.user_by_name("sup1")
     assert user is not None
     assert user["password_hash"].startswith("$argon2id$")

@@ -36,7 +36,7 @@ def _labels(svc: Service, who: dict[str, str], stream: str) -> dict[str, tuple[s
 
 
 def _events(svc: Service, type_: str) -> list[dict[str, Any]]:
-    return [e for e in svc.state.repo.events_after(0, 10_000) if e["type"] == type_]
+    return [e for e in svc.state.reads.events.events_after(0, 10_000) if e["type"] == type_]
 
 
 def test_answers_are_stored_under_the_sets_names_and_an_open_set_grows(

@@ -398,7 +398,7 @@ def test_refusals_log_no_events(svc: Service) -> None:
     # The next accepted command gets the next event id.
     last = before[0]["last_event_id"]
     svc.post(w.robot, vec("B"))
-    assert svc.state.repo.events_after(last, 100)[0]["id"] == last + 1
+    assert svc.state.reads.events.events_after(last, 100)[0]["id"] == last + 1
 
 
 def test_png_helper_makes_8_bit_rgb_and_16_bit_depth() -> None:
@@ -444,7 +444,7 @@ _BODIES = _JSON | st.dictionaries(st.sampled_from(_FIELDS), _JSON, max_size=4)
 )
 def test_no_body_gets_a_server_error(svc: Service, body: Any) -> None:
     robot = {"X-API-Key": "oscl-fuzz-key"}
-    if svc.state.repo.key_by_hash(security.digest(robot["X-API-Key"])) is None:
+    if svc.state.accounts.key_by_hash(security.digest(robot["X-API-Key"])) is None:
         svc.state.auth.add_key("fuzz", robot["X-API-Key"])
         # No feature worker: a well-formed point cloud gets a vector of the right length.
         done: Future[Any] = Future()

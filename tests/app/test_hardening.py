@@ -139,14 +139,37 @@ def test_no_route_has_fastapi_parse_a_json_body() -> None:
     from fastapi.dependencies.models import Dependant
     from fastapi.routing import APIRoute
 
-    from app.api.routes import admin, auth, events, objects, queries, stats, views
+    from app.api.routes import (
+        admin,
+        auth,
+        clusters,
+        events,
+        me,
+        metrics,
+        objects,
+        pictures,
+        queries,
+        stats,
+    )
     from app.web import pages
 
     def bodies(d: Dependant) -> list[Any]:
         return [*d.body_params, *(b for sub in d.dependencies for b in bodies(sub))]
 
     json, forms = [], set()
-    for module in (admin, auth, events, objects, queries, stats, views, pages):
+    for module in (
+        admin,
+        auth,
+        clusters,
+        events,
+        me,
+        metrics,
+        objects,
+        pictures,
+        queries,
+        stats,
+        pages,
+    ):
         for r in module.router.routes:
             if isinstance(r, APIRoute):
                 for b in bodies(r.dependant):
@@ -440,14 +463,14 @@ def test_a_password_check_keeps_to_one_core() -> None:
 
 def test_a_hash_of_other_parameters_is_replaced_at_sign_in(svc: Service) -> None:
     old = PasswordHasher(time_cost=1, memory_cost=64, parallelism=2).hash(PASSWORD)
-    uid = svc.state.repo.add_user("sup1", "supervisor", old)
+    uid = svc.state.accounts.add_user("sup1", "supervisor", old)
     assert security.needs_rehash(old)
     svc.login("sup1")
-    new = svc.state.repo.user_by_name("sup1")["password_hash"]  # type: ignore[index]
+    new = svc.state.accounts.user_by_name("sup1")["password_hash"]  # type: ignore[index]
     assert new != old
     assert not security.needs_rehash(new)
     assert svc.login("sup1")  # the same password, the new hash
-    assert svc.state.repo.user_by_name("sup1")["id"] == uid  # type: ignore[index]
+    assert svc.state.accounts.user_by_name("sup1")["id"] == uid  # type: ignore[index]
 
 
 # ------------------------------------------------------------------ 5. sockets
@@ -463,7 +486,7 @@ def _closed(ws: Any) -> WebSocketDisconnect:
 def test_a_socket_closes_when_its_key_is_revoked(svc: Service) -> None:
     admin = svc.user("root", role="admin")
     _, key = svc.state.auth.add_key("arm")
-    key_id = svc.state.repo.key_by_hash(security.digest(key))["id"]  # type: ignore[index]
+    key_id = svc.state.accounts.key_by_hash(security.digest(key))["id"]  # type: ignore[index]
     with svc.client.websocket_connect("/api/v1/events", headers={"X-API-Key": key}) as ws:
         assert ws.receive_json()["type"] == "ready"
         assert svc.client.delete(f"/api/v1/keys/{key_id}", headers=admin).status_code == 204
@@ -507,10 +530,10 @@ def test_a_socket_closes_after_a_revocation_by_another_process(
 ) -> None:
     svc = make_service(ws_recheck_s=0.1)
     robot = svc.robot("arm")
-    key_id = svc.state.repo.list_keys()[0]["id"]
+    key_id = svc.state.accounts.list_keys()[0]["id"]
     with svc.client.websocket_connect("/api/v1/events", headers=robot) as ws:
         assert ws.receive_json()["type"] == "ready"
-        assert svc.state.repo.revoke_key(key_id)  # as `oscl keys revoke` would, no hub
+        assert svc.state.accounts.revoke_key(key_id)  # as `oscl keys revoke` would, no hub
         closed = _closed(ws)
     assert closed.code == 1008
     assert "revoked" in closed.reason
@@ -616,7 +639,7 @@ def test_the_service_layer_holds_every_new_password_to_the_policy(
     # Whoever calls it (the API, the CLI, a script): the same policy, nothing stored.
     with pytest.raises(InvalidInputError, match=needle):
         svc.state.auth.add_user("carol-account", "supervisor", password)
-    assert svc.state.repo.user_by_name("carol-account") is None
+    assert svc.state.accounts.user_by_name("carol-account") is None
 
 
 def test_only_the_dev_account_is_outside_the_password_policy(
@@ -635,7 +658,7 @@ def test_an_admin_cannot_disable_themself_nor_the_last_admin(svc: Service) -> No
     assert r.status_code == 409
     assert "your own" in r.json()["detail"]
     with pytest.raises(Exception, match="last enabled admin"):
-        svc.state.repo.set_user_disabled(root, True)
+        svc.state.accounts.set_user_disabled(root, True)
     other = svc.add_user("second", role="admin")
     assert svc.client.post(f"/api/v1/users/{other}/disable", headers=admin).status_code == 204
     assert svc.client.get("/api/v1/auth/me", headers=admin).status_code == 200

@@ -80,10 +80,10 @@ def spread(make_service: ServiceFactory) -> Service:
 def test_satellites_say_how_close_they_are_in_words(spread: Service) -> None:
     svc = spread
     _browser(svc)
-    repo = svc.state.repo
+    clusters = svc.state.reads.clusters
     words: list[str] = []
-    for cluster in repo.list_clusters(stream="s")[0]:
-        sims = {oid: 1.0 / d for oid, d in repo.satellites_by_similarity(cluster["id"]) if d}
+    for cluster in clusters.list_clusters(stream="s")[0]:
+        sims = {oid: 1.0 / d for oid, d in clusters.satellites_by_similarity(cluster["id"]) if d}
         if not sims:
             continue
         median = statistics.median(sims.values())

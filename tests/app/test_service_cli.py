@@ -72,7 +72,7 @@ def test_users_add_needs_password_stdin(data_dir: Path, capsys: pytest.CaptureFi
     assert _users_add(data_dir, "bob") == 2
     assert "--password-stdin" in capsys.readouterr().err
     with _client(data_dir) as client:
-        assert client.app.state.oscl.repo.list_users() == []  # type: ignore[attr-defined]
+        assert client.app.state.oscl.accounts.list_users() == []  # type: ignore[attr-defined]
 
 
 def test_users_add_refuses_a_short_password(

@@ -536,13 +536,13 @@ def test_a_read_that_fails_on_the_store_is_503_and_a_bug_stays_500(
 ) -> None:
     svc = make_service()
     sup = svc.user("sup")
-    repo = svc.state.repo
+    streams = svc.state.reads.streams
     lost = _wrapped(_pg_refused())
 
     def unreachable(stream: str | None = None) -> dict[str, Any]:
         raise lost
 
-    monkeypatch.setattr(repo, "stats", unreachable)
+    monkeypatch.setattr(streams, "stats", unreachable)
     r = svc.client.get("/api/v1/stats", headers=sup)
     assert r.status_code == 503
     assert r.json()["detail"].startswith("the database is unavailable: unreachable (")
@@ -551,7 +551,7 @@ def test_a_read_that_fails_on_the_store_is_503_and_a_bug_stays_500(
     def bug(stream: str | None = None) -> dict[str, Any]:
         raise IntegrityError("SELECT", {}, sqlite3.IntegrityError("not a storage fault"))
 
-    monkeypatch.setattr(repo, "stats", bug)
+    monkeypatch.setattr(streams, "stats", bug)
     with pytest.raises(IntegrityError):
         svc.client.get("/api/v1/stats", headers=sup)
 

@@ -20,6 +20,8 @@ import pytest
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 
+from app.db.accounts import Accounts
+from app.db.reads import Reads
 from app.db.repository import Repository, WriteSet
 from app.errors import Conflict, NotFound, Unavailable
 from app.services.writer import NewObject, Writer
@@ -119,6 +121,11 @@ def _records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: v for k, v in r.items() if k != "created_at"} for r in recs]
 
 
+def _reads(repo: Repository) -> Reads:
+    """The store's reads beside the writer's repository (as the app builds them)."""
+    return Reads.of(repo.engine)
+
+
 def _table(repo: Repository, name: str) -> list[dict[str, Any]]:
     from sqlalchemy import text
 
@@ -146,7 +153,7 @@ def _fill(w: Writer) -> None:
 
 def _human_session(w: Writer, repo: Repository) -> int:
     """Answers, corrections and undos on a filled stream; returns the supervisor's id."""
-    user = repo.add_user("sup", "supervisor", "not-a-real-hash")
+    user = Accounts(repo.engine).add_user("sup", "supervisor", "not-a-real-hash")
     snap = w.snapshot(STREAM)
     open_q = list(snap["open"].items())  # (center object id, query id)
     assert len(open_q) >= 4
@@ -240,8 +247,8 @@ def test_a_failed_commit_fails_the_batch_and_keeps_memory_equal_to_the_store(
     gate.wait_held()
     assert held.result(WAIT_S)[0]["vertex"] == 20
     before = _canon(w.snapshot(STREAM))
-    stats_before = repo.stats()
-    events_before = list(repo.iter_events())
+    stats_before = _reads(repo).streams.stats()
+    events_before = list(_reads(repo).events.iter_events())
     writes_before = repo.writes
 
     repo.fail_next = 1
@@ -258,8 +265,8 @@ def test_a_failed_commit_fails_the_batch_and_keeps_memory_equal_to_the_store(
         assert "the database refused the write: disk I/O error" in str(exc)
     assert repo.writes == writes_before + 1  # one group commit, refused as a whole
     assert _canon(w.snapshot(STREAM)) == before
-    assert repo.stats() == stats_before
-    assert list(repo.iter_events()) == events_before
+    assert _reads(repo).streams.stats() == stats_before
+    assert list(_reads(repo).events.iter_events()) == events_before
     w_fresh, _ = open_writer(db, start=False)
     assert _canon(w_fresh.snapshot(STREAM)) == before
 
@@ -268,7 +275,7 @@ def test_a_failed_commit_fails_the_batch_and_keeps_memory_equal_to_the_store(
     assert rec["vertex"] == 21
     assert rec["id"] == held.result()[0]["id"] + 1
     assert w.answer(open_q[1], "cup", None).result(WAIT_S)["changed"] >= 1
-    assert repo.stats()["objects"] == stats_before["objects"] + 1
+    assert _reads(repo).streams.stats()["objects"] == stats_before["objects"] + 1
 
 
 def test_a_crashed_feature_worker_fails_only_its_insert(
@@ -276,14 +283,14 @@ def test_a_crashed_feature_worker_fails_only_its_insert(
 ) -> None:
     w, repo = open_writer(tmp_path / "w.db")
     _insert(w, *_vectors(3, seed=4))
-    before = repo.stats()
+    before = _reads(repo).streams.stats()
     broken: Future[Any] = Future()
     broken.set_exception(RuntimeError("worker died"))
     f = w.insert([_obj(np.zeros(D, np.float32)), NewObject(stream=STREAM, vector=broken)])
     exc = f.exception(WAIT_S)
     assert isinstance(exc, Unavailable)
     assert "feature extraction failed" in str(exc)
-    assert repo.stats() == before
+    assert _reads(repo).streams.stats() == before
     assert _insert(w, np.zeros(D, np.float32))[0]["vertex"] == 3
 
 
@@ -304,7 +311,7 @@ def test_many_inserts_share_one_commit_and_keep_their_order(
     ids = [first.result()[0]["id"], *(r["id"] for r in recs)]
     assert ids == sorted(set(ids))
     assert repo.writes == 2  # the first insert, then the 200 queued behind it
-    assert repo.stats()["objects"] == 201
+    assert _reads(repo).streams.stats()["objects"] == 201
 
 
 def test_a_group_commit_holds_at_most_commit_batch_commands(
@@ -350,7 +357,7 @@ def test_refused_commands_in_a_group_change_nothing(tmp_path: Path, open_writer:
     assert repo.writes == 4  # insert, answer, the held insert, then one group of six
     created = [e for e in gate.events[n_events:] if e["type"] == "object.created"]
     assert [e["data"]["vertex"] for e in created] == [2, 3]
-    assert repo.stats()["objects"] == 4
+    assert _reads(repo).streams.stats()["objects"] == 4
     assert w.snapshot(STREAM)["human"] == {1: "mug"}
 
 
@@ -369,8 +376,8 @@ def test_event_ids_increase_and_the_log_holds_what_was_published(
     types = {e["type"] for e in gate.events}
     assert {"object.created", "query.created", "query.answered", "labels.changed"} <= types
     assert "cluster.changed" in types
-    assert list(repo.iter_events()) == gate.events
-    assert repo.stats()["last_event_id"] == ids[-1]
+    assert list(_reads(repo).events.iter_events()) == gate.events
+    assert _reads(repo).streams.stats()["last_event_id"] == ids[-1]
 
 
 def test_a_correction_names_the_query_whose_answer_it_changes(
@@ -394,7 +401,7 @@ def test_a_correction_names_the_query_whose_answer_it_changes(
     assert {"object_id": center, "label": "cup", "source": "human", "confidence": None} in fixed[
         "changes"
     ]
-    assert repo.get_query(qid)["answer"] == "cup"
+    assert _reads(repo).queries.get_query(qid)["answer"] == "cup"
     assert relabel(center, "cup") == []  # the same label again: nothing changes
     [other] = relabel(satellite, "spoon")  # no query of its own
     assert (other["cause"], other["query_id"]) == ("relabel", None)
@@ -417,7 +424,7 @@ def test_stop_finishes_what_is_queued_then_refuses(tmp_path: Path, open_writer: 
     stopper.join(WAIT_S)
     assert not stopper.is_alive()
     assert [f.result(0)[0]["vertex"] for f in queued] == [1, 2, 3, 4, 5]
-    assert repo.stats()["objects"] == 6
+    assert _reads(repo).streams.stats()["objects"] == 6
     late = w.insert([_obj(xs[0])])
     assert isinstance(late.exception(0), Unavailable)
 
@@ -441,7 +448,9 @@ def test_stored_labels_and_queue_sizes_follow_the_graph(
 
     snap = w.snapshot(STREAM)
     center_of = dict(zip(snap["ids"], snap["center"], strict=True))
-    stored = {r["id"]: r for r in repo.list_objects(stream=STREAM, after=0, limit=1000)}
+    stored = {
+        r["id"]: r for r in _reads(repo).objects.list_objects(stream=STREAM, after=0, limit=1000)
+    }
     assert sorted(stored) == snap["ids"]
     wrong = []
     for oid in snap["ids"]:
@@ -460,14 +469,18 @@ def test_stored_labels_and_queue_sizes_follow_the_graph(
     for oid, label in snap["human"].items():
         assert (stored[oid]["label"], stored[oid]["label_source"]) == (label, "human")
 
-    pending, _ = repo.list_queries(status="pending", stream=STREAM, limit=1000, offset=0)
+    pending, _ = _reads(repo).queries.list_queries(
+        status="pending", stream=STREAM, limit=1000, offset=0
+    )
     assert {q["object_id"]: q["id"] for q in pending} == snap["open"]
     for q in pending:
         members = [u for u, c in center_of.items() if c == q["object_id"]]
         unlabelled = [u for u in members if u not in snap["human"]]
         assert q["cluster_size"] == len(unlabelled), q
     # Every withdrawn query's object is no longer a center.
-    withdrawn, n = repo.list_queries(status="withdrawn", stream=STREAM, limit=1000, offset=0)
+    withdrawn, n = _reads(repo).queries.list_queries(
+        status="withdrawn", stream=STREAM, limit=1000, offset=0
+    )
     assert n > 0
     assert all(center_of[q["object_id"]] != q["object_id"] for q in withdrawn)
 
@@ -483,10 +496,12 @@ def test_an_active_stream_predicts_with_confidence_and_keeps_its_questions(
     created = [e for e in gate.events if e["type"] == "query.created"]
     assert 5 <= len(created) <= 20  # about 20 % of 60, steered
     assert not [e for e in gate.events if e["type"] == "query.withdrawn"]
-    user = repo.add_user("sup", "supervisor", "not-a-real-hash")
+    user = Accounts(repo.engine).add_user("sup", "supervisor", "not-a-real-hash")
     # The queue hands out the most valuable question first.
     first = w.claim(STREAM, user).result(WAIT_S)
-    rows, _ = repo.list_queries(status="pending", stream=STREAM, limit=100, offset=0)
+    rows, _ = _reads(repo).queries.list_queries(
+        status="pending", stream=STREAM, limit=100, offset=0
+    )
     assert first["priority"] == max(r["priority"] for r in rows)
     gate.events.clear()
     w.answer(first["id"], "mug", user).result(WAIT_S)
@@ -496,7 +511,7 @@ def test_an_active_stream_predicts_with_confidence_and_keeps_its_questions(
     for c in changed["data"]["changes"]:
         assert c["label"] == "mug"
         assert (c["confidence"] == 1.0) if c["source"] == "human" else 0 < c["confidence"] <= 1
-        stored = repo.get_object(c["object_id"])
+        stored = _reads(repo).objects.get_object(c["object_id"])
         assert stored is not None
         assert (stored["label_source"], stored["label_confidence"]) == (
             c["source"],

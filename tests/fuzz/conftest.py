@@ -216,12 +216,12 @@ class FuzzService:
 
     def repair(self) -> None:
         """Give our accounts, key and tokens back if a successful request took them."""
-        auth, repo = self.state.auth, self.state.repo
+        auth, accounts = self.state.auth, self.state.accounts
         for name in (SUPERVISOR, ADMIN):
-            user = repo.user_by_name(name)
+            user = accounts.user_by_name(name)
             assert user is not None
             if user["disabled"]:
-                repo.set_user_disabled(int(user["id"]), False)
+                accounts.set_user_disabled(int(user["id"]), False)
             try:
                 auth.user(self.tokens[name_role(name)], "bearer")
             except AuthError:

@@ -9,35 +9,23 @@ from fastapi import APIRouter, Form, Request, Response
 from ...errors import Forbidden
 from ...security import digest
 from ..deps import (
-    CSRF_COOKIE,
     SESSION_COOKIE,
     Services,
     SignedIn,
+    clear_session_cookies,
     client_address,
     from_this_site,
-    is_https,
+    set_session_cookies,
 )
 from ..schemas import NAME_PATTERN, TokenPublic
 
-__all__ = ["router", "set_session_cookies"]
+__all__ = ["router"]
 
 router = APIRouter(prefix="/api/v1/auth", tags=["auth"])
 
 # An account name is what ``POST /users`` accepts; a password has no control characters.
 Username = Annotated[str, Form(min_length=1, max_length=100, pattern=NAME_PATTERN)]
 Password = Annotated[str, Form(min_length=1, max_length=1000, pattern=r"^[^\x00-\x1f\x7f-\x9f]*$")]
-
-
-def set_session_cookies(
-    request: Request, response: Response, token: str, csrf: str | None, svc: Any
-) -> None:
-    """The HttpOnly session cookie and the CSRF cookie, ``Secure`` over HTTPS."""
-    secure = svc.settings.cookie_secure or is_https(request)
-    max_age = int(svc.settings.token_ttl_s)
-    response.set_cookie(
-        SESSION_COOKIE, token, max_age=max_age, httponly=True, samesite="strict", secure=secure
-    )
-    response.set_cookie(CSRF_COOKIE, csrf or "", max_age=max_age, samesite="strict", secure=secure)
 
 
 @router.post("/token")
@@ -74,7 +62,7 @@ async def session(
     tok, expires, csrf = await svc.auth.sign_in(
         username, password, "session", client_address(request)
     )
-    set_session_cookies(request, response, tok, csrf, svc)
+    set_session_cookies(request, response, tok, csrf, svc.settings)
     return {"csrf_token": csrf, "expires_at": expires.isoformat()}
 
 
@@ -85,8 +73,7 @@ def end_session(request: Request, svc: Services, who: SignedIn) -> Response:
         svc.auth.logout(tok)
         svc.hub.end("signed out", credential=digest(tok))
     response = Response(status_code=204)
-    response.delete_cookie(SESSION_COOKIE)
-    response.delete_cookie(CSRF_COOKIE)
+    clear_session_cookies(response)
     return response
 
 

@@ -59,6 +59,7 @@ async def events(
     stream: StreamFilter = None,
 ) -> None:
     svc = get_services(ws)
+    logged = svc.reads.events
     try:
         who = await run_in_threadpool(authenticate, ws, "GET")
     except ServiceError as exc:
@@ -77,7 +78,7 @@ async def events(
         if after is not None:
             last = after
             while True:
-                rows = await run_in_threadpool(svc.repo.events_after, last, REPLAY_PAGE, stream)
+                rows = await run_in_threadpool(logged.events_after, last, REPLAY_PAGE, stream)
                 for e in rows:
                     await _send(ws, e)
                 if rows:
@@ -86,7 +87,7 @@ async def events(
                     break
         ready: dict[str, Any] = {"type": "ready", "last_event_id": last if last >= 0 else None}
         if after is not None and last == after and after > 0:
-            newest = await run_in_threadpool(svc.repo.last_event_id)
+            newest = await run_in_threadpool(logged.last_event_id)
             if after > newest:
                 # The client's id is from another log (the store was reset or restored
                 # from a backup): start it from ours, or it would skip our events ≤ after.

@@ -79,7 +79,7 @@ def _known(svc: ServiceState, name: str) -> None:
 def _pages(svc: ServiceState, name: str) -> Iterator[list[dict[str, Any]]]:
     after = 0
     while True:
-        rows = svc.repo.export_page(name, after, PAGE)
+        rows = svc.reads.streams.export_page(name, after, PAGE)
         if not rows:
             return
         yield [export_row({**r, "stream": name}) for r in rows]
@@ -89,7 +89,7 @@ def _pages(svc: ServiceState, name: str) -> Iterator[list[dict[str, Any]]]:
 def _kitti(pages: Iterator[list[dict[str, Any]]], svc: ServiceState) -> Iterator[str]:
     for page in pages:
         wanted = [r["id"] for r in page if r["object_kind"] == "points" and r["label"] is not None]
-        points = svc.repo.media_of(wanted, "points")
+        points = svc.reads.objects.media_of(wanted, "points")
         lines = []
         for r in page:
             if r["id"] in points:
@@ -150,7 +150,7 @@ def _resolve(
     to ``bad``."""
     ids = sorted({r.object_id for r in rows if r.object_id is not None})
     refs = sorted({r.source_ref for r in rows if r.source_ref is not None})
-    found = svc.repo.stream_objects(name, ids=ids, refs=refs)
+    found = svc.reads.streams.stream_objects(name, ids=ids, refs=refs)
     by_id = {int(f["id"]): f for f in found}
     by_ref: dict[str, set[int]] = defaultdict(set)
     for f in found:

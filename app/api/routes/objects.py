@@ -20,12 +20,13 @@ from starlette.concurrency import run_in_threadpool
 from oscl_core.exceptions import InvalidInputError, OsclError
 from oscl_core.readers import read_rgbd_arrays
 
-from ...db.repository import aware
+from ...db.reads import ObjectReads
 from ...errors import NotFound, PayloadTooLarge, ServiceError, Unavailable
 from ...services.writer import NewObject
 from ..bodies import JsonBounds, json_body, large_body, parse, read_json, request_body
 from ..deps import (
     INT64_MAX,
+    ObjectsDB,
     PathId,
     Robot,
     Services,
@@ -34,6 +35,7 @@ from ..deps import (
     StreamFilter,
     Supervisor,
 )
+from ..public import object_public
 from ..schemas import (
     LabelCreate,
     LabelPublic,
@@ -45,7 +47,7 @@ from ..schemas import (
     ObjectsPublic,
 )
 
-__all__ = ["object_public", "router"]
+__all__ = ["router"]
 
 router = APIRouter(prefix="/api/v1/objects", tags=["objects"])
 MAX_CROP_ASPECT = 10
@@ -71,33 +73,6 @@ _MANY = {
     "required": True,
 }
 _ONE["required"] = True  # type: ignore[assignment]
-
-
-def object_public(row: dict[str, Any], media: list[str] | None = None) -> ObjectPublic:
-    suggested = None
-    if row["label_source"] == "pending" and row.get("suggested_label") is not None:
-        suggested = {
-            "label": row["suggested_label"],
-            "similarity": row["suggested_similarity"],
-            "from_object": row["suggested_from"],
-        }
-    return ObjectPublic(
-        id=row["id"],
-        stream=row["stream"],
-        vertex=row["vertex"],
-        kind=row["kind"],
-        role="center" if row["role"] == 1 else "satellite",
-        cluster=row["center_id"],
-        label=row["label"],
-        label_source=row["label_source"],
-        label_confidence=row.get("label_confidence"),
-        suggested=suggested,
-        query_id=row.get("query_id"),
-        source_ref=row["source_ref"],
-        ground_truth=row["ground_truth"],
-        media=media or [],
-        created_at=aware(row["created_at"]).isoformat(),  # type: ignore[union-attr]
-    )
 
 
 def _b64(name: str, text: str, at: str = "") -> bytes:
@@ -261,7 +236,7 @@ async def create_object(request: Request, svc: Services, robot: Robot) -> Object
         body = await run_in_threadpool(parse, ObjectCreate, raw)
         [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
         [rec] = await _insert(svc, [item], turn)
-    return ObjectPublic(**rec, media=[m[0] for m in item.media], ground_truth=body.ground_truth)
+    return object_public(rec, [m[0] for m in item.media], ground_truth=body.ground_truth)
 
 
 @router.post("/batch", status_code=201, openapi_extra={"requestBody": _MANY})
@@ -281,7 +256,7 @@ async def create_objects(request: Request, svc: Services, robot: Robot) -> Objec
         items = await _ready(decoded)
         recs = await _insert(svc, items, turn)
     data = [
-        ObjectPublic(**r, media=[m[0] for m in it.media], ground_truth=o.ground_truth)
+        object_public(r, [m[0] for m in it.media], ground_truth=o.ground_truth)
         for r, it, o in zip(recs, items, body.objects, strict=True)
     ]
     return ObjectsPublic(data=data, count=len(data))
@@ -308,58 +283,58 @@ async def relabel_many(
 
 @router.get("")
 def list_objects(
-    svc: Services,
+    objects: ObjectsDB,
     who: SignedIn,
     stream: StreamFilter = None,
     after: int = Query(0, ge=0, le=INT64_MAX, description="return objects with a larger id"),
     limit: int = Query(100, ge=1, le=1000),
     label_source: str | None = Query(None, pattern="^(human|propagated|predicted|pending)$"),
 ) -> ObjectsPublic:
-    rows = svc.repo.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
-    return _with_media(svc, rows)
+    rows = objects.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
+    return _with_media(objects, rows)
 
 
-def _with_media(svc: ServiceState, rows: list[dict[str, Any]]) -> ObjectsPublic:
+def _with_media(objects: ObjectReads, rows: list[dict[str, Any]]) -> ObjectsPublic:
     """A page of objects, each with the names of its media (one query for the page)."""
-    media = svc.repo.media_names_of([r["id"] for r in rows])
+    media = objects.media_names_of([r["id"] for r in rows])
     return ObjectsPublic(data=[object_public(r, media[r["id"]]) for r in rows], count=len(rows))
 
 
-def _existing(svc: ServiceState, object_id: int) -> dict[str, Any]:
-    row = svc.repo.get_object(object_id)
+def _existing(objects: ObjectReads, object_id: int) -> dict[str, Any]:
+    row = objects.get_object(object_id)
     if row is None:
         raise NotFound(f"no object {object_id}")
     return row
 
 
 @router.get("/{object_id}")
-def get_object(object_id: PathId, svc: Services, who: SignedIn) -> ObjectPublic:
+def get_object(object_id: PathId, objects: ObjectsDB, who: SignedIn) -> ObjectPublic:
     """One object, its current label (and a guess while it is pending) and its cluster."""
-    row = _existing(svc, object_id)
-    return object_public(row, svc.repo.media_names(object_id))
+    row = _existing(objects, object_id)
+    return object_public(row, objects.media_names(object_id))
 
 
 @router.get("/{object_id}/cluster")
 def get_cluster(
     object_id: PathId,
-    svc: Services,
+    objects: ObjectsDB,
     who: SignedIn,
     after: int = Query(0, ge=0, le=INT64_MAX),
     limit: int = Query(100, ge=1, le=1000),
 ) -> ObjectsPublic:
     """The members of the object's cluster (its center first if ``after`` is 0)."""
-    center = _existing(svc, object_id)["center_id"]
-    rows = svc.repo.cluster_members(center, limit, after)
-    return _with_media(svc, rows)
+    center = _existing(objects, object_id)["center_id"]
+    rows = objects.cluster_members(center, limit, after)
+    return _with_media(objects, rows)
 
 
 MediaName = Annotated[str, Path(pattern=r"^[a-z0-9_]{1,40}$", description="rgb, depth, …")]
 
 
 @router.get("/{object_id}/media/{name}")
-def get_media(object_id: PathId, name: MediaName, svc: Services, who: SignedIn) -> Response:
+def get_media(object_id: PathId, name: MediaName, objects: ObjectsDB, who: SignedIn) -> Response:
     """What the robot sent: ``rgb``, ``depth``, ``mask`` (PNG) or ``points`` (.npy)."""
-    found = svc.repo.get_media(object_id, name)
+    found = objects.get_media(object_id, name)
     if found is None:
         raise NotFound(f"object {object_id} has no {name!r} media")
     return Response(found[1], media_type=found[0], headers={"Cache-Control": "max-age=86400"})

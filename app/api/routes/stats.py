@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 
 from ...errors import NotFound
 from ...services.labelset import LabelSet
-from ..deps import Services, SignedIn, StreamFilter
+from ..deps import ObjectsDB, Services, SignedIn, StreamFilter
 from ..schemas import StatsPublic
 
 __all__ = ["router"]
@@ -53,20 +53,22 @@ def stats(svc: Services, who: SignedIn, stream: StreamFilter = None) -> StatsPub
     if stream is not None and stream not in svc.writer.stream_names():
         raise NotFound(f"no stream {stream!r}")
     return StatsPublic(
-        **svc.repo.stats(stream),
+        **svc.reads.streams.stats(stream),
         writer_backlog=svc.writer.backlog,
         websocket_clients=svc.hub.clients,
     )
 
 
 @router.get("/api/v1/labels")
-def labels(svc: Services, who: SignedIn, stream: StreamFilter = None) -> dict[str, Any]:
+def labels(
+    svc: Services, objects: ObjectsDB, who: SignedIn, stream: StreamFilter = None
+) -> dict[str, Any]:
     """Human labels in use, most frequent first (the UI offers them as shortcuts).
 
     With ``stream``, every label of its label set is listed too (``count`` 0 if none
     uses it yet), each with its fixed ``key`` (1–9 or null) and ``colour``.
     """
-    known = svc.repo.known_labels(stream)
+    known = objects.known_labels(stream)
     data: list[dict[str, Any]] = [{"label": lab, "count": n} for lab, n in known]
     row = next((r for r in svc.repo.streams() if r["name"] == stream), None) if stream else None
     if row is not None:

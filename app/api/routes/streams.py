@@ -14,16 +14,15 @@ label, pushed as one ``labels.changed`` event.
 from __future__ import annotations
 
 import asyncio
-import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query
 
-from ...db.repository import aware
 from ...errors import NotFound
 from ...services.labelset import LabelSet
 from ..bodies import json_body, request_body
-from ..deps import Admin, Services, SignedIn
+from ..deps import Admin, Services, SignedIn, StreamsDB
+from ..public import stream_public
 from ..schemas import (
     STREAM_PATTERN,
     LabelRename,
@@ -31,7 +30,6 @@ from ..schemas import (
     LabelSetPublic,
     LabelSetUpdate,
     StreamCreate,
-    StreamLabelPublic,
     StreamPublic,
     StreamsPublic,
     StreamUpdate,
@@ -43,48 +41,11 @@ router = APIRouter(prefix="/api/v1", tags=["streams"])
 StreamPath = Annotated[str, Path(pattern=STREAM_PATTERN)]
 
 
-def _iso(t: Any) -> str | None:
-    return None if t is None else aware(t).isoformat()  # type: ignore[union-attr]
-
-
-def label_set_public(
-    labels: LabelSet, counts: dict[str, dict[str, int]] | None = None
-) -> LabelSetPublic:
-    """The set as the API shows it; with ``counts`` (``Repository.label_counts``), each
-    label's objects and human-labelled objects."""
-    out = []
-    for d in labels.labels:
-        n = None if counts is None else counts.get(d.name, {})
-        out.append(
-            StreamLabelPublic(
-                **d.public(),
-                objects=None if n is None else sum(n.values()),
-                human=None if n is None else n.get("human", 0),
-            )
-        )
-    return LabelSetPublic(closed=labels.closed, labels=out)
-
-
-def _public(row: dict[str, Any], counts: dict[str, dict[str, int]] | None = None) -> StreamPublic:
-    learner = json.loads(row["params"]).get("learner")
-    return StreamPublic(
-        name=row["name"],
-        learner="exemplar" if learner is None else learner["kind"],
-        budget=None if learner is None else learner["budget"],
-        objects=row["objects"],
-        human=row["human"],
-        pending_queries=row["pending_queries"],
-        created_at=_iso(row["created_at"]),
-        archived=row["archived_at"] is not None,
-        archived_at=_iso(row["archived_at"]),
-        label_set=label_set_public(LabelSet.from_json(row["label_set"]), counts),
-    )
-
-
 def _one(svc: Any, name: str) -> StreamPublic:
-    for row in svc.repo.stream_summaries():
+    streams = svc.reads.streams
+    for row in streams.stream_summaries():
         if row["name"] == name:
-            return _public(row, svc.repo.label_counts(name))
+            return stream_public(row, streams.label_counts(name))
     raise NotFound(f"no stream {name!r}")
 
 
@@ -100,15 +61,15 @@ def _known(svc: Any, name: str) -> None:
 
 @router.get("/streams")
 def list_streams(
-    svc: Services,
+    streams: StreamsDB,
     who: SignedIn,
     include_archived: Annotated[bool, Query(description="list archived streams too")] = False,
 ) -> StreamsPublic:
     """Streams by name with their settings, label sets and counts (not archived ones,
     unless ``include_archived``)."""
     rows = [
-        _public(r)
-        for r in svc.repo.stream_summaries()
+        stream_public(r)
+        for r in streams.stream_summaries()
         if include_archived or r["archived_at"] is None
     ]
     return StreamsPublic(data=rows, count=len(rows))
