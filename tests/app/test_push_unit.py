@@ -20,9 +20,8 @@ import pytest
 from PIL import Image
 
 from app import push
+from app.push import PushError, PushSummary, format_summary, iter_payloads, push_dataset, transport
 from app.push import cli as push_cli
-from app.push import transport
-from app.push import PushError, PushSummary, format_summary, iter_payloads, push_dataset
 from oscl_core.exceptions import InvalidInputError, MalformedFileError
 from oscl_core.readers import iter_kitti_crops, read_rgbd_arrays
 
