@@ -27,7 +27,7 @@ from starlette.websockets import WebSocketDisconnect
 from app import security
 from app.api.bodies import JsonBounds
 from app.cli import main
-from app.db.repository import tokens_t
+from app.db.tables import tokens_t
 from app.errors import AuthError, PayloadTooLarge
 from app.services import auth as auth_module
 from app.services.auth import DEV_PASSWORD, DEV_USER, TooManyAttempts
