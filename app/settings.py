@@ -16,6 +16,8 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from oscl_core.experiment import ExperimentConfig as _PAPER  # the learners' own defaults
+
 __all__ = ["Settings", "get_settings"]
 
 
@@ -44,15 +46,18 @@ class Settings(BaseSettings):
     # paper's method; a stream keeps the learner and parameters it was created with.
     learner: Literal["active", "exemplar"] = "active"
     budget: float = Field(
-        0.1, gt=0, le=1, description="active: the share of a stream's objects to ask about"
+        _PAPER.budget,
+        gt=0,
+        le=1,
+        description="active: the share of a stream's objects to ask about",
     )
     # The clusterer (the paper's parameter names and defaults).
     kernel: Literal["icb", "cosine", "gaussian"] = "icb"
-    xi: float = Field(1e-6, ge=0)
-    sigma: float = Field(1.0, gt=0)
-    omega: int = Field(25, ge=1)
-    q: float = Field(0.9, gt=0, le=1)
-    tau: float = Field(2e-4, ge=0)
+    xi: float = Field(_PAPER.xi, ge=0)
+    sigma: float = Field(_PAPER.sigma, gt=0)
+    omega: int = Field(_PAPER.omega, ge=1)
+    q: float = Field(_PAPER.q, gt=0, le=1)
+    tau: float = Field(_PAPER.tau_omega, ge=0)  # one τ for both schedules
 
     # Features computed by the server for RGB-D crops and point clouds.
     dictionaries: Path | None = Field(None, description="HMP dictionaries .npz (default set)")

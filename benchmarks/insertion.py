@@ -36,6 +36,7 @@ from oscl_core.star import OnlineStarClustering
 from oscl_core.synthetic import stream_chunks
 
 PREGENERATE_BYTES = 1 << 30
+ACTIVE, EXEMPLAR = ActiveLearner.default_params(), ExemplarClusterer.default_params()
 
 
 def _single_threaded_blas(chunks):  # type: ignore[no-untyped-def]
@@ -136,16 +137,18 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--method", choices=("exemplar", "osc", "active"), default="exemplar")
-    p.add_argument("--budget", type=float, default=0.1, help="active: share asked about")
+    p.add_argument(
+        "--budget", type=float, default=ACTIVE["budget"], help="active: share asked about"
+    )
     p.add_argument("--n", type=int, default=5000)
     p.add_argument("--d", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--classes", type=int, default=10)
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    p.add_argument("--omega", type=int, default=25)
-    p.add_argument("--q", type=float, default=0.9)
-    p.add_argument("--theta", type=float, default=0.009)
-    p.add_argument("--xi", type=float, default=1e-6)
+    p.add_argument("--omega", type=int, default=EXEMPLAR["omega"])
+    p.add_argument("--q", type=float, default=EXEMPLAR["q"])
+    p.add_argument("--theta", type=float, default=OnlineStarClustering.default_params()["theta"])
+    p.add_argument("--xi", type=float, default=EXEMPLAR["xi"])
     p.add_argument("--no-prune", action="store_true", help="disable the exact L1 pruning")
     p.add_argument(
         "--compare-numpy",

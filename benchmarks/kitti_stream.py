@@ -54,15 +54,20 @@ class Setting:
     name: str
     origin: str
     method: str = "exemplar"
-    omega: int = 25
-    tau: float = 2e-4
-    theta: float = 0.009
+    omega: int = ExperimentConfig.omega  # the paper's defaults, as the learners have them
+    tau: float = ExperimentConfig.tau_omega
+    theta: float = ExperimentConfig.theta
 
 
 def settings(n: int) -> list[Setting]:
     return [
         Setting("paper", "paper defaults"),
-        Setting("rule", "authors' KITTI ω, τ scaled to n", omega=15, tau=2e-4 * PAPER_STREAM / n),
+        Setting(
+            "rule",
+            "authors' KITTI ω, τ scaled to n",
+            omega=15,
+            tau=ExperimentConfig.tau_omega * PAPER_STREAM / n,
+        ),
         Setting("tuned", "tuned on this stream", omega=15, tau=2e-3),
         Setting("osc-lp", "ϑ tuned on this stream", method="osc-lp", theta=0.016),
     ]

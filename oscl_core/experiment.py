@@ -56,28 +56,35 @@ __all__ = ["ExperimentConfig", "ExperimentResult", "run_experiment"]
 METHODS = ("active", "exemplar", "osc", "osc-lp")
 AnyLearner = Learner | ActiveLearner
 
+# The defaults are the learners' own (their __init__ signatures: the one place the
+# paper's values are written); the command line and the service read them from here.
+_ACTIVE = ActiveLearner.default_params()
+_EXEMPLAR = ExemplarClusterer.default_params()
+_OSC = OnlineStarClustering.default_params()
+_LP = GraphPropagation.default_params()
+
 
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Every knob of a run, with the paper's defaults (DESIGN.md names)."""
 
     method: str = "active"
-    budget: float = 0.1  # active: share of the stream asked about
-    k: int = 3  # active: answered neighbours voting on a label
-    uncertainty: float = 0.0  # active: share of the budget spent between two labels
-    kernel: str = "icb"
-    xi: float = 1e-6
-    sigma: float = 1.0
-    omega: int = 25
-    q: float = 0.9
-    tau_omega: float = 2e-4
-    tau_q: float = 2e-4
-    selection: str = "ratio"
-    theta: float = 0.009
-    alpha: float = 0.001
-    epsilon: float = 0.7
-    lp_graph: str = "threshold"
-    dtype: str = "float32"
+    budget: float = _ACTIVE["budget"]  # active: share of the stream asked about
+    k: int = _ACTIVE["k"]  # active: answered neighbours voting on a label
+    uncertainty: float = _ACTIVE["uncertainty"]  # active: share of the budget between two labels
+    kernel: str = _EXEMPLAR["kernel"]
+    xi: float = _EXEMPLAR["xi"]
+    sigma: float = _EXEMPLAR["sigma"]
+    omega: int = _EXEMPLAR["omega"]
+    q: float = _EXEMPLAR["q"]
+    tau_omega: float = _EXEMPLAR["tau_omega"]
+    tau_q: float = _EXEMPLAR["tau_q"]
+    selection: str = _EXEMPLAR["selection"]
+    theta: float = _OSC["theta"]
+    alpha: float = _LP["alpha"]
+    epsilon: float = _LP["epsilon"]
+    lp_graph: str = _LP["graph"]
+    dtype: str = _EXEMPLAR["dtype"]
     shuffle: bool = False
     seed: int = 0
     every: int = 0  # 0: 50 for streams up to 5,000, else 200 (the paper's RGB-D logging)

@@ -10,29 +10,33 @@ from .common import _add_dictionaries, _add_resolution, _dictionaries, _open_fol
 
 
 def _add_method_params(p: argparse.ArgumentParser) -> None:
+    from oscl_core.experiment import ExperimentConfig as paper  # the learners' defaults
+
     g = p.add_argument_group("method parameters (paper's names and defaults)")
     g.add_argument("--kernel", choices=("icb", "cosine", "gaussian"), default="icb")
-    g.add_argument("--xi", type=float, default=1e-6, help="ICB constant ξ of Eq. 4 (C++: 0)")
-    g.add_argument("--sigma", type=float, default=1.0, help="Gaussian σ of Eq. 3")
-    g.add_argument("--omega", type=int, default=25, help="ω_min, minimal average cluster size")
-    g.add_argument("--q", type=float, default=0.9, help="nearest-center ratio q (Eq. 10)")
+    g.add_argument("--xi", type=float, default=paper.xi, help="ICB constant ξ of Eq. 4 (C++: 0)")
+    g.add_argument("--sigma", type=float, default=paper.sigma, help="Gaussian σ of Eq. 3")
+    g.add_argument(
+        "--omega", type=int, default=paper.omega, help="ω_min, minimal average cluster size"
+    )
+    g.add_argument("--q", type=float, default=paper.q, help="nearest-center ratio q (Eq. 10)")
     g.add_argument(
         "--tau",
         type=float,
         default=None,
         help="damping τ for both schedules (sets --tau-omega and --tau-q)",
     )
-    g.add_argument("--tau-omega", type=float, default=2e-4, help="τ of Eq. 9")
-    g.add_argument("--tau-q", type=float, default=2e-4, help="τ of Eq. 10")
+    g.add_argument("--tau-omega", type=float, default=paper.tau_omega, help="τ of Eq. 9")
+    g.add_argument("--tau-q", type=float, default=paper.tau_q, help="τ of Eq. 10")
     g.add_argument(
         "--selection",
         choices=("ratio", "fraction"),
         default="ratio",
         help="reading of q: the code's similarity ratio or the paper's fraction",
     )
-    g.add_argument("--theta", type=float, default=0.009, help="OSC similarity threshold ϑ")
-    g.add_argument("--alpha", type=float, default=0.001, help="label propagation α")
-    g.add_argument("--epsilon", type=float, default=0.7, help="label propagation ε")
+    g.add_argument("--theta", type=float, default=paper.theta, help="OSC similarity threshold ϑ")
+    g.add_argument("--alpha", type=float, default=paper.alpha, help="label propagation α")
+    g.add_argument("--epsilon", type=float, default=paper.epsilon, help="label propagation ε")
     g.add_argument(
         "--lp-graph",
         choices=("threshold", "star"),
@@ -136,6 +140,8 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
 
 def add_commands(sub: Any) -> None:
     """Add ``experiment`` and ``similarity`` to the ``oscl`` subcommands."""
+    from oscl_core.experiment import ExperimentConfig  # the learners' defaults
+
     p = sub.add_parser(
         "experiment",
         help="stream a labelled dataset through a method",
@@ -159,10 +165,15 @@ def add_commands(sub: Any) -> None:
     p.add_argument(
         "--budget",
         type=float,
-        default=0.1,
+        default=ExperimentConfig.budget,
         help="active: the share of the stream to ask about (0 < b <= 1)",
     )
-    p.add_argument("--k", type=int, default=3, help="active: answers whose vote is the confidence")
+    p.add_argument(
+        "--k",
+        type=int,
+        default=ExperimentConfig.k,
+        help="active: answers whose vote is the confidence",
+    )
     p.add_argument(
         "--uncertainty",
         type=float,
