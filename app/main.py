@@ -1,8 +1,10 @@
 """The FastAPI application: ``create_app(settings)`` builds it; the lifespan owns its state.
 
-Start-up migrates the database (Alembic), loads every stream's graph from it
-(no insertion is re-run), and starts the single writer. Shutdown lets the writer
-finish what was queued.
+Start-up migrates the database (Alembic), builds the long-lived state once (the
+writer's repository, the store's reads and the accounts, the auth service, the push
+hub, the feature service, the picture cache and the timelines: ``app.state.oscl``,
+:class:`~app.api.deps.ServiceState`), loads every stream's graph (no insertion is
+re-run) and starts the single writer. Shutdown lets the writer finish what was queued.
 """
 
 from __future__ import annotations

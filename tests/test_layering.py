@@ -3,15 +3,24 @@
 ``oscl_core`` never imports the web stack, a database, the app package or the
 environment. In ``app``, the store (``app.db``) and the services (``app.services``)
 sit below the command line, the HTTP layer, the pages and the app factory, and never
-import them (the store not the services either) — lazy imports inside functions
-included, since they close an import loop just the same.
+import them (the store not the services either). The pages (``app.web``) read
+through the store and the services, never through the API's route modules; the API
+uses the web layer's pictures and timelines but not the pages, which sit beside it
+under the app factory. Only the command line itself imports ``app.cli``, and only the
+command line imports the app factory (``app.main``). Lazy imports inside functions
+count, since they close an import loop just the same.
+
+Each rule is also fed a synthetic module that breaks it, so a rule that can no
+longer fail (a typo in a module name, a folder that moved) fails here instead.
 """
 
 from __future__ import annotations
 
 import ast
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,19 +37,29 @@ CORE_FORBIDDEN = {
     "os",
 }
 ABOVE_THE_SERVICES = {"app.cli", "app.api", "app.web", "app.main"}
+# folder → the modules nothing under it may import.
 APP_FORBIDDEN = {
     "app/services": ABOVE_THE_SERVICES,
     "app/db": ABOVE_THE_SERVICES | {"app.services"},
+    "app/web": {"app.api.routes", "app.cli", "app.main"},
+    "app/api": {"app.web.pages", "app.cli", "app.main"},
+}
+# module → the only folders of ``app`` whose files may import it.
+ONLY_FROM = {
+    "app.cli": {"app/cli"},
+    "app.main": {"app/cli"},
 }
 
 
-def imported_modules(path: Path) -> Iterator[str]:
-    """The absolute names ``path`` imports, relative imports resolved, anywhere in the file.
+def imported_modules(path: Path, source: str | None = None) -> Iterator[str]:
+    """The absolute names ``path`` imports, relative imports resolved, anywhere in the file
+    (``source``: its text, read from the file if not given).
 
     ``from a import b`` gives both ``a`` and ``a.b`` (``b`` may be a module).
     """
     package = path.relative_to(ROOT).with_suffix("").parts[:-1]
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    text = path.read_text() if source is None else source
+    for node in ast.walk(ast.parse(text, filename=str(path))):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -73,12 +92,61 @@ def test_core_imports_only_the_numeric_stack() -> None:
     assert offenders == []
 
 
-def test_store_and_services_do_not_import_the_layers_above() -> None:
-    offenders = [
-        f"{path.relative_to(ROOT)}: {name}"
-        for folder, forbidden in APP_FORBIDDEN.items()
-        for path in sorted((ROOT / folder).rglob("*.py"))
-        for name in imported_modules(path)
-        if _is_in(name, forbidden)
-    ]
-    assert offenders == []
+def _sources(folder: str) -> Iterator[tuple[Path, str | None]]:
+    return ((path, None) for path in sorted((ROOT / folder).rglob("*.py")))
+
+
+def forbidden_imports(files: Iterable[tuple[Path, str | None]]) -> list[str]:
+    """``path: module`` for each import in ``files`` that a rule above forbids."""
+    offenders = []
+    for path, source in files:
+        rel = path.relative_to(ROOT).as_posix()
+        for name in imported_modules(path, source):
+            for folder, forbidden in APP_FORBIDDEN.items():
+                if rel.startswith(f"{folder}/") and _is_in(name, forbidden):
+                    offenders.append(f"{rel}: {name}")
+            for module, allowed in ONLY_FROM.items():
+                inside = any(rel.startswith(f"{a}/") for a in allowed)
+                if _is_in(name, {module}) and not inside:
+                    offenders.append(f"{rel}: {name}")
+    return sorted(set(offenders))
+
+
+def test_the_app_layers_do_not_import_the_layers_above() -> None:
+    assert forbidden_imports(_sources("app")) == []
+
+
+@pytest.mark.parametrize(
+    ("where", "source", "offence"),
+    [
+        ("app/db/x.py", "from ..services import writer", "app.services"),
+        ("app/db/x.py", "def f():\n    from app.api import deps", "app.api"),
+        ("app/services/x.py", "from ..cli import main", "app.cli"),
+        ("app/services/x.py", "import app.web.pages", "app.web"),
+        ("app/web/x.py", "from ..api.routes.objects import router", "app.api.routes"),
+        ("app/web/x.py", "from ..api.routes import objects", "app.api.routes"),
+        ("app/api/x.py", "from ..web.pages import router", "app.web.pages"),
+        ("app/api/routes/x.py", "from ...web import pages", "app.web.pages"),
+        ("app/transfer.py", "from app.cli.common import _service_settings", "app.cli"),
+        ("app/push/x.py", "from ..main import create_app", "app.main"),
+    ],
+)
+def test_each_rule_catches_a_module_that_breaks_it(where: str, source: str, offence: str) -> None:
+    found = forbidden_imports([(ROOT / where, source)])
+    assert found
+    assert all(f.startswith(f"{where}: {offence}") for f in found), found
+
+
+@pytest.mark.parametrize(
+    ("where", "source"),
+    [
+        ("app/web/x.py", "from ..api.deps import get_services"),
+        ("app/web/x.py", "from ..api.public import object_views"),
+        ("app/api/x.py", "from ..web.pictures import Pictures"),
+        ("app/cli/x.py", "from app.main import create_app"),
+        ("app/cli/x.py", "from .common import _service_settings"),
+        ("app/push/x.py", "from .cli import run_push"),  # app.push.cli, not app.cli
+    ],
+)
+def test_what_the_rules_allow(where: str, source: str) -> None:
+    assert forbidden_imports([(ROOT / where, source)]) == []

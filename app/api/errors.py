@@ -1,4 +1,4 @@
-"""The one place where errors become HTTP status codes (STYLE 8).
+"""The one place where errors become HTTP status codes.
 
 A database error that escapes a route (the store unreachable, a sign-in on a
 read-only database) is a 503 naming the fault, logged once a minute per kind of
