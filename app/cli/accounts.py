@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from .common import _add_data_dir, _service_settings
+from .common import add_data_dir_argument, service_settings
 
 
 def _auth_service(args: argparse.Namespace) -> Any:
@@ -14,7 +14,7 @@ def _auth_service(args: argparse.Namespace) -> Any:
     from app.db.engine import make_engine, migrate
     from app.services.auth import AuthService
 
-    settings = _service_settings(args)
+    settings = service_settings(args)
     engine = make_engine(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
     migrate(engine)
     return AuthService(Accounts(engine), settings)
@@ -108,10 +108,10 @@ def add_commands(sub: Any) -> None:
     p.add_argument("name")
     p.add_argument("--role", choices=("admin", "supervisor"), default="supervisor")
     p.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.set_defaults(func=_cmd_users_add)
     p = users.add_parser("list", help="list accounts")
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.set_defaults(func=_cmd_users_list)
     for action, what in (
         ("disable", "disable an account and sign it out everywhere"),
@@ -119,7 +119,7 @@ def add_commands(sub: Any) -> None:
     ):
         p = users.add_parser(action, help=what)
         p.add_argument("name")
-        _add_data_dir(p)
+        add_data_dir_argument(p)
         p.set_defaults(func=_cmd_users_set_disabled)
 
     keys = sub.add_parser("keys", help="robot API keys").add_subparsers(
@@ -127,12 +127,12 @@ def add_commands(sub: Any) -> None:
     )
     p = keys.add_parser("add", help="create a robot key (printed once)")
     p.add_argument("name")
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.set_defaults(func=_cmd_keys_add)
     p = keys.add_parser("list", help="list robot keys")
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.set_defaults(func=_cmd_keys_list)
     p = keys.add_parser("revoke", help="revoke a robot key")
     p.add_argument("id", type=int)
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.set_defaults(func=_cmd_keys_revoke)

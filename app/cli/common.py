@@ -9,8 +9,18 @@ from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import Any
 
+__all__ = [
+    "add_data_dir_argument",
+    "add_dictionaries_argument",
+    "add_resolution_argument",
+    "open_dataset_folder",
+    "progress_bar",
+    "resolve_dictionaries",
+    "service_settings",
+]
 
-def _progress(
+
+def progress_bar(
     total: int, enabled: bool, desc: str
 ) -> tuple[AbstractContextManager[Any], Callable[[int], None] | None]:
     """A tqdm bar on a terminal (stderr), nothing otherwise."""
@@ -28,7 +38,7 @@ def _progress(
     return bar, update
 
 
-def _open_folder(path: str) -> Any:
+def open_dataset_folder(path: str) -> Any:
     """The dataset folder, each file it leaves out said on stderr (an RGB crop without depth)."""
     from oscl_core.extraction import open_folder
 
@@ -38,7 +48,7 @@ def _open_folder(path: str) -> Any:
     return folder
 
 
-def _dictionaries(args: argparse.Namespace) -> Any:
+def resolve_dictionaries(args: argparse.Namespace) -> Any:
     """``--dictionaries``, or the default set cached in the settings' ``cache_dir``."""
     from app.services.dictionaries import load_dictionaries
     from app.settings import Settings
@@ -51,7 +61,7 @@ def _dictionaries(args: argparse.Namespace) -> Any:
     )
 
 
-def _add_dictionaries(p: argparse.ArgumentParser) -> None:
+def add_dictionaries_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--dictionaries",
         help="HMP dictionaries (.npz from learn-dictionaries) for a dataset folder; "
@@ -59,7 +69,7 @@ def _add_dictionaries(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_resolution(p: argparse.ArgumentParser) -> None:
+def add_resolution_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resolution",
         type=float,
@@ -68,7 +78,7 @@ def _add_resolution(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_data_dir(p: argparse.ArgumentParser) -> None:
+def add_data_dir_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--data-dir",
         help="folder of the SQLite store (default ./oscl-data, or $OSCL_DATA_DIR; "
@@ -76,7 +86,7 @@ def _add_data_dir(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _service_settings(args: argparse.Namespace, **extra: Any) -> Any:
+def service_settings(args: argparse.Namespace, **extra: Any) -> Any:
     """Settings from the environment (``OSCL_*``), with the command line's --data-dir on top."""
     from app.settings import Settings
 

@@ -6,15 +6,21 @@ import argparse
 import sys
 from typing import Any
 
-from .common import _add_dictionaries, _add_resolution, _dictionaries, _open_folder, _progress
+from .common import (
+    add_dictionaries_argument,
+    add_resolution_argument,
+    open_dataset_folder,
+    progress_bar,
+    resolve_dictionaries,
+)
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
     from oscl_core.extraction import compute_features
 
-    folder = _open_folder(args.data)
-    dictionaries = _dictionaries(args)
-    bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
+    folder = open_dataset_folder(args.data)
+    dictionaries = resolve_dictionaries(args)
+    bar, update = progress_bar(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
         compute_features(
             folder,
@@ -46,7 +52,7 @@ def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
     if not args.data:
         print("oscl: error: give --data FOLDER (or --default-set)", file=sys.stderr)
         return 2
-    folder = _open_folder(args.data)
+    folder = open_dataset_folder(args.data)
     limit = args.max_objects or len(folder)
 
     def passes() -> Any:
@@ -91,9 +97,9 @@ def add_commands(sub: Any) -> None:
     )
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--out", required=True, help="output .npz")
-    _add_dictionaries(p)
+    add_dictionaries_argument(p)
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    _add_resolution(p)
+    add_resolution_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_features)
 
@@ -128,7 +134,7 @@ def add_commands(sub: Any) -> None:
         "--layer2-per-image", type=int, default=50, help="layer-2 patches sampled per object"
     )
     p.add_argument("--max-objects", type=int, default=0, help="use at most N objects (0: all)")
-    _add_resolution(p)
+    add_resolution_argument(p)
     p.add_argument(
         "--atoms",
         type=int,

@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from .common import _add_dictionaries, _add_resolution, _dictionaries, _open_folder, _progress
+from .common import (
+    add_dictionaries_argument,
+    add_resolution_argument,
+    open_dataset_folder,
+    progress_bar,
+    resolve_dictionaries,
+)
 
 
 def _add_method_params(p: argparse.ArgumentParser) -> None:
@@ -51,11 +57,11 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
         return str(args.data)
     from oscl_core.extraction import compute_features
 
-    folder = _open_folder(args.data)
+    folder = open_dataset_folder(args.data)
     out.mkdir(parents=True, exist_ok=True)
     target = out / "features.npz"
-    dictionaries = _dictionaries(args)
-    bar, update = _progress(len(folder), not args.quiet, f"features ({folder.kind})")
+    dictionaries = resolve_dictionaries(args)
+    bar, update = progress_bar(len(folder), not args.quiet, f"features ({folder.kind})")
     with bar:
         compute_features(
             folder, dictionaries, target, resolution_deg=args.resolution, progress=update
@@ -96,7 +102,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     )
     data = load_dataset(_features_path(args, Path(args.out)), dtype=args.dtype)
     total = min(len(data), args.limit) if args.limit else len(data)
-    bar, update = _progress(total, not args.quiet, args.method)
+    bar, update = progress_bar(total, not args.quiet, args.method)
     with bar:
         result = run_experiment(data, config, progress=update)
     write_experiment(result, args.out, plots=not args.no_plots)
@@ -154,8 +160,8 @@ def add_commands(sub: Any) -> None:
         help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
         "features are computed first, into OUT/features.npz)",
     )
-    _add_dictionaries(p)
-    _add_resolution(p)
+    add_dictionaries_argument(p)
+    add_resolution_argument(p)
     p.add_argument(
         "--method",
         choices=("active", "exemplar", "osc", "osc-lp"),  # oscl_core.experiment.METHODS
@@ -214,8 +220,8 @@ def add_commands(sub: Any) -> None:
         help=".npz with X (n × d) and y (n labels), or a dataset folder (its "
         "features are computed first, into OUT/features.npz)",
     )
-    _add_dictionaries(p)
-    _add_resolution(p)
+    add_dictionaries_argument(p)
+    add_resolution_argument(p)
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--sample", type=int, default=2000, help="number of sampled objects")
     p.add_argument("--seed", type=int, default=0)

@@ -7,7 +7,7 @@ import errno
 import sys
 from typing import Any
 
-from .common import _add_data_dir, _service_settings
+from .common import add_data_dir_argument, service_settings
 
 
 def _listen(host: str, port: int) -> Any:
@@ -45,7 +45,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     extra: dict[str, Any] = {}
     if args.dev:
         extra["dev"] = True
-    settings = _service_settings(args, **extra)
+    settings = service_settings(args, **extra)
     # A store that another oscl serve owns, or that cannot take writes (full, read-only,
     # unreachable), stops the start-up here with one line naming the cause, not with a
     # traceback from the lifespan. The ownership is held until the process exits.
@@ -112,7 +112,7 @@ def add_commands(sub: Any) -> None:
     )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    _add_data_dir(p)
+    add_data_dir_argument(p)
     p.add_argument(
         "--dev",
         action="store_true",

@@ -21,8 +21,8 @@ import httpx
 
 from oscl_core.exceptions import InvalidInputError
 
-from .payloads import _batches, _open, _with_fields
-from .transport import _Sender
+from .payloads import open_dataset, to_requests, with_fields
+from .transport import Sender
 
 __all__ = ["MAX_BATCH", "PushSummary", "format_summary", "push_dataset"]
 
@@ -211,7 +211,7 @@ def push_dataset(
         raise InvalidInputError("an API key is needed (--api-key or $OSCL_API_KEY)")
     base = _base_url(url)
     t0 = time.perf_counter()
-    kind, total, items = _open(Path(path), limit, notice)
+    kind, total, items = open_dataset(Path(path), limit, notice)
     centers = queries = labelled = requests = 0
     client = httpx.Client(
         base_url=base,
@@ -220,8 +220,8 @@ def push_dataset(
         transport=transport,
     )
     bar = _bar(total, kind, progress)
-    sender = _Sender(client, base, sleep, notice)
-    batches = _prefetch(_batches(_with_fields(items, stream), batch), _PREFETCH)
+    sender = Sender(client, base, sleep, notice)
+    batches = _prefetch(to_requests(with_fields(items, stream), batch), _PREFETCH)
     try:
         for request in batches:
             for ack in sender.post(request):

@@ -27,7 +27,7 @@ __all__ = ["iter_payloads"]
 
 
 @dataclass(frozen=True)
-class _Item:
+class Item:
     """One object ready to post: its stream index, its ``source_ref`` and its payload."""
 
     index: int
@@ -141,18 +141,22 @@ def iter_payloads(
         lacks); a malformed crop raises :class:`MalformedFileError` when the
         iterator reaches it.
     """
-    kind, total, items = _open(Path(path), limit)
+    kind, total, items = open_dataset(Path(path), limit)
 
     def payloads() -> Iterator[dict[str, Any]]:
-        for item in _with_fields(items, stream):
+        for item in with_fields(items, stream):
             yield item.payload
 
     return kind, total, payloads()
 
 
-def _open(
+def open_dataset(
     path: Path, limit: int | None, notice: Callable[[str], None] | None = None
 ) -> tuple[str, int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
+    """``(kind, total, items)`` of the dataset at ``path``, each item ``(ref, truth, payload)``.
+
+    ``notice`` is told of each file a folder leaves out.
+    """
     if limit is not None and limit < 1:
         raise InvalidInputError(f"limit must be at least 1, got {limit}")
     if path.is_dir():
@@ -177,29 +181,30 @@ def _take(it: Iterator[Any], n: int) -> Iterator[Any]:
             return
 
 
-def _with_fields(
+def with_fields(
     items: Iterator[tuple[str | None, str, dict[str, Any]]], stream: str
-) -> Iterator[_Item]:
+) -> Iterator[Item]:
+    """The items numbered in stream order, their payloads given ``stream`` and ``ground_truth``."""
     for index, (ref, truth, payload) in enumerate(items):
         payload["stream"] = stream
         payload["ground_truth"] = truth
         if ref is not None:
             payload["source_ref"] = ref
-        yield _Item(index, ref, payload)
+        yield Item(index, ref, payload)
 
 
 @dataclass(frozen=True)
-class _Request:
+class Request:
     """One request: its objects, its route and its JSON body."""
 
-    items: list[_Item]
+    items: list[Item]
     route: str
     body: bytes
 
 
-def _batches(items: Iterator[_Item], size: int) -> Iterator[_Request]:
+def to_requests(items: Iterator[Item], size: int) -> Iterator[Request]:
     """Requests of ``size`` objects each, serialised here (ahead of the sender)."""
-    group: list[_Item] = []
+    group: list[Item] = []
     for item in items:
         group.append(item)
         if len(group) == size:
@@ -209,10 +214,10 @@ def _batches(items: Iterator[_Item], size: int) -> Iterator[_Request]:
         yield _request(group, size)
 
 
-def _request(group: list[_Item], size: int) -> _Request:
+def _request(group: list[Item], size: int) -> Request:
     doc: Any
     if size == 1:
         route, doc = "/api/v1/objects", group[0].payload
     else:
         route, doc = "/api/v1/objects/batch", {"objects": [i.payload for i in group]}
-    return _Request(group, route, json.dumps(doc, separators=(",", ":"), allow_nan=False).encode())
+    return Request(group, route, json.dumps(doc, separators=(",", ":"), allow_nan=False).encode())

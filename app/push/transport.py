@@ -17,7 +17,7 @@ from typing import Any
 
 import httpx
 
-from .payloads import _Item, _Request
+from .payloads import Item, Request
 
 __all__ = ["PushError"]
 
@@ -95,12 +95,12 @@ def _bad_index(detail: Any, size: int) -> int | None:
     return None
 
 
-def _describe(item: _Item) -> str:
+def _describe(item: Item) -> str:
     ref = f" (source_ref {item.ref!r})" if item.ref is not None else ""
     return f"object {item.index}{ref}"
 
 
-class _Sender:
+class Sender:
     """Posts batches in order, retrying what is safe to retry."""
 
     def __init__(
@@ -118,7 +118,7 @@ class _Sender:
         self.retries = 0
         self.waited_s = 0.0  # backoff slept for the request in flight
 
-    def post(self, request: _Request) -> list[dict[str, Any]]:
+    def post(self, request: Request) -> list[dict[str, Any]]:
         group = request.items
         single = request.route == "/api/v1/objects"
         self.waited_s = 0.0
@@ -170,7 +170,7 @@ class _Sender:
         self.sleep(delay)
 
     def _accept(
-        self, response: httpx.Response, group: list[_Item], single: bool
+        self, response: httpx.Response, group: list[Item], single: bool
     ) -> list[dict[str, Any]]:
         status = response.status_code
         if status == 201 or status == 200:
@@ -190,7 +190,7 @@ class _Sender:
             return [d if isinstance(d, dict) else {} for d in data]
         raise self._refusal(response, group)
 
-    def _refusal(self, response: httpx.Response, group: list[_Item]) -> PushError:
+    def _refusal(self, response: httpx.Response, group: list[Item]) -> PushError:
         status = response.status_code
         detail = _detail(response)
         text = _detail_text(detail)
