@@ -57,7 +57,10 @@ def test_converging_run_does_not_warn() -> None:
     W = affinity_from_edges(2, np.array([0]), np.array([1]), np.array([1.0]))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        LabelPropagation().fit(W, np.array([0]), np.array([0]))
+        lp = LabelPropagation()
+        lp.fit(W, np.array([0]), np.array([0]))
+    assert lp.converged_
+    assert 1 <= lp.n_iter_ < lp.max_iter
 
 
 def test_affinity_is_symmetric_without_diagonal_and_caps_infinite_weights() -> None:
