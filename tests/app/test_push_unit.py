@@ -7,6 +7,7 @@ handler plays the server's side of the HTTP contract, so no server runs here.
 from __future__ import annotations
 
 import argparse
+import ast
 import base64
 import json
 import socket
@@ -524,3 +525,46 @@ def test_format_summary_reads_well() -> None:
     assert "40 centers, 41 label queries, 500 labelled at acknowledgement (87.4%)" in text
     assert s.objects_per_s == 143.0
     assert PushSummary("features", "s", 0, 0, 0, 0, 0, 0, 0.0).objects_per_s == 0.0
+
+
+# --------------------------------------------------------------------------- layering
+
+SERVER_SIDE = (
+    "app.services",
+    "app.db",
+    "app.api",
+    "app.web",
+    "app.main",
+    "app.cli",
+    "fastapi",
+    "starlette",
+    "uvicorn",
+    "sqlalchemy",
+    "alembic",
+    "jinja2",
+)
+
+
+def _imports(path: Path, package: str) -> list[str]:
+    names = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names.append(package if node.level else (node.module or ""))
+    return names
+
+
+def test_the_clients_import_nothing_of_the_server() -> None:
+    # A robot runs `oscl push` (and an operator `oscl export`) without the service: the
+    # clients need the engine's readers, httpx, numpy and Pillow, not the server's stack.
+    client = Path(push.__file__).parent
+    files = [*sorted(client.glob("*.py")), client.parent / "transfer.py"]
+    offenders = [
+        f"{path.name}: {name}"
+        for path in files
+        for name in _imports(path, "app.push")
+        if any(name == m or name.startswith(f"{m}.") for m in SERVER_SIDE)
+    ]
+    assert len(files) >= 5
+    assert offenders == []
