@@ -8,6 +8,8 @@ from typing import Any
 
 from .common import add_data_dir_argument, service_settings
 
+__all__ = ["add_commands"]
+
 
 def _auth_service(args: argparse.Namespace) -> Any:
     from app.db.accounts import Accounts

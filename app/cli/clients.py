@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
+__all__ = ["add_commands"]
+
 
 def add_commands(sub: Any) -> None:
     """Add ``push``, ``export`` and ``import`` to the ``oscl`` subcommands."""

@@ -14,6 +14,8 @@ from .common import (
     resolve_dictionaries,
 )
 
+__all__ = ["add_commands"]
+
 
 def _cmd_features(args: argparse.Namespace) -> int:
     from oscl_core.extraction import compute_features

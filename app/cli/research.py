@@ -14,6 +14,8 @@ from .common import (
     resolve_dictionaries,
 )
 
+__all__ = ["add_commands"]
+
 
 def _add_method_params(p: argparse.ArgumentParser) -> None:
     from oscl_core.experiment import ExperimentConfig as paper  # the learners' defaults

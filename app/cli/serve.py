@@ -9,6 +9,8 @@ from typing import Any
 
 from .common import add_data_dir_argument, service_settings
 
+__all__ = ["add_commands"]
+
 
 def _listen(host: str, port: int) -> Any:
     """A socket bound to ``host:port`` (uvicorn listens on it), or None after one error line.

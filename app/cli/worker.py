@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+__all__ = ["add_commands"]
+
 
 def add_commands(sub: Any) -> None:
     """Add ``worker`` to the ``oscl`` subcommands (the command itself is :mod:`app.worker`)."""
