@@ -1,0 +1,169 @@
+"""The writer's commands: one frozen record per kind, applied in submission order.
+
+A route calls a :class:`~app.services.writer.Writer` method, which queues one of
+these; the writer thread applies it (:mod:`app.services.apply`) and resolves its
+future once the group commit that holds it is stored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .labelset import LabelSet
+
+__all__ = [
+    "Answer",
+    "Claim",
+    "Command",
+    "Configure",
+    "ImportLabels",
+    "Insert",
+    "LabelMany",
+    "Lease",
+    "NewObject",
+    "Queued",
+    "Release",
+    "RenameLabel",
+    "SetLabel",
+]
+
+
+@dataclass
+class NewObject:
+    """One object to insert; ``vector`` may still be computing in a worker process."""
+
+    stream: str
+    vector: NDArray[Any] | Future[NDArray[np.float32]]
+    kind: str = "features"
+    source_ref: str | None = None
+    ground_truth: str | None = None
+    media: Sequence[tuple[str, str, bytes]] = ()  # (name, content type, bytes)
+
+
+@dataclass(frozen=True)
+class _Base:
+    # What a refusal by the database names ("the database refused the objects: …").
+    what: ClassVar[str] = "the request"
+
+    def streams(self) -> set[str]:
+        """The streams this command names (besides those its changes touch)."""
+        stream = getattr(self, "stream", None)
+        return set() if stream is None else {stream}
+
+
+@dataclass(frozen=True)
+class Insert(_Base):
+    """Insert objects in order, all or none."""
+
+    objects: tuple[NewObject, ...]
+    what: ClassVar[str] = "the objects"
+
+    def streams(self) -> set[str]:
+        return {o.stream for o in self.objects}
+
+
+@dataclass(frozen=True)
+class Answer(_Base):
+    query_id: int
+    label: str
+    user_id: int | None
+    what: ClassVar[str] = "the answer"
+
+
+@dataclass(frozen=True)
+class SetLabel(_Base):
+    """A human label for any object, or None to withdraw it (undo)."""
+
+    object_id: int
+    label: str | None
+    user_id: int | None
+    what: ClassVar[str] = "the label"
+
+
+@dataclass(frozen=True)
+class LabelMany(_Base):
+    """Human labels for several objects, all or none (split a cluster)."""
+
+    labels: tuple[tuple[int, str], ...]
+    user_id: int | None
+
+
+@dataclass(frozen=True)
+class ImportLabels(_Base):
+    """``(object id, label, "human" | "suggestion")`` rows, all or none."""
+
+    items: tuple[tuple[int, str, str], ...]
+    user_id: int | None
+
+
+@dataclass(frozen=True)
+class Claim(_Base):
+    """Lease the best free query (of one stream, or of any not archived) to a supervisor."""
+
+    stream: str | None
+    user_id: int
+    skip: frozenset[int] = frozenset()
+    what: ClassVar[str] = "the lease"
+
+
+@dataclass(frozen=True)
+class Lease(_Base):
+    query_id: int
+    user_id: int
+    what: ClassVar[str] = "the lease"
+
+
+@dataclass(frozen=True)
+class Release(_Base):
+    query_id: int
+    user_id: int
+    what: ClassVar[str] = "the lease"
+
+
+@dataclass(frozen=True)
+class Configure(_Base):
+    """Create a stream with its learner, budget and label set, or change those of one."""
+
+    stream: str
+    learner: str | None = None
+    budget: float | None = None
+    labels: LabelSet | None = None
+    archived: bool | None = None
+    what: ClassVar[str] = "the stream's settings"
+
+
+@dataclass(frozen=True)
+class RenameLabel(_Base):
+    stream: str
+    old: str
+    new: str
+    merge: bool
+    user_id: int | None
+
+
+Command = (
+    Insert
+    | Answer
+    | SetLabel
+    | LabelMany
+    | ImportLabels
+    | Claim
+    | Lease
+    | Release
+    | Configure
+    | RenameLabel
+)
+
+
+@dataclass
+class Queued:
+    """A command on the writer's queue, with the future its caller waits on."""
+
+    command: Command
+    future: Future[Any] = field(default_factory=Future)
