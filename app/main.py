@@ -39,7 +39,7 @@ from .services.notifier import Hub
 from .services.remote import RemoteFeatureService
 from .services.writer import Writer
 from .settings import Settings, get_settings
-from .web import STATIC, pages
+from .web import STATIC, pages, signin
 from .web.headers import SecurityHeaders
 from .web.pictures import Pictures
 from .web.timeline import Timelines
@@ -169,7 +169,7 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
     )
     install_docs(app)
     install_error_handlers(app)
-    for router in (*ROUTERS, pages.router):
+    for router in (*ROUTERS, signin.router, pages.router):
         app.include_router(router)
     # check_dir=False: a deployment without the UI's assets still serves the API.
     app.mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static")

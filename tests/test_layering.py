@@ -42,7 +42,7 @@ APP_FORBIDDEN = {
     "app/services": ABOVE_THE_SERVICES,
     "app/db": ABOVE_THE_SERVICES | {"app.services"},
     "app/web": {"app.api.routes", "app.cli", "app.main"},
-    "app/api": {"app.web.pages", "app.cli", "app.main"},
+    "app/api": {"app.web.pages", "app.web.signin", "app.web.shell", "app.cli", "app.main"},
 }
 # module → the only folders of ``app`` whose files may import it.
 ONLY_FROM = {

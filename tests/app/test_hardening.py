@@ -151,7 +151,7 @@ def test_no_route_has_fastapi_parse_a_json_body() -> None:
         queries,
         stats,
     )
-    from app.web import pages
+    from app.web import pages, signin
 
     def bodies(d: Dependant) -> list[Any]:
         return [*d.body_params, *(b for sub in d.dependencies for b in bodies(sub))]
@@ -168,6 +168,7 @@ def test_no_route_has_fastapi_parse_a_json_body() -> None:
         pictures,
         queries,
         stats,
+        signin,
         pages,
     ):
         for r in module.router.routes:
