@@ -194,18 +194,20 @@ def test_predict_reads_only_and_refuses_what_insert_refuses(learner_factory, str
 def test_predict_is_the_label_the_insertion_gives(learner_factory, stream) -> None:
     X, y = stream
     lr = learner_factory()
-    if isinstance(lr, Learner) and not lr.propagation.incremental:
-        pytest.skip(
-            "graph propagation re-runs over the new graph: predict is its one-step estimate"
-        )
+    graph = isinstance(lr, Learner) and not lr.propagation.incremental
+    if graph:
+        # Between two runs of graph propagation a new vertex's label is the one Eq. (6)
+        # step from its neighbours' last scores that predict gives (refresh_every=1 would
+        # re-run it over the new graph at every read).
+        lr = Learner(lr.clusterer, GraphPropagation(refresh_every=10**6))
     fill(lr, X[:80], y[:80])
     compared = 0
     for x in X[80:]:
         predicted, center = lr.predict(x), lr.clusterer.predict(x)
         ins = lr.insert(x)
         # Center copy: a vertex that joins the center predicted gets that center's label;
-        # the active learner's label never depends on the clusterer.
-        if isinstance(lr, ActiveLearner) or (ins.event.center == center != ins.vertex):
+        # the active learner's label and graph propagation's never depend on the center.
+        if isinstance(lr, ActiveLearner) or graph or (ins.event.center == center != ins.vertex):
             assert ins.label == predicted, ins.vertex
             compared += 1
     assert compared >= 10
