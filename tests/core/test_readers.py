@@ -551,3 +551,16 @@ def test_iter_rgbd_dataset_walks_classes_in_sorted_order(tmp_path: Path) -> None
     assert all(c.mask is None and c.loc is None for c in rest)
     with pytest.raises(MalformedFileError, match="no such folder"):
         iter_rgbd_dataset(tmp_path / "nothing")
+
+
+def test_the_package_exports_every_format_module_s_readers() -> None:
+    import importlib
+
+    import oscl_core.readers as readers
+
+    modules = ("velodyne", "tracklets", "crops", "kitti_object", "rgbd")
+    names = [n for m in modules for n in importlib.import_module(f"oscl_core.readers.{m}").__all__]
+    assert sorted(names) == sorted(readers.__all__)
+    assert len(set(names)) == len(names)  # each reader lives in one module
+    for name in names:
+        assert getattr(readers, name).__module__.startswith("oscl_core.readers."), name
