@@ -12,7 +12,6 @@ nothing itself.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from concurrent.futures import Future
 from datetime import datetime, timedelta
@@ -28,16 +27,13 @@ from oscl_core.learner import Learner
 from oscl_core.session import (
     Change,
     SessionConflict,
-    StoredQuery,
     StreamSession,
     UnknownItemError,
-    restore_session,
     stored_params,
 )
 from oscl_core.session import changes as ch
 from oscl_core.session.queue import Query
 
-from ..clock import aware
 from ..db.repository import Repository
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
 from ..settings import Settings
@@ -56,10 +52,10 @@ from .commands import (
     SetLabel,
 )
 from .labelset import LabelSet
+from .loading import FEATURE_DTYPE, restore_stream
 
-__all__ = ["FEATURE_DTYPE", "Sessions"]
+__all__ = ["Sessions"]
 
-FEATURE_DTYPE = "float32"
 Applied = tuple[Any, list[Change]]
 
 
@@ -104,52 +100,8 @@ class Sessions:
         self._next = self.repo.next_ids()
         for row in self.repo.streams():
             if only is None or row["id"] in only:
-                st = self._restore(row)
+                st = restore_stream(self.repo, row, self.alloc)
                 self.by_name[st.name] = st
-
-    def _restore(self, row: dict[str, Any]) -> StreamSession:
-        params = json.loads(row["params"])
-        labels = LabelSet.from_json(row.get("label_set"))
-        archived = row.get("archived_at") is not None
-        if row["dim"] is None:  # set up empty (POST /streams), never posted to
-            return restore_session(
-                row["id"],
-                row["name"],
-                params,
-                self.alloc,
-                graph=None,
-                labels=labels,
-                archived=archived,
-            )
-        sid = row["id"]
-        graph = self.repo.load_graph(sid, row["dim"], params.get("dtype", FEATURE_DTYPE))
-        queries = [
-            StoredQuery(
-                id=int(q["id"]),
-                object_id=int(q["object_id"]),
-                status=q["status"],
-                cluster_size=q["cluster_size"],
-                priority=q.get("priority"),
-                suggested_label=q["suggested_label"],
-                suggested_similarity=q["suggested_similarity"],
-                suggested_from=q["suggested_from"],
-                leased_by=q["leased_by"],
-                lease_expires=aware(q["lease_expires_at"]),
-            )
-            for q in self.repo.load_queries(sid)
-        ]
-        return restore_session(
-            sid,
-            row["name"],
-            params,
-            self.alloc,
-            graph=graph,
-            queries=queries,
-            given=self.repo.preannotations(sid),
-            controller=row.get("learner_state"),
-            labels=labels,
-            archived=archived,
-        )
 
     def create(
         self,

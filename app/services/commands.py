@@ -1,8 +1,9 @@
 """The writer's commands: one frozen record per kind, applied in submission order.
 
-A route calls a :class:`~app.services.writer.Writer` method, which queues one of
-these; the writer thread applies it (:mod:`app.services.apply`) and resolves its
-future once the group commit that holds it is stored.
+A route calls a :class:`~app.services.writer.Writer` method (declared here, in
+:class:`Commands`), which queues one of these; the writer thread applies it
+(:mod:`app.services.apply`) and resolves its future once the group commit that
+holds it is stored.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ __all__ = [
     "Answer",
     "Claim",
     "Command",
+    "Commands",
     "Configure",
     "ImportLabels",
     "Insert",
@@ -159,6 +161,67 @@ Command = (
     | Configure
     | RenameLabel
 )
+
+
+class Commands:
+    """The writer's public methods: each queues one command and returns its future."""
+
+    def submit(self, command: Command) -> Future[Any]:
+        raise NotImplementedError
+
+    def insert(self, objects: Sequence[NewObject]) -> Future[list[dict[str, Any]]]:
+        """Insert objects in order, all or none; resolves to their public records."""
+        return self.submit(Insert(tuple(objects)))
+
+    def answer(self, query_id: int, label: str, user_id: int | None) -> Future[dict[str, Any]]:
+        return self.submit(Answer(query_id, label, user_id))
+
+    def set_label(
+        self, object_id: int, label: str | None, user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """A human label for any object (relabel), or ``None`` to withdraw it (undo)."""
+        return self.submit(SetLabel(object_id, label, user_id))
+
+    def label_many(
+        self, labels: Sequence[tuple[int, str]], user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """Human labels for several objects in one command, all or none (split a cluster)."""
+        return self.submit(LabelMany(tuple(labels), user_id))
+
+    def claim(self, stream: str | None, user_id: int, skip: Sequence[int] = ()) -> Future[Any]:
+        return self.submit(Claim(stream, user_id, frozenset(skip)))
+
+    def release(self, query_id: int, user_id: int) -> Future[Any]:
+        return self.submit(Release(query_id, user_id))
+
+    def configure(
+        self,
+        stream: str,
+        learner: str | None = None,
+        budget: float | None = None,
+        labels: LabelSet | None = None,
+        archived: bool | None = None,
+    ) -> Future[dict[str, Any]]:
+        """Create a stream with its own learner, budget and label set, or change a
+        stream's budget, label set or archived state."""
+        return self.submit(Configure(stream, learner, budget, labels, archived))
+
+    def rename_label(
+        self, stream: str, old: str, new: str, merge: bool, user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """Rename a label of a stream's set (``merge``: fold it into the existing label
+        ``new``); every object that carries it is relabelled, and the change pushed."""
+        return self.submit(RenameLabel(stream, old, new, merge, user_id))
+
+    def import_labels(
+        self, items: Sequence[tuple[int, str, str]], user_id: int | None
+    ) -> Future[dict[str, Any]]:
+        """``(object id, label, "human" | "suggestion")`` rows, applied all or none."""
+        return self.submit(ImportLabels(tuple(items), user_id))
+
+    def lease(self, query_id: int, user_id: int) -> Future[Any]:
+        """Lease one given query to ``user_id`` (409 if it is not pending or held by another)."""
+        return self.submit(Lease(query_id, user_id))
 
 
 @dataclass

@@ -28,7 +28,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
 
@@ -55,7 +55,7 @@ PROBE_EVERY_S = 5.0
 _Result = tuple[Queued, Any, BaseException | None]
 
 
-class Writer:
+class Writer(c.Commands):
     """The one thread that mutates the sessions and writes the learning loop's rows.
 
     Parameters
@@ -127,66 +127,13 @@ class Writer:
 
     # -------------------------------------------------------------- submit
     def submit(self, command: c.Command) -> Future[Any]:
+        """Queue a command; its future resolves once the commit that holds it is stored."""
         queued = Queued(command)
         if self._thread is None:
             queued.future.set_exception(Unavailable("the service is shutting down"))
         else:
             self._queue.put(queued)
         return queued.future
-
-    def insert(self, objects: Sequence[NewObject]) -> Future[list[dict[str, Any]]]:
-        """Insert objects in order, all or none; resolves to their public records."""
-        return self.submit(c.Insert(tuple(objects)))
-
-    def answer(self, query_id: int, label: str, user_id: int | None) -> Future[dict[str, Any]]:
-        return self.submit(c.Answer(query_id, label, user_id))
-
-    def set_label(
-        self, object_id: int, label: str | None, user_id: int | None
-    ) -> Future[dict[str, Any]]:
-        """A human label for any object (relabel), or ``None`` to withdraw it (undo)."""
-        return self.submit(c.SetLabel(object_id, label, user_id))
-
-    def label_many(
-        self, labels: Sequence[tuple[int, str]], user_id: int | None
-    ) -> Future[dict[str, Any]]:
-        """Human labels for several objects in one command, all or none (split a cluster)."""
-        return self.submit(c.LabelMany(tuple(labels), user_id))
-
-    def claim(self, stream: str | None, user_id: int, skip: Sequence[int] = ()) -> Future[Any]:
-        return self.submit(c.Claim(stream, user_id, frozenset(skip)))
-
-    def release(self, query_id: int, user_id: int) -> Future[Any]:
-        return self.submit(c.Release(query_id, user_id))
-
-    def configure(
-        self,
-        stream: str,
-        learner: str | None = None,
-        budget: float | None = None,
-        labels: LabelSet | None = None,
-        archived: bool | None = None,
-    ) -> Future[dict[str, Any]]:
-        """Create a stream with its own learner, budget and label set, or change a
-        stream's budget, label set or archived state."""
-        return self.submit(c.Configure(stream, learner, budget, labels, archived))
-
-    def rename_label(
-        self, stream: str, old: str, new: str, merge: bool, user_id: int | None
-    ) -> Future[dict[str, Any]]:
-        """Rename a label of a stream's set (``merge``: fold it into the existing label
-        ``new``); every object that carries it is relabelled, and the change pushed."""
-        return self.submit(c.RenameLabel(stream, old, new, merge, user_id))
-
-    def import_labels(
-        self, items: Sequence[tuple[int, str, str]], user_id: int | None
-    ) -> Future[dict[str, Any]]:
-        """``(object id, label, "human" | "suggestion")`` rows, applied all or none."""
-        return self.submit(c.ImportLabels(tuple(items), user_id))
-
-    def lease(self, query_id: int, user_id: int) -> Future[Any]:
-        """Lease one given query to ``user_id`` (409 if it is not pending or held by another)."""
-        return self.submit(c.Lease(query_id, user_id))
 
     # -------------------------------------------------------------- reading
     def stream_names(self) -> list[str]:
