@@ -57,11 +57,8 @@ def static_url(path: str) -> str:
 templates.env.globals["static"] = static_url
 
 
-def _iso(t: Any) -> str:
-    return iso(t) or ""
-
-
-templates.env.filters["iso"] = _iso
+# A stored time in ISO 8601 (app.clock.iso); blank for none.
+templates.env.filters["iso"] = lambda t: iso(t) or ""
 
 
 def _when(t: Any) -> str:

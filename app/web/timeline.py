@@ -62,7 +62,8 @@ def _seconds(iso: str) -> float:
     return datetime.fromisoformat(iso).timestamp()
 
 
-def _iso(t: float) -> str:
+def _iso_at(t: float) -> str:
+    """A POSIX time (the replay's clock) in ISO 8601, UTC."""
     return datetime.fromtimestamp(t, UTC).isoformat()
 
 
@@ -313,7 +314,7 @@ class Timeline:
                 start = (self.origin or 0.0) + k * self.width
                 rows.append(
                     {
-                        "start": _iso(start),
+                        "start": _iso_at(start),
                         "objects": b.objects,
                         "asked": b.asked,
                         "answered": b.answered,
@@ -326,7 +327,7 @@ class Timeline:
                 self.last_id,
                 {
                     "bucket_s": self.width,
-                    "origin": None if self.origin is None else _iso(self.origin),
+                    "origin": None if self.origin is None else _iso_at(self.origin),
                     "last_event_id": self.last_id,
                     "has_ground_truth": bool(self._gt_ids),
                     "answers": self._answers,
