@@ -20,7 +20,7 @@ from ..db.accounts import Accounts
 from ..db.engine import Checkpointer
 from ..db.reads import ClusterReads, EventReads, ObjectReads, QueryReads, Reads, StreamReads
 from ..db.repository import Repository
-from ..errors import AuthError, Forbidden
+from ..errors import AuthError, Forbidden, NotFound
 from ..security import Principal, digest, same_digest
 from ..services.auth import AuthService
 from ..services.features import FeatureService
@@ -58,6 +58,7 @@ __all__ = [
     "from_this_site",
     "get_services",
     "is_https",
+    "known_stream",
     "set_session_cookies",
     "sign_in_check",
 ]
@@ -141,6 +142,12 @@ ClustersDB = Annotated[ClusterReads, Depends(_clusters)]
 EventsDB = Annotated[EventReads, Depends(_events)]
 StreamsDB = Annotated[StreamReads, Depends(_streams)]
 AccountsDB = Annotated[Accounts, Depends(_accounts)]
+
+
+def known_stream(svc: ServiceState, name: str | None) -> None:
+    """404 unless ``name`` (when given) names a stream, archived or not."""
+    if name is not None and name not in svc.writer.stream_names():
+        raise NotFound(f"no stream {name!r}")
 
 
 def client_address(conn: HTTPConnection) -> str | None:

@@ -30,9 +30,9 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from ...errors import NotFound, PayloadTooLarge
+from ...errors import PayloadTooLarge
 from ..bodies import large_body
-from ..deps import Services, ServiceState, SignedIn, Supervisor
+from ..deps import Services, ServiceState, SignedIn, Supervisor, known_stream
 from ..label_files import (
     ImportRow,
     csv_chunks,
@@ -69,11 +69,6 @@ class LabelsImported(BaseModel):
     skipped: int = Field(description="rows of an export with a derived or no label")
     refused: int = Field(description="rows refused (with partial=true; else the 422)")
     errors: list[dict[str, Any]] = Field(description="the refused rows: {row, problem}")
-
-
-def _known(svc: ServiceState, name: str) -> None:
-    if name not in svc.writer.stream_names():
-        raise NotFound(f"no stream {name!r}")
 
 
 def _pages(svc: ServiceState, name: str) -> Iterator[list[dict[str, Any]]]:
@@ -118,7 +113,7 @@ def export_labels(
     ``kitti``: the labelled LiDAR objects only, one KITTI tracking label line each
     (``frame track`` + label_2 fields + score), the box fitted to the stored points.
     """
-    _known(svc, name)
+    known_stream(svc, name)
     pages = _pages(svc, name)
     chunks = {"csv": csv_chunks, "jsonl": jsonl_chunks}.get(format)
     body = chunks(pages) if chunks is not None else _kitti(pages, svc)
@@ -227,7 +222,7 @@ async def import_labels(
 ) -> Any:
     """Known labels (``kind: human``) and pre-annotations (``kind: suggestion``), by
     ``object_id`` or ``source_ref``, as CSV (with a header) or JSON Lines."""
-    _known(svc, name)
+    known_stream(svc, name)
     body = await _read(request, min(IMPORT_MAX_BYTES, svc.settings.max_body_bytes))
     fmt = format or _sniff(request.headers.get("content-type", ""), body)
     rows, bad, skipped = await run_in_threadpool(parse_import, body, fmt, kind)

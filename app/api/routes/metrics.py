@@ -9,8 +9,7 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from ...errors import NotFound
-from ..deps import Services, SignedIn, StreamFilter
+from ..deps import Services, SignedIn, StreamFilter, known_stream
 
 __all__ = ["router"]
 
@@ -30,8 +29,7 @@ def timeline(svc: Services, who: SignedIn, stream: StreamFilter = None) -> dict[
     (``[{answers, accuracy}]``, one point per answer count, at most 300).
     ``?stream=`` replays that stream's events only (each stream's timeline is kept).
     """
-    if stream is not None and stream not in svc.writer.stream_names():
-        raise NotFound(f"no stream {stream!r}")
+    known_stream(svc, stream)
     tl = svc.timelines.of(stream)
     events, objects = svc.reads.events, svc.reads.objects
     with tl.lock:

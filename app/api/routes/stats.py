@@ -7,9 +7,8 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
-from ...errors import NotFound
 from ...services.labelset import LabelSet
-from ..deps import ObjectsDB, Services, SignedIn, StreamFilter
+from ..deps import ObjectsDB, Services, SignedIn, StreamFilter, known_stream
 from ..schemas import StatsPublic
 
 __all__ = ["router"]
@@ -50,8 +49,7 @@ def stats(svc: Services, who: SignedIn, stream: StreamFilter = None) -> StatsPub
     """Objects, clusters, queries asked/answered/pending/withdrawn, labels by source:
     of every stream, or of ``stream`` only (404 for a stream that does not exist;
     ``last_event_id`` is then that stream's newest event)."""
-    if stream is not None and stream not in svc.writer.stream_names():
-        raise NotFound(f"no stream {stream!r}")
+    known_stream(svc, stream)
     return StatsPublic(
         **svc.reads.streams.stats(stream),
         writer_backlog=svc.writer.backlog,

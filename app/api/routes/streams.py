@@ -21,7 +21,7 @@ from fastapi import APIRouter, Depends, Path, Query
 from ...errors import NotFound
 from ...services.labelset import LabelSet
 from ..bodies import json_body, request_body
-from ..deps import Admin, Services, SignedIn, StreamsDB
+from ..deps import Admin, Services, SignedIn, StreamsDB, known_stream
 from ..public import stream_public
 from ..schemas import (
     STREAM_PATTERN,
@@ -52,11 +52,6 @@ def _one(svc: Any, name: str) -> StreamPublic:
 def _label_set(body: LabelSetUpdate) -> LabelSet:
     """The body as a set; conflicts (one name for two labels, one key twice) are 422."""
     return LabelSet.parse([d.model_dump() for d in body.labels], body.closed)
-
-
-def _known(svc: Any, name: str) -> None:
-    if name not in svc.writer.stream_names():
-        raise NotFound(f"no stream {name!r}")
 
 
 @router.get("/streams")
@@ -101,7 +96,7 @@ async def update_stream(
     body: Annotated[StreamUpdate, Depends(json_body(StreamUpdate))],
 ) -> StreamPublic:
     """Change the budget, archive or un-archive (``archived``), replace the label set."""
-    _known(svc, name)
+    known_stream(svc, name)
     labels = None if body.label_set is None else _label_set(body.label_set)
     await asyncio.wrap_future(
         svc.writer.configure(name, None, body.budget, labels, archived=body.archived)
@@ -125,13 +120,13 @@ async def put_labels(
     """Replace the label set. A label that objects carry cannot be left out (409: merge
     it instead); objects whose label the new set names otherwise (an added alias, a new
     case) are relabelled to its name, and the change pushed as ``labels.changed``."""
-    _known(svc, name)
+    known_stream(svc, name)
     await asyncio.wrap_future(svc.writer.configure(name, labels=_label_set(body)))
     return _one(svc, name).label_set
 
 
 async def _rename(svc: Any, name: str, body: LabelRename, merge: bool, user: int) -> LabelRenamed:
-    _known(svc, name)
+    known_stream(svc, name)
     done = await asyncio.wrap_future(
         svc.writer.rename_label(name, body.label, body.to, merge, user)
     )
