@@ -13,7 +13,7 @@ from ..db.reads import ObjectReads, Reads
 from ..errors import NotFound
 from ..web.pictures import points_in
 from .public import cloud_url, object_public, object_views, picture_url, query_public
-from .views_schemas import (
+from .schemas import (
     FAR_RATIO,
     CenterCard,
     Exemplar,

@@ -16,16 +16,18 @@ from ..db.tables import SOURCES
 from ..services.labelset import LabelSet
 from ..web import render
 from .schemas import (
+    ClusterPublic,
     KeyPublic,
     LabelSetPublic,
+    MyAnswer,
     ObjectPublic,
     QueryPublic,
     StreamLabelPublic,
     StreamPublic,
     Suggestion,
     UserPublic,
+    View,
 )
-from .views_schemas import ClusterPublic, MyAnswer, View
 
 __all__ = [
     "cloud_url",

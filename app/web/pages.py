@@ -14,7 +14,7 @@ from fastapi.responses import RedirectResponse
 
 from ..api.deps import INT64_MAX, get_services
 from ..api.public import object_views
-from ..api.views_schemas import FAR_RATIO
+from ..api.schemas import FAR_RATIO
 from .shell import guard, show_page, stream_choice, templates
 
 __all__ = ["FAR_RATIO", "SOURCES", "closeness", "router", "templates"]

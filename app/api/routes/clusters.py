@@ -12,7 +12,7 @@ from ...db.tables import SOURCES
 from ...errors import NotFound
 from ..deps import INT64_MAX, ClustersDB, ObjectsDB, SignedIn, StreamFilter
 from ..public import cluster_public
-from ..views_schemas import ClusterPublic, ClustersPublic
+from ..schemas import ClusterPublic, ClustersPublic
 
 __all__ = ["router"]
 

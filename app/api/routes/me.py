@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 
 from ..deps import ObjectsDB, StreamFilter, Supervisor
 from ..public import my_answer
-from ..views_schemas import MyAnswersPublic
+from ..schemas import MyAnswersPublic
 
 __all__ = ["router"]
 

@@ -11,11 +11,10 @@ from fastapi import APIRouter, Depends, Query, Response
 from ...db.reads import QueryReads
 from ...errors import NotFound
 from ..bodies import json_body, request_body
-from ..cards import query_card
+from ..cards import query_card as build_card
 from ..deps import INT64_MAX, PathId, QueriesDB, Services, StreamFilter, Supervisor
 from ..public import query_public
-from ..schemas import AnswerCreate, AnswerPublic, QueriesPublic, QueryPublic
-from ..views_schemas import QueryCard
+from ..schemas import AnswerCreate, AnswerPublic, QueriesPublic, QueryCard, QueryPublic
 
 __all__ = ["router"]
 
@@ -89,7 +88,7 @@ async def answer_query(
 
 
 @router.get("/{query_id}/card")
-def get_card(
+def query_card(
     query_id: PathId,
     svc: Services,
     who: Supervisor,
@@ -100,4 +99,4 @@ def get_card(
     q = svc.reads.queries.get_query(query_id)
     if q is None:
         raise NotFound(f"no query {query_id}")
-    return query_card(svc.reads, q, sample)
+    return build_card(svc.reads, q, sample)

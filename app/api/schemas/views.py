@@ -1,5 +1,5 @@
-"""The schemas of what the pages read beyond the resources: pictures, the label card,
-clusters and a supervisor's own answers (the resources' are in :mod:`app.api.schemas`)."""
+"""What the pages read beyond the resources: pictures, the label card,
+clusters and a supervisor's own answers."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from ..db.tables import SOURCES
-from .schemas import ObjectPublic, QueryPublic
+from ...db.tables import SOURCES
+from .objects import ObjectPublic
+from .queries import QueryPublic
 
 __all__ = [
     "FAR_RATIO",
