@@ -26,12 +26,9 @@ from app.push import cli as push_cli
 from oscl_core.exceptions import InvalidInputError, MalformedFileError
 from oscl_core.readers import iter_kitti_crops, read_rgbd_arrays
 
+REPO = Path(__file__).resolve().parents[2]
 KITTI_CROPS = (
-    Path(__file__).resolve().parents[2].parent
-    / "shared"
-    / "data"
-    / "kitti_raw_2011_09_26_drive_0001"
-    / "derived_object_crops"
+    REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_drive_0001" / "derived_object_crops"
 )
 URL = "http://oscl.test"
 KEY = "robot-key"
@@ -545,26 +542,35 @@ SERVER_SIDE = (
 )
 
 
-def _imports(path: Path, package: str) -> list[str]:
+def _imports(path: Path) -> list[str]:
+    """The modules ``path`` imports (lazy imports too), relative ones resolved."""
+    package = path.relative_to(REPO).with_suffix("").parts[:-1]
     names = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names += [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            names.append(package if node.level else (node.module or ""))
+            base = package[: len(package) - node.level + 1] if node.level else ()
+            names.append(".".join([*base, *([node.module] if node.module else [])]))
     return names
+
+
+def test_imports_are_resolved_from_the_importing_package() -> None:
+    names = _imports(REPO / "app" / "transfer" / "cli.py")
+    assert "app.push" in names  # from ..push import API_KEY_ENV
+    assert "app.transfer.client" in names  # from .client import ...
 
 
 def test_the_clients_import_nothing_of_the_server() -> None:
     # A robot runs `oscl push` (and an operator `oscl export`) without the service: the
     # clients need the engine's readers, httpx, numpy and Pillow, not the server's stack.
-    client = Path(push.__file__).parent
-    files = [*sorted(client.glob("*.py")), client.parent / "transfer.py"]
+    app_dir = Path(push.__file__).parents[1]
+    files = [*sorted((app_dir / "push").glob("*.py")), *sorted((app_dir / "transfer").glob("*.py"))]
     offenders = [
-        f"{path.name}: {name}"
+        f"{path.relative_to(REPO)}: {name}"
         for path in files
-        for name in _imports(path, "app.push")
+        for name in _imports(path)
         if any(name == m or name.startswith(f"{m}.") for m in SERVER_SIDE)
     ]
-    assert len(files) >= 5
+    assert len(files) >= 8
     assert offenders == []
