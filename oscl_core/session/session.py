@@ -150,7 +150,7 @@ class StreamSession(Leasing, Views):
             if self.answered_query.get(d.center) is not None:  # (paper's method only)
                 # An answered center is no longer a center: suggestions drawn from it go.
                 self._resuggest_from(out, d.center)
-        sizes = self._resize(out, affected - {-1})
+        sizes = self._refresh_sizes(out, affected - {-1})
         if ev.moved or ev.dissolved or sizes:
             moves = [
                 {
@@ -165,7 +165,7 @@ class StreamSession(Leasing, Views):
             self._event(out, "cluster.changed", data, now)
 
     # -------------------------------------------------------------- queue
-    def _resize(self, out: list[Change], centers: set[int]) -> list[dict[str, int]]:
+    def _refresh_sizes(self, out: list[Change], centers: set[int]) -> list[dict[str, int]]:
         """Bring the sizes of the open queries in these clusters up to date."""
         cl = self.clusterer
         if self.active is not None:  # queries about any member of these clusters
@@ -364,7 +364,7 @@ class StreamSession(Leasing, Views):
             else:
                 self._suggest_from(out, v, label)
         else:
-            self._resize(out, {cl.center_of(v)})
+            self._refresh_sizes(out, {cl.center_of(v)})
         return Step({"object": self.object_record(object_id), "changed": len(changes)}, out)
 
     def preannotate(

@@ -517,3 +517,39 @@ def test_an_active_stream_predicts_with_confidence_and_keeps_its_questions(
             c["source"],
             c["confidence"],
         )
+
+
+def _stored_stream(repo: Repository, name: str) -> dict[str, Any]:
+    [row] = [r for r in _table(repo, "streams") if r["name"] == name]
+    return row
+
+
+def test_a_refused_configure_changes_nothing_in_memory_or_in_the_store(
+    tmp_path: Path, open_writer: Opener
+) -> None:
+    from app.services.labelset import LabelSet
+
+    gate = Gate()
+    w, repo = open_writer(tmp_path / "c.db", publish=gate)  # the paper's method
+    qid = _insert(w, *_vectors(3, seed=9))[0]["query_id"]
+    w.answer(qid, "mug", None).result(WAIT_S)
+    before, stored, n_events = (
+        w._streams[STREAM].labels,
+        _stored_stream(repo, STREAM),
+        len(gate.events),
+    )
+    wider = LabelSet.from_json(stored["label_set"]).grown("cup")
+    for kw in ({"learner": "active"}, {"budget": 0.3}):
+        refused = w.configure(STREAM, labels=wider, archived=True, **kw).exception(WAIT_S)
+        assert isinstance(refused, Conflict)
+    assert w._streams[STREAM].labels == before
+    assert not w._streams[STREAM].archived
+    assert _stored_stream(repo, STREAM) == stored
+    assert len(gate.events) == n_events
+    # The same edit alone goes through, and a reload of the stream alone keeps it.
+    w.configure(STREAM, labels=wider, archived=True).result(WAIT_S)
+    w.stop()
+    st = w._streams[STREAM]
+    assert w._reload_streams({st.id})
+    assert w._streams[STREAM] is not st
+    assert (w._streams[STREAM].labels, w._streams[STREAM].archived) == (wider, True)
