@@ -4,8 +4,12 @@ import { api } from "../api.js";
 import { clear, coalesce, el } from "../dom.js";
 import { answer } from "./answers.js";
 import { S, stream, ui } from "./state.js";
+import { refreshOptions } from "./typeahead.js";
+
+let bumps = 0; // local count changes so far (answers given, undone, corrected)
 
 export function bumpLabel(label, by) {
+  bumps += 1;
   const found = S.labels.find((x) => x.label === label);
   if (found) found.count += by;
   else if (by > 0) S.labels.push({ label, count: by });
@@ -61,14 +65,26 @@ export function renderShortcuts() {
     ui.shortcuts.append(el("li", {}, button));
   });
   ui.shortcutsEmpty.hidden = keep.some(Boolean);
+  refreshOptions(); // the type-ahead open meanwhile offers the labels as they are now
 }
 
 export const refreshLabels = coalesce(async () => {
-  try {
-    const res = await api.get("/api/v1/labels", { stream });
+  // The server counts an answer once it has landed: a list read while one is on its way
+  // (or given meanwhile) lacks its label, and would take it off the keys and out of the
+  // type-ahead until the next refresh. So read after the answers in flight, and again
+  // if the local counts moved during the read.
+  for (;;) {
+    await Promise.allSettled([...S.inflight.values()]);
+    const seen = bumps;
+    let res;
+    try {
+      res = await api.get("/api/v1/labels", { stream });
+    } catch {
+      return; /* keep the local counts */
+    }
+    if (seen !== bumps || S.inflight.size > 0) continue;
     S.labels = res.data;
     renderShortcuts();
-  } catch {
-    /* keep the local counts */
+    return;
   }
 }, 1500);

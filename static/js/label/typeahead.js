@@ -5,6 +5,7 @@ import { answer } from "./answers.js";
 import { S, ui } from "./state.js";
 
 let active = -1;
+let shown = []; // the labels offered now, in order
 
 function matches() {
   const text = ui.input.value.trim().toLowerCase();
@@ -17,6 +18,7 @@ function matches() {
 
 function renderOptions() {
   const list = matches();
+  shown = list;
   clear(ui.options);
   active = Math.min(active, list.length - 1);
   list.forEach((label, i) => {
@@ -45,6 +47,17 @@ function renderOptions() {
   ui.input.setAttribute("aria-expanded", open ? "true" : "false");
   if (active >= 0 && open) ui.input.setAttribute("aria-activedescendant", `label-option-${active}`);
   else ui.input.removeAttribute("aria-activedescendant");
+}
+
+/**
+ * The labels changed (the server's counts arrived, an answer was counted): while the field
+ * is in use, offer the matches as they are now, the one picked with ↓/↑ still picked.
+ */
+export function refreshOptions() {
+  if (document.activeElement !== ui.input) return;
+  const picked = active >= 0 ? shown[active] : undefined;
+  active = picked === undefined ? -1 : matches().indexOf(picked);
+  renderOptions();
 }
 
 export function closeOptions() {
