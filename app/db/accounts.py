@@ -6,7 +6,6 @@ makes and checks the secrets.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from datetime import datetime
 from typing import Any
 
@@ -186,15 +185,3 @@ class Accounts:
                 .where(tokens_t.c.token_hash == token_hash, tokens_t.c.revoked_at.is_(None))
                 .values(revoked_at=utcnow())
             )
-
-    def user_names(self, ids: Iterable[int]) -> dict[int, str]:
-        ids = list(ids)
-        if not ids:
-            return {}
-        with self.engine.connect() as conn:
-            return {
-                int(r[0]): str(r[1])
-                for r in conn.execute(
-                    select(users_t.c.id, users_t.c.name).where(users_t.c.id.in_(ids))
-                )
-            }
