@@ -227,6 +227,38 @@ def test_split_a_mixed_cluster(server: Server, open_page: Any) -> None:
                 assert m["label_source"] == want[1]
 
 
+def test_a_pre_annotated_object_says_a_label_import_suggested_it(
+    server: Server, open_page: Any
+) -> None:
+    """An object pre-annotated by a label import: its card says where the guess comes
+    from (not the learner), Enter confirms it; the next card's guess is the learner's."""
+    server.post("pre", clustered(4, ["mug", "bowl"], seed=47))
+    with server.user("alice") as api:
+        pending = api.get("/api/v1/queries", params={"stream": "pre", "status": "pending"})
+        top = pending.json()["data"][0]
+        rows = f"object_id,label,kind\n{top['object_id']},car,suggestion\n"
+        r = api.post("/api/v1/streams/pre/labels:import", content=rows.encode())
+        assert r.status_code == 200, r.text
+        assert r.json()["suggestions"] == 1
+        page = open_page("alice").page
+        page.goto("/?stream=pre")
+        assert shown_query(page) == top["id"]
+        note = page.locator("#suggestion-note")
+        assert note.get_attribute("data-source") == "preannotation"
+        text = note.inner_text()
+        assert text.startswith("Pre-annotated as car by a label import, not by the learner")
+        assert "most similar" not in text
+        assert page.input_value("#label-input") == "car"
+        page.keyboard.press("Enter")
+        wait_for_other_query(page, top["id"])
+        page.wait_for_selector("#outcome:has-text('as car')")
+        q = api.get(f"/api/v1/queries/{top['id']}").json()
+        assert (q["status"], q["answer"], q["answered_by"]) == ("answered", "car", "alice")
+        # The next guess comes from that answer: the learner's, worded as such.
+        page.wait_for_selector("#suggestion-note[data-source=learner]")
+        assert page.inner_text("#suggestion-note").startswith("Suggested car")
+
+
 def test_my_answers_survive_a_reload_and_undo_from_the_list(server: Server, open_page: Any) -> None:
     server.post("hist", clustered(4, ["fork", "knife", "spoon"], seed=46))
     page = open_page("bob").page

@@ -218,10 +218,27 @@ function setInput(value) {
   closeOptions();
 }
 
+/**
+ * Whether a guess is a pre-annotation: the label a label import (``oscl import``, kind
+ * suggestion) gave this very object, with no similarity measured; not a learner's guess.
+ */
+export function isPreannotation(s, center) {
+  return Boolean(s && center) && s.from_object === center.id && (s.similarity === null || s.similarity === undefined);
+}
+
 function renderSuggestion(q) {
   const s = q.suggested;
   clear(ui.note);
-  if (s) {
+  const pre = isPreannotation(s, S.current ? S.current.center : null);
+  ui.note.dataset.source = s ? (pre ? "preannotation" : "learner") : "none";
+  if (pre) {
+    ui.note.append(
+      "Pre-annotated as ",
+      el("strong", { class: "label-text" }, s.label),
+      " by a label import, not by the learner: nobody has confirmed it yet.",
+      " Enter confirms it; / to correct it.",
+    );
+  } else if (s) {
     const typical = S.current ? S.current.members.typical_similarity : null;
     const words = closeness(s.similarity, typical);
     const how =
@@ -305,7 +322,8 @@ export function refreshQuery(q) {
     setInput(now || "");
     renderSuggestion(q);
   } else if (now !== before && now) {
-    ui.note.append(" Now suggested: ", el("strong", { class: "label-text" }, now), ".");
+    const said = isPreannotation(q.suggested, S.current.center) ? " Now pre-annotated (a label import) as " : " Now suggested: ";
+    ui.note.append(said, el("strong", { class: "label-text" }, now), ".");
   }
   ui.satTitle.textContent = `This answer labels ${plural(q.cluster_size, "object")}`;
 }
