@@ -37,7 +37,8 @@ services:
   #   OSCL_BROKER_URL=amqp://oscl:$OSCL_BROKER_PASSWORD@rabbitmq:5672/ \
   #   docker compose --profile scaled up --build --scale worker=4
   # Workers use the image's default dictionaries (the same file, so the same digest, as
-  # the app's); with OSCL_DICTIONARIES, mount the file at the same path in both.
+  # the app's); with OSCL_DICTIONARIES, give both the same file, at any path: a job names
+  # its dictionaries by their SHA-256 (README, "Feature workers").
   rabbitmq:
     image: rabbitmq:3.13
     profiles: ["scaled"]

@@ -6,6 +6,7 @@ __all__ = [
     "AuthError",
     "Conflict",
     "Forbidden",
+    "Misconfigured",
     "NotFound",
     "NotOwner",
     "PayloadTooLarge",
@@ -47,6 +48,12 @@ class Unavailable(ServiceError):
     def __init__(self, message: str, retry_after: int = 1) -> None:
         super().__init__(message)
         self.retry_after = retry_after
+
+
+class Misconfigured(ServiceError):
+    """This server and a service it relies on disagree (a feature worker without the
+    server's dictionaries): the request fails the same way until an operator acts, so a
+    client should not retry it."""
 
 
 class NotOwner(Unavailable):

@@ -14,6 +14,11 @@ one event loop in a thread of its own, so the request loop never waits on the br
   twice a second) or unanswered (this server's own), a post gets 503 with a
   ``Retry-After`` from the queue's depth, the recent time per job and the workers
   consuming, and nothing is queued.
+* The dictionaries: a job carries their SHA-256 (hashed once per change of the file),
+  and the path only as a hint; a worker finds a set of that content wherever it has one
+  (:mod:`app.worker.extract`). A worker without it answers 500, and the post gets a 500
+  naming the digest (:class:`~app.errors.Misconfigured`): not a 503, since a robot's
+  retry fails the same way until an operator gives that worker the server's file.
 * A reply that comes twice (a worker killed after it replied, before its
   acknowledgement, so the job ran again) resolves nothing the second time.
 * Order: :meth:`RemoteFeatureService.in_order` lets a robot's posts reach the writer
@@ -45,7 +50,7 @@ from numpy.typing import NDArray
 from oscl_core.exceptions import InvalidInputError
 from oscl_core.features import FeatureExtractor
 
-from ..errors import Unavailable
+from ..errors import Misconfigured, Unavailable
 from ..settings import Settings
 from ..worker.extract import file_digest
 from ..worker.protocol import dead_queue, encode_job, job_queue_arguments
@@ -293,6 +298,10 @@ class RemoteFeatureService:
             p.future.set_result(np.frombuffer(message.body, dtype="<f4").astype(np.float32))
         elif status == 422:
             p.future.set_exception(InvalidInputError(_text(headers.get("error"))))
+        elif status == 500:
+            p.future.set_exception(
+                Misconfigured(f"a feature worker: {_text(headers.get('error'))}")
+            )
         else:
             p.future.set_exception(Unavailable(f"a feature worker: {_text(headers.get('error'))}"))
 

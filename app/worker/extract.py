@@ -9,6 +9,15 @@ feature processes.
 Dictionaries are loaded once per content: the cache is keyed by the SHA-256 the job
 names, so a changed file (a new digest in the jobs) is loaded on its first job and
 the previous set serves the jobs still queued with its digest.
+
+A job names the server's dictionaries by their digest; its path is a hint, right only
+where the workers share the server's files. A set is looked for by content, in this
+order: the worker's own sets (``oscl worker --dictionaries``, the default set; hashed
+once at start), ``<store>/<digest>.npz`` (a folder an operator fills with the servers'
+files, ``<cache_dir>/dictionaries``), then the job's path. Where none has the digest,
+the job is answered with a 500 that names the digest and where it was looked for
+(:data:`MISMATCH`): the same job fails the same way on this worker, so it is not given
+back to the queue, and the robot's post fails at once instead of being retried.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ import os
 import tempfile
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -33,14 +43,15 @@ from oscl_core.hmp import HMPDictionaries
 
 from .protocol import Job, decode_job
 
-__all__ = ["DictionaryCache", "serve_jobs"]
+__all__ = ["DictionaryCache", "own_dictionaries", "serve_jobs"]
 
-#: Reply statuses (HTTP's meaning): a feature, an object that cannot be one, try later.
-OK, REFUSED, UNAVAILABLE = 200, 422, 503
+#: Reply statuses (HTTP's meaning): a feature, an object that cannot be one, try later,
+#: this worker has not the server's dictionaries (no retry helps: an operator must act).
+OK, REFUSED, UNAVAILABLE, MISMATCH = 200, 422, 503, 500
 
 
 class DictionariesUnavailable(Exception):
-    """The job's dictionaries are not readable here, or differ from the job's digest."""
+    """No set this worker can read has the job's digest (the server's dictionaries)."""
 
 
 def file_digest(path: str | Path) -> str:
@@ -52,14 +63,64 @@ def file_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
-class DictionaryCache:
-    """At most ``size`` extractors, one per dictionaries digest (and resolution)."""
+def own_dictionaries(paths: list[Path]) -> dict[str, str]:
+    """``digest → path`` of a worker's own sets, each hashed once (a missing file is left out)."""
+    own: dict[str, str] = {}
+    for path in paths:
+        with contextlib.suppress(OSError):
+            own.setdefault(file_digest(path), str(path))
+    return own
 
-    def __init__(self, size: int = 2) -> None:
+
+class DictionaryCache:
+    """At most ``size`` extractors, one per dictionaries digest (and resolution).
+
+    ``own``: the worker's own sets (``digest → path``); ``store``: a folder of sets named
+    ``<digest>.npz``. Both are looked in before the path a job names.
+    """
+
+    def __init__(
+        self, size: int = 2, own: Mapping[str, str] | None = None, store: Path | None = None
+    ) -> None:
         self.size = size
         self.loads = 0
+        self.own = dict(own or {})
+        self.store = store
         self._items: OrderedDict[tuple[str, float], FeatureExtractor] = OrderedDict()
         self._dir = Path(tempfile.mkdtemp(prefix="oscl-worker-"))
+
+    def _find(self, path: str, digest: str) -> bytes:
+        """The bytes of a set whose SHA-256 is ``digest``, read where it may be."""
+        places = [self.own.get(digest)]
+        if self.store is not None:
+            places.append(str(self.store / f"{digest}.npz"))
+        places.append(path or None)
+        tried: list[str] = []
+        for place in dict.fromkeys(p for p in places if p):
+            try:
+                data = Path(place).read_bytes()
+            except FileNotFoundError:
+                if place == path:
+                    tried.append(f"this worker cannot read {place}: no such file")
+                continue
+            except OSError as exc:
+                tried.append(f"this worker cannot read {place}: {exc}")
+                continue
+            got = hashlib.sha256(data).hexdigest()
+            if got == digest:
+                return data
+            tried.append(
+                f"{place} on this worker is not the server's dictionaries (SHA-256 {got[:12]}…)"
+            )
+        mine = ", ".join(f"{p} ({d[:12]}…)" for d, p in self.own.items()) or "none"
+        where = (
+            f"; or copy the server's file to {self.store / f'{digest}.npz'}" if self.store else ""
+        )
+        raise DictionariesUnavailable(
+            f"this worker has not the server's dictionaries (SHA-256 {digest[:12]}…): "
+            f"{'; '.join(tried) or 'not found'}. Its own sets: {mine}. Start it with "
+            f"--dictionaries naming a copy of the server's file{where}"
+        )
 
     def get(self, path: str, digest: str, resolution_deg: float) -> FeatureExtractor:
         key = (digest, resolution_deg)
@@ -67,18 +128,9 @@ class DictionaryCache:
         if found is not None:
             self._items.move_to_end(key)
             return found
+        data = self._find(path, digest)
         # A private copy: the file may be replaced (renamed over) while it is read.
         copy = self._dir / f"{digest[:32]}.npz"
-        try:
-            data = Path(path).read_bytes()
-        except OSError as exc:
-            raise DictionariesUnavailable(f"this worker cannot read {path}: {exc}") from exc
-        got = hashlib.sha256(data).hexdigest()
-        if got != digest:
-            raise DictionariesUnavailable(
-                f"{path} on this worker is not the server's dictionaries "
-                f"(SHA-256 {got[:12]}…, the job's {digest[:12]}…)"
-            )
         copy.write_bytes(data)
         try:
             extractor = FeatureExtractor(HMPDictionaries.load(copy), resolution_deg=resolution_deg)
@@ -115,7 +167,9 @@ def _prepare(
         return REFUSED, f"a malformed job: {exc}"
     try:
         return cache.get(job.dictionaries, job.digest, job.resolution_deg), job
-    except (DictionariesUnavailable, OsclError) as exc:
+    except DictionariesUnavailable as exc:
+        return MISMATCH, str(exc)
+    except OsclError as exc:
         return UNAVAILABLE, str(exc)
 
 
@@ -134,16 +188,19 @@ def _extract(fx: FeatureExtractor, job: Job) -> tuple[int, Any]:
     return OK, np.ascontiguousarray(x, dtype="<f4").tobytes()
 
 
-def serve_jobs(conn: Connection) -> None:
+def serve_jobs(
+    conn: Connection, own: Mapping[str, str] | None = None, store: Path | None = None
+) -> None:
     """The process's loop: ``(body, headers)`` in; ``("started",)`` once the dictionaries
     are loaded (the time limit runs from there), then ``("done", status, bytes or
     message, dictionary loads so far, milliseconds of extraction)``.
 
+    ``own`` and ``store``: where the worker's own sets are (:class:`DictionaryCache`).
     Ends when the worker closes its end of the pipe (or dies).
     """
     numba.set_num_threads(1)
     limits = threadpool_limits(1)  # noqa: F841 - kept for the process's life
-    cache = DictionaryCache()
+    cache = DictionaryCache(own=own, store=store)
     conn.send(("ready", os.getpid()))
     while True:
         try:

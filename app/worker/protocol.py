@@ -4,13 +4,16 @@ A **job** goes to the durable quorum queue ``Settings.broker_queue`` on the defa
 exchange, persistent, with ``reply_to`` (the posting server's exclusive reply queue),
 ``correlation_id`` (the job's id) and an ``expiration`` (the server's reply timeout:
 a job nobody waits for any more is dropped). Its headers name the kind (``rgbd`` or
-``lidar``), the dictionaries (``dictionaries``: the file's path, ``digest``: the
-SHA-256 of its bytes) and ``resolution_deg``; its body is an ``.npz`` without pickles
-(``rgb``, ``depth`` and ``loc``, or ``points``).
+``lidar``), the dictionaries (``digest``: the SHA-256 of the file's bytes, which
+identifies them; ``dictionaries``: the server's path, a hint for workers that share
+it) and ``resolution_deg``; its body is an ``.npz`` without pickles (``rgb``,
+``depth`` and ``loc``, or ``points``).
 
 A **reply** goes to ``reply_to`` with the job's ``correlation_id``: header ``status``
 200 and the float32 feature as the body, or 422 (this object cannot be turned into a
-feature: its message in ``error``) or 503 (this worker cannot serve it now).
+feature: its message in ``error``), 500 (this worker has no dictionaries with the job's
+digest: it will fail the same way until an operator acts) or 503 (this worker cannot
+serve it now).
 
 The queue is declared with ``x-delivery-limit: 1``: RabbitMQ delivers a job at most
 twice (a worker that dies, or gives the job back after its extraction process

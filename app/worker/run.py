@@ -8,6 +8,11 @@ limit; a child that dies or runs past it is replaced and the job given back to t
 queue, which delivers it once more and then dead-letters it (:mod:`app.worker.protocol`):
 every worker also reads the dead letters and answers each with a 422 for its object.
 
+A job names the server's dictionaries by their SHA-256; the worker serves it with a set
+of that content wherever it finds one (its own ``--dictionaries`` or default set, its
+store ``<cache_dir>/dictionaries/<digest>.npz``, the path the job names), and answers it
+with a 500 naming the digest where it has none (:mod:`app.worker.extract`).
+
 SIGTERM or SIGINT: no new job is taken, the running one is finished and answered.
 """
 
@@ -21,13 +26,15 @@ import time
 from multiprocessing import get_context
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
+from pathlib import Path
 from typing import Any
 
 import aio_pika
 from aio_pika.abc import AbstractChannel, AbstractIncomingMessage
 
+from ..services.dictionaries import default_dictionaries_path
 from ..settings import Settings
-from .extract import REFUSED, serve_jobs
+from .extract import MISMATCH, REFUSED, own_dictionaries, serve_jobs
 from .protocol import dead_queue, job_queue_arguments
 
 __all__ = ["add_worker_arguments", "run_worker", "work"]
@@ -41,18 +48,41 @@ class Crashed(Exception):
     """The extraction process died or was killed at the time limit during a job."""
 
 
-class ExtractionProcess:
-    """The child process that codes crops; started again after each crash."""
+def dictionaries_store(settings: Settings) -> Path:
+    """The folder of sets a worker finds by digest (``<digest>.npz``)."""
+    return settings.cache_dir / "dictionaries"
 
-    def __init__(self) -> None:
+
+def own_sets(settings: Settings) -> dict[str, str]:
+    """``digest → path`` of the worker's own sets: ``settings.dictionaries`` and the default
+    set (shipped, or learned into the cache), each hashed once."""
+    paths = [Path(settings.dictionaries)] if settings.dictionaries else []
+    paths.append(default_dictionaries_path(settings.cache_dir))
+    return own_dictionaries(paths)
+
+
+class ExtractionProcess:
+    """The child process that codes crops; started again after each crash.
+
+    ``own`` and ``store``: where its dictionaries are found by digest (``serve_jobs``).
+    """
+
+    def __init__(self, own: dict[str, str] | None = None, store: Path | None = None) -> None:
         self._proc: BaseProcess | None = None
         self._conn: Connection | None = None
         self.starts = 0
+        self.own = dict(own or {})
+        self.store = store
 
     def _start(self) -> Connection:
         ctx = get_context("spawn")
         mine, theirs = ctx.Pipe()
-        proc = ctx.Process(target=serve_jobs, args=(theirs,), daemon=True, name="oscl-extract")
+        proc = ctx.Process(
+            target=serve_jobs,
+            args=(theirs, self.own, self.store),
+            daemon=True,
+            name="oscl-extract",
+        )
         proc.start()
         theirs.close()
         if not mine.poll(START_TIMEOUT_S):
@@ -158,7 +188,14 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
     assert settings.broker_url is not None
     queue_name = settings.broker_queue
     limit = settings.job_time_limit_s
-    extractor = ExtractionProcess()
+    own = await asyncio.to_thread(own_sets, settings)
+    if settings.dictionaries and str(settings.dictionaries) not in own.values():
+        log.warning(
+            "the worker's dictionaries file is not readable: its jobs are looked for elsewhere",
+            extra={"dictionaries": str(settings.dictionaries)},
+        )
+    store = dictionaries_store(settings)
+    extractor = ExtractionProcess(own, store)
     busy = asyncio.Lock()
     done = 0
 
@@ -183,6 +220,11 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                 )
                 await job.reject(requeue=True)
                 return
+            if status == MISMATCH:
+                log.warning(
+                    "job refused: this worker has not the server's dictionaries",
+                    extra={"job": ident, "digest": headers.get("digest"), "reason": payload},
+                )
             await _reply(channel, job, status, payload, ms)
             await job.ack()
             done += 1
@@ -220,7 +262,11 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
         )
         dead = await channel.declare_queue(dead_queue(queue_name), durable=True)
         tags = [await queue.consume(on_job), await dead.consume(on_dead)]
-        log.info("worker ready", extra={"queue": queue_name, "time_limit_s": limit})
+        sets = ", ".join(f"{p} ({d[:12]}…)" for d, p in own.items()) or "none"
+        log.info(
+            "worker ready",
+            extra={"queue": queue_name, "time_limit_s": limit, "dictionaries": sets},
+        )
         await stop.wait()
         await queue.cancel(tags[0])
         await dead.cancel(tags[1])
@@ -237,6 +283,12 @@ def add_worker_arguments(p: argparse.ArgumentParser) -> None:
         help="AMQP URL of the RabbitMQ to take jobs from (default $OSCL_BROKER_URL)",
     )
     p.add_argument("--queue", help="the job queue (default $OSCL_BROKER_QUEUE or oscl.features)")
+    p.add_argument(
+        "--dictionaries",
+        help="a copy of the servers' HMP dictionaries, at any path (default "
+        "$OSCL_DICTIONARIES); jobs find a set by its SHA-256, here, in "
+        "<cache_dir>/dictionaries/<sha256>.npz or at the path the job names",
+    )
     p.add_argument(
         "--time-limit",
         type=float,
@@ -255,6 +307,8 @@ def run_worker(args: argparse.Namespace) -> int:
         overrides["broker_queue"] = args.queue
     if args.time_limit is not None:
         overrides["job_time_limit_s"] = args.time_limit
+    if getattr(args, "dictionaries", None):
+        overrides["dictionaries"] = args.dictionaries
     settings = Settings(**overrides)
     configure_logging(settings.log_level, settings.log_format)
     if not settings.broker_url:

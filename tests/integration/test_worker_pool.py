@@ -17,6 +17,8 @@ skipped, unless ``OSCL_REQUIRE_RABBITMQ=1`` (CI), where they fail.
   posts are taken again.
 * A crafted point cloud that runs past the job time limit on two deliveries ends as
   a 422 for that object, and the worker serves the next one.
+* A worker finds the server's dictionaries by their digest (its own copy at another
+  path, its store); one without them answers 500 naming the digest, not retried.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import hashlib
+import io
 import os
 import secrets
 import shutil
@@ -573,6 +577,61 @@ def test_a_crop_that_crashes_extraction_twice_ends_as_a_422(
         _, points = _lidar_objects()[0]
         ok(robot.post(OBJECTS, json=_cloud_doc(points, "poison", "p-2")), 201)
     assert [o["source_ref"] for o in _objects(server, key, "poison")] == ["p-2"]
+
+
+def test_a_worker_finds_the_servers_dictionaries_by_digest_or_refuses_naming_them(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """A worker with a copy of the server's set at another path serves its jobs. With other
+    bytes at the server's path (same size and time: the server keeps its digest), a worker
+    without a copy answers 500 naming the digest and where to put the file, and the job is
+    not given back; once the file is in that worker's store by digest, it serves."""
+    with np.load(dictionaries) as z:
+        arrays = {k: z[k] for k in z.files}
+    server_file = tmp_path / "server" / "d.npz"
+    server_file.parent.mkdir()
+    np.savez(server_file, **arrays)  # uncompressed: another set of these shapes, same size
+    digest = hashlib.sha256(server_file.read_bytes()).hexdigest()
+    copy = tmp_path / "worker-1" / "mine.npz"
+    copy.parent.mkdir()
+    shutil.copy(server_file, copy)
+    first = pool(dictionaries=str(copy), cache_dir=str(tmp_path / "cache-1")).start()
+    assert f"{copy} ({digest[:12]}" in first.text(), "the worker names its own sets"
+    server = _server(live, queue, server_file)
+    key = server.add_key("robot")
+    server.start()
+    _, points = _lidar_objects()[0]
+    with server.robot(key) as robot:
+        ok(robot.post(OBJECTS, json=_cloud_doc(points, "digest", "d-1")), 201)
+    first.kill9()
+
+    other = {k: v[:, ::-1].copy() if k.endswith("_first") else v for k, v in arrays.items()}
+    buf = io.BytesIO()
+    np.savez(buf, **other)
+    st = server_file.stat()
+    assert len(buf.getvalue()) == st.st_size
+    with server_file.open("r+b") as fh:
+        fh.write(buf.getvalue())
+    os.utime(server_file, ns=(st.st_atime_ns, st.st_mtime_ns))
+    store = tmp_path / "cache-2" / "dictionaries"
+    second = pool(cache_dir=str(tmp_path / "cache-2")).start()
+    with server.robot(key) as robot:
+        r = robot.post(OBJECTS, json=_cloud_doc(points, "digest", "d-2"))
+        assert r.status_code == 500, r.text
+        said = r.json()["detail"]
+        assert f"has not the server's dictionaries (SHA-256 {digest[:12]}" in said
+        assert f"{server_file.resolve()} on this worker is not the server's" in said
+        assert str(store / f"{digest}.npz") in said
+        assert second.count("job refused: this worker has not the server's dictionaries") == 1
+        assert _queue_depths(queue) == (0, 0), "the refused job was given back"
+        store.mkdir(parents=True)
+        shutil.copy(copy, store / f"{digest}.npz")
+        ok(robot.post(OBJECTS, json=_cloud_doc(points, "digest", "d-3")), 201)
+    assert [o["source_ref"] for o in _objects(server, key, "digest")] == ["d-1", "d-3"]
 
 
 def test_a_queue_of_that_name_declared_otherwise_is_a_503_naming_it(
