@@ -146,6 +146,31 @@ def _keyboard_flow(api: Any, w: Any) -> None:
     shot(page, "label")
 
 
+def test_the_open_type_ahead_offers_a_label_that_arrives_meanwhile(
+    server: Server, open_page: Any
+) -> None:
+    """A label that reaches the page while the field is open (here another supervisor's
+    answer; on a slow link, the server's counts after one's own answer) is offered at
+    once, without typing again, and what was typed stays."""
+    server.post("ta", clustered(4, ["yak", "emu"], seed=48))
+    page = open_page("alice").page
+    page.goto("/?stream=ta")
+    page.wait_for_selector("#live-state[data-state=live]")
+    mine = shown_query(page)
+    page.wait_for_load_state("networkidle")
+    page.keyboard.press("/")
+    page.keyboard.type("y")
+    assert page.locator("#label-options [role=option]").count() == 0, "no label yet"
+    with server.user("bob") as api:
+        q = api.post("/api/v1/queries/next", params={"stream": "ta"}).json()
+        assert q["id"] != mine
+        r = api.post(f"/api/v1/queries/{q['id']}/answer", json={"label": "yak"})
+        assert r.status_code == 200, r.text
+    page.wait_for_selector("#label-options:not([hidden]) [role=option]:has-text('yak')")
+    assert page.input_value("#label-input") == "y"
+    assert page.evaluate("document.activeElement.id") == "label-input"
+
+
 def test_the_next_query_shows_before_the_answer_is_saved(server: Server, open_page: Any) -> None:
     """The next card is prefetched: it appears while the answer is still on the wire."""
     server.post("pf", clustered(5, ["fork", "knife", "spoon"], seed=2))
