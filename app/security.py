@@ -48,6 +48,8 @@ class Principal:
     name: str
     role: Role
     via: Literal["key", "bearer", "cookie"]
+    # A robot key's streams (it posts to and reads only those); None: every stream.
+    streams: tuple[str, ...] | None = None
 
 
 def hash_password(password: str) -> str:

@@ -59,8 +59,13 @@ __all__ = [
     "get_services",
     "is_https",
     "known_stream",
+    "may_post",
+    "one_stream",
+    "read_streams",
     "set_session_cookies",
     "sign_in_check",
+    "visible",
+    "visible_stream",
 ]
 
 SESSION_COOKIE = "oscl_session"
@@ -148,6 +153,48 @@ def known_stream(svc: ServiceState, name: str | None) -> None:
     """404 unless ``name`` (when given) names a stream, archived or not."""
     if name is not None and name not in svc.writer.stream_names():
         raise NotFound(f"no stream {name!r}")
+
+
+# A robot key may be scoped to streams (``Principal.streams``): it posts to those only
+# (403 naming them) and reads only theirs. Outside its scope a stream or an object is
+# answered as if it did not exist (404), so ids and names do not leak existence.
+def may_post(who: Principal, stream: str, at: str = "") -> None:
+    """403 unless ``who`` may post to ``stream`` (any stream for an unscoped caller)."""
+    if who.streams is not None and stream not in who.streams:
+        scope = ", ".join(repr(s) for s in who.streams)
+        raise Forbidden(
+            f"{at}this API key may post to stream(s) {scope} only, not to stream {stream!r}"
+        )
+
+
+def visible_stream(who: Principal, name: str | None) -> None:
+    """404 for a stream outside a scoped key's streams, as for one that does not exist."""
+    if name is not None and who.streams is not None and name not in who.streams:
+        raise NotFound(f"no stream {name!r}")
+
+
+def read_streams(who: Principal, stream: str | None) -> tuple[str, ...] | None:
+    """What a listing may show: ``stream`` (404 outside the key's scope), else the key's
+    streams; None: every stream."""
+    visible_stream(who, stream)
+    return (stream,) if stream is not None else who.streams
+
+
+def one_stream(who: Principal, stream: str | None) -> str | None:
+    """The stream a summary (counts, timeline) covers: ``stream`` (404 outside the key's
+    scope), else a scoped key's one stream; a key scoped to several must name one (403)."""
+    scope = read_streams(who, stream)
+    if scope is None or len(scope) == 1:
+        return None if scope is None else scope[0]
+    names = ", ".join(repr(s) for s in scope)
+    raise Forbidden(f"this API key reads stream(s) {names} only: name one with ?stream=")
+
+
+def visible(who: Principal, row: dict[str, Any] | None, what: str) -> dict[str, Any]:
+    """An object's row, or 404 if there is none or it is outside the key's streams."""
+    if row is None or (who.streams is not None and row["stream"] not in who.streams):
+        raise NotFound(f"no {what}")
+    return row
 
 
 def client_address(conn: HTTPConnection) -> str | None:

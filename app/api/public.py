@@ -197,6 +197,7 @@ def key_public(row: Mapping[str, Any]) -> KeyPublic:
         prefix=row["prefix"],
         created_at=iso(row["created_at"]) or "",
         revoked_at=iso(row["revoked_at"]),
+        streams=None if row.get("streams") is None else list(row["streams"]),
     )
 
 

@@ -80,8 +80,18 @@ def _cmd_users_set_disabled(args: argparse.Namespace) -> int:
 
 
 def _cmd_keys_add(args: argparse.Namespace) -> int:
-    key_id, key = _auth_service(args).add_key(args.name)
-    print(f"robot key {args.name} created with id {key_id}; it is shown only now:", file=sys.stderr)
+    from oscl_core.exceptions import InvalidInputError
+
+    try:
+        key_id, key = _auth_service(args).add_key(args.name, streams=args.streams)
+    except InvalidInputError as exc:  # a stream name the API would refuse
+        print(f"oscl: error: {exc}", file=sys.stderr)
+        return 2
+    scope = "every stream" if args.streams is None else "stream(s) " + ", ".join(args.streams)
+    print(
+        f"robot key {args.name} ({scope}) created with id {key_id}; it is shown only now:",
+        file=sys.stderr,
+    )
     print(key)
     return 0
 
@@ -89,7 +99,8 @@ def _cmd_keys_add(args: argparse.Namespace) -> int:
 def _cmd_keys_list(args: argparse.Namespace) -> int:
     for k in _auth_service(args).accounts.list_keys():
         state = "revoked" if k["revoked_at"] else "active"
-        print(f"{k['id']}\t{k['name']}\t{k['prefix']}…\t{state}")
+        scope = "all streams" if k["streams"] is None else ",".join(k["streams"])
+        print(f"{k['id']}\t{k['name']}\t{k['prefix']}…\t{state}\t{scope}")
     return 0
 
 
@@ -129,6 +140,13 @@ def add_commands(sub: Any) -> None:
     )
     p = keys.add_parser("add", help="create a robot key (printed once)")
     p.add_argument("name")
+    p.add_argument(
+        "--stream",
+        dest="streams",
+        action="append",
+        metavar="S",
+        help="the key posts to and reads only this stream (repeat for more; default: all)",
+    )
     add_data_dir_argument(p)
     p.set_defaults(func=_cmd_keys_add)
     p = keys.add_parser("list", help="list robot keys")

@@ -6,10 +6,12 @@ makes and checks the secrets.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Engine, func, insert, select, update
+from sqlalchemy import Engine, RowMapping, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from ..clock import utcnow
@@ -17,6 +19,13 @@ from ..errors import Conflict
 from .tables import keys_t, tokens_t, users_t
 
 __all__ = ["Accounts"]
+
+
+def _key(row: RowMapping) -> dict[str, Any]:
+    out = dict(row)
+    scope = out.get("streams")
+    out["streams"] = None if scope is None else tuple(json.loads(scope))
+    return out
 
 
 class Accounts:
@@ -102,32 +111,43 @@ class Accounts:
                 )
         return bool(res.rowcount)
 
-    def add_key(self, name: str, key_hash: str, prefix: str) -> int:
+    def add_key(
+        self, name: str, key_hash: str, prefix: str, streams: Sequence[str] | None = None
+    ) -> int:
+        """A new key; ``streams`` are the only streams it may post to and read (None: all)."""
+        scope = None if streams is None else json.dumps(sorted(set(streams)))
         with self.engine.begin() as conn:
             return int(
                 conn.execute(
                     insert(keys_t)
-                    .values(name=name, key_hash=key_hash, prefix=prefix, created_at=utcnow())
+                    .values(
+                        name=name,
+                        key_hash=key_hash,
+                        prefix=prefix,
+                        created_at=utcnow(),
+                        streams=scope,
+                    )
                     .returning(keys_t.c.id)
                 ).scalar_one()
             )
 
     def key_by_hash(self, key_hash: str) -> dict[str, Any] | None:
+        """The key's row, ``streams`` as a tuple of names (None: every stream)."""
         with self.engine.connect() as conn:
             row = (
                 conn.execute(select(keys_t).where(keys_t.c.key_hash == key_hash)).mappings().first()
             )
-        return None if row is None else dict(row)
+        return None if row is None else _key(row)
 
     def list_keys(self) -> list[dict[str, Any]]:
         k = keys_t
         with self.engine.connect() as conn:
             rows = conn.execute(
-                select(k.c.id, k.c.name, k.c.prefix, k.c.created_at, k.c.revoked_at).order_by(
-                    k.c.id
-                )
+                select(
+                    k.c.id, k.c.name, k.c.prefix, k.c.created_at, k.c.revoked_at, k.c.streams
+                ).order_by(k.c.id)
             ).mappings()
-            return [dict(r) for r in rows]
+            return [_key(r) for r in rows]
 
     def revoke_key(self, key_id: int) -> bool:
         with self.engine.begin() as conn:

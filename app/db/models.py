@@ -175,6 +175,8 @@ class ApiKey(Base):
     prefix: Mapped[str] = mapped_column(String(16))  # first characters, to tell keys apart
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # The streams it may post to and read, a JSON list; NULL: every stream.
+    streams: Mapped[str | None] = mapped_column(Text)
 
 
 class Token(Base):

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import re
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Literal
@@ -45,6 +47,8 @@ __all__ = ["DEV_KEY", "DEV_PASSWORD", "DEV_USER", "AuthService", "TooManyAttempt
 
 DEV_USER, DEV_PASSWORD, DEV_KEY = "dev", "dev", "oscl-dev-key"
 USER_ROLES = ("admin", "supervisor")
+# A stream's name, as the API takes it (app.api.schemas.STREAM_PATTERN).
+_STREAM_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,100}")
 _pause = asyncio.sleep  # how a refused sign-in waits (tests record it)
 
 
@@ -145,10 +149,24 @@ class AuthService:
             raise InvalidInputError(problem)
         return self.accounts.add_user(name, role, hash_password(password))
 
-    def add_key(self, name: str, key: str | None = None) -> tuple[int, str]:
-        """Create a robot key; returns (id, key). The key is not stored, only its hash."""
+    def add_key(
+        self, name: str, key: str | None = None, streams: Sequence[str] | None = None
+    ) -> tuple[int, str]:
+        """Create a robot key; returns (id, key). The key is not stored, only its hash.
+
+        ``streams``: the only streams the key may post to and read (None: every
+        stream); a name need not be a stream yet (the key's first post creates it).
+        """
+        if streams is not None:
+            if not streams:
+                raise InvalidInputError("a scoped key needs at least one stream")
+            bad = [s for s in streams if not _STREAM_NAME.fullmatch(s)]
+            if bad:
+                raise InvalidInputError(
+                    f"not a stream name: {bad[0]!r} (1–100 of A–Z a–z 0–9 _ . : -)"
+                )
         key = key or new_api_key()
-        return self.accounts.add_key(name, digest(key), key[:10]), key
+        return self.accounts.add_key(name, digest(key), key[:10], streams), key
 
     def ensure_dev(self) -> None:
         """Dev mode only: the account dev/dev (admin) and the robot key 'oscl-dev-key'."""
@@ -261,7 +279,9 @@ class AuthService:
         if row is None or row["revoked_at"] is not None:
             self._keys.pop(h, None)
             raise AuthError("unknown or revoked API key")
-        principal = Principal("robot", int(row["id"]), str(row["name"]), "robot", "key")
+        principal = Principal(
+            "robot", int(row["id"]), str(row["name"]), "robot", "key", row["streams"]
+        )
         if len(self._keys) > 10_000:
             self._keys.clear()
         self._keys[h] = (now, principal)

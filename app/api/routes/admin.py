@@ -75,7 +75,7 @@ async def add_key(
 
 def _add_key(svc: ServiceState, body: KeyCreate) -> KeyCreated:
     """Create a robot key. The response is the only time the key is shown."""
-    key_id, key = svc.auth.add_key(body.name)
+    key_id, key = svc.auth.add_key(body.name, streams=body.streams)
     row = next(k for k in svc.accounts.list_keys() if k["id"] == key_id)
     return KeyCreated(**key_public(row).model_dump(), key=key)
 

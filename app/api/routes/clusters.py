@@ -10,7 +10,7 @@ from fastapi import APIRouter, Path, Query
 
 from ...db.tables import SOURCES
 from ...errors import NotFound
-from ..deps import INT64_MAX, ClustersDB, ObjectsDB, SignedIn, StreamFilter
+from ..deps import INT64_MAX, ClustersDB, ObjectsDB, SignedIn, StreamFilter, visible, visible_stream
 from ..public import cluster_public
 from ..schemas import ClusterPublic, ClustersPublic
 
@@ -32,8 +32,14 @@ def list_clusters(
     offset: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
 ) -> ClustersPublic:
     """Clusters (their centers) with member counts by label source; ``count`` is the total."""
+    visible_stream(who, stream)
     rows, total = clusters.list_clusters(
-        stream=stream, label_source=label_source, sort=sort, limit=limit, offset=offset
+        stream=stream,
+        label_source=label_source,
+        sort=sort,
+        limit=limit,
+        offset=offset,
+        streams=who.streams,
     )
     return ClustersPublic(data=[cluster_public(r) for r in rows], count=total)
 
@@ -48,9 +54,7 @@ def get_cluster(
     who: SignedIn,
 ) -> ClusterPublic:
     """One cluster by its center's object id (404 if that object is not a center)."""
-    row = objects.get_object(center_id)
-    if row is None:
-        raise NotFound(f"no object {center_id}")
+    row = visible(who, objects.get_object(center_id), f"object {center_id}")
     if row["role"] != 1:
         raise NotFound(f"object {center_id} is not a center; its cluster is {row['center_id']}")
     counts = clusters.cluster_counts(center_id)

@@ -11,6 +11,9 @@ A socket lives no longer than its credential: revoking its key, disabling its us
 signing its token or session out closes it at once (close code 1008, the reason in
 words), and its credential is checked again every ``OSCL_WS_RECHECK_S`` seconds, which
 catches an expiry and a change made by another process (``oscl keys revoke``).
+
+A robot key scoped to streams gets their events only; asking for another stream's
+(``?stream=``) is closed at once (code 1008, the reason naming the key's streams).
 """
 
 from __future__ import annotations
@@ -70,6 +73,16 @@ async def events(
         await ws.close(code=1008, reason="cross-origin WebSocket refused")
         return
     await ws.accept()
+    scope = who.streams
+    if scope is not None:
+        if stream is not None and stream not in scope:
+            # Accepted first: a close before the handshake is a bare HTTP 403 without words.
+            names = ", ".join(repr(s) for s in scope)
+            reason = f"this API key reads stream(s) {names} only, not {stream!r}"
+            await ws.close(code=CLOSED_CREDENTIAL, reason=reason[:120])
+            return
+        if len(scope) == 1:
+            stream = scope[0]  # the hub then queues that stream's events only
     kind: Literal["robot", "user"] = "robot" if who.kind == "robot" else "user"
     sub = svc.hub.subscribe(stream, holder=(kind, who.id), credential=credential_digest(ws))
     recheck = asyncio.create_task(_recheck(ws, sub, svc.settings.ws_recheck_s))
@@ -80,7 +93,8 @@ async def events(
             while True:
                 rows = await run_in_threadpool(logged.events_after, last, REPLAY_PAGE, stream)
                 for e in rows:
-                    await _send(ws, e)
+                    if _shown(e, scope):
+                        await _send(ws, e)
                 if rows:
                     last = rows[-1]["id"]
                 if len(rows) < REPLAY_PAGE:
@@ -114,7 +128,8 @@ async def events(
                     return
                 e = get.result()
                 if e["id"] > last:
-                    await _send(ws, e)
+                    if _shown(e, scope):
+                        await _send(ws, e)
                     last = e["id"]
         finally:
             closed.cancel()
@@ -125,6 +140,11 @@ async def events(
     finally:
         recheck.cancel()
         svc.hub.unsubscribe(sub)
+
+
+def _shown(event: dict[str, Any], scope: tuple[str, ...] | None) -> bool:
+    """Whether a key scoped to ``scope`` sees the event (as a ``?stream=`` filter would)."""
+    return scope is None or event.get("stream") in (None, *scope)
 
 
 async def _recheck(ws: WebSocket, sub: Subscription, every_s: float) -> None:

@@ -32,7 +32,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ...errors import PayloadTooLarge
 from ..bodies import large_body
-from ..deps import Services, ServiceState, SignedIn, Supervisor, known_stream
+from ..deps import Services, ServiceState, SignedIn, Supervisor, known_stream, visible_stream
 from ..label_files import (
     ImportRow,
     csv_chunks,
@@ -113,6 +113,7 @@ def export_labels(
     ``kitti``: the labelled LiDAR objects only, one KITTI tracking label line each
     (``frame track`` + label_2 fields + score), the box fitted to the stored points.
     """
+    visible_stream(who, name)
     known_stream(svc, name)
     pages = _pages(svc, name)
     chunks = {"csv": csv_chunks, "jsonl": jsonl_chunks}.get(format)

@@ -9,7 +9,7 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from ..deps import Services, SignedIn, StreamFilter, known_stream
+from ..deps import Services, SignedIn, StreamFilter, known_stream, one_stream
 
 __all__ = ["router"]
 
@@ -29,6 +29,7 @@ def timeline(svc: Services, who: SignedIn, stream: StreamFilter = None) -> dict[
     (``[{answers, accuracy}]``, one point per answer count, at most 300).
     ``?stream=`` replays that stream's events only (each stream's timeline is kept).
     """
+    stream = one_stream(who, stream)
     known_stream(svc, stream)
     tl = svc.timelines.of(stream)
     events, objects = svc.reads.events, svc.reads.objects

@@ -22,6 +22,7 @@ from oscl_core.readers import read_rgbd_arrays
 
 from ...db.reads import ObjectReads
 from ...errors import NotFound, PayloadTooLarge, ServiceError, Unavailable
+from ...security import Principal
 from ...services.writer import NewObject
 from ..bodies import JsonBounds, json_body, large_body, parse, read_json, request_body
 from ..deps import (
@@ -34,6 +35,9 @@ from ..deps import (
     SignedIn,
     StreamFilter,
     Supervisor,
+    may_post,
+    visible,
+    visible_stream,
 )
 from ..public import object_public
 from ..schemas import (
@@ -234,6 +238,7 @@ async def create_object(request: Request, svc: Services, robot: Robot) -> Object
     async with svc.features.in_order(robot.id) as turn:
         raw = await read_json(request, _bounds(svc.settings, batch=False))
         body = await run_in_threadpool(parse, ObjectCreate, raw)
+        may_post(robot, body.stream)
         [item] = await _ready([await run_in_threadpool(_decode, body, svc, None)])
         [rec] = await _insert(svc, [item], turn)
     return object_public(rec, [m[0] for m in item.media], ground_truth=body.ground_truth)
@@ -250,6 +255,8 @@ async def create_objects(request: Request, svc: Services, robot: Robot) -> Objec
             raise PayloadTooLarge(
                 f"{len(body.objects)} objects in one batch; the limit is {svc.settings.max_batch}"
             )
+        for i, o in enumerate(body.objects):
+            may_post(robot, o.stream, f"object {i}: ")
         decoded = await run_in_threadpool(
             lambda: [_decode(o, svc, i) for i, o in enumerate(body.objects)]
         )
@@ -290,7 +297,10 @@ def list_objects(
     limit: int = Query(100, ge=1, le=1000),
     label_source: str | None = Query(None, pattern="^(human|propagated|predicted|pending)$"),
 ) -> ObjectsPublic:
-    rows = objects.list_objects(stream=stream, after=after, limit=limit, label_source=label_source)
+    visible_stream(who, stream)
+    rows = objects.list_objects(
+        stream=stream, after=after, limit=limit, label_source=label_source, streams=who.streams
+    )
     return _with_media(objects, rows)
 
 
@@ -300,17 +310,15 @@ def _with_media(objects: ObjectReads, rows: list[dict[str, Any]]) -> ObjectsPubl
     return ObjectsPublic(data=[object_public(r, media[r["id"]]) for r in rows], count=len(rows))
 
 
-def _existing(objects: ObjectReads, object_id: int) -> dict[str, Any]:
-    row = objects.get_object(object_id)
-    if row is None:
-        raise NotFound(f"no object {object_id}")
-    return row
+def _existing(objects: ObjectReads, object_id: int, who: Principal) -> dict[str, Any]:
+    """The object (404 if there is none, or it is outside a scoped key's streams)."""
+    return visible(who, objects.get_object(object_id), f"object {object_id}")
 
 
 @router.get("/{object_id}")
 def get_object(object_id: PathId, objects: ObjectsDB, who: SignedIn) -> ObjectPublic:
     """One object, its current label (and a guess while it is pending) and its cluster."""
-    row = _existing(objects, object_id)
+    row = _existing(objects, object_id, who)
     return object_public(row, objects.media_names(object_id))
 
 
@@ -323,7 +331,7 @@ def get_cluster(
     limit: int = Query(100, ge=1, le=1000),
 ) -> ObjectsPublic:
     """The members of the object's cluster (its center first if ``after`` is 0)."""
-    center = _existing(objects, object_id)["center_id"]
+    center = _existing(objects, object_id, who)["center_id"]
     rows = objects.cluster_members(center, limit, after)
     return _with_media(objects, rows)
 
@@ -334,6 +342,8 @@ MediaName = Annotated[str, Path(pattern=r"^[a-z0-9_]{1,40}$", description="rgb, 
 @router.get("/{object_id}/media/{name}")
 def get_media(object_id: PathId, name: MediaName, objects: ObjectsDB, who: SignedIn) -> Response:
     """What the robot sent: ``rgb``, ``depth``, ``mask`` (PNG) or ``points`` (.npy)."""
+    if who.streams is not None:
+        _existing(objects, object_id, who)
     found = objects.get_media(object_id, name)
     if found is None:
         raise NotFound(f"object {object_id} has no {name!r} media")

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Response
 from ...errors import NotFound
 from ...web import cloud
 from ...web.pictures import ViewName, draw
-from ..deps import ObjectsDB, PathId, Services, SignedIn
+from ..deps import ObjectsDB, PathId, Services, SignedIn, visible
 
 __all__ = ["router"]
 
@@ -33,6 +33,8 @@ _IMMUTABLE = {"Cache-Control": "private, max-age=86400, immutable"}
 )
 def object_view(object_id: PathId, name: ViewName, svc: Services, who: SignedIn) -> Response:
     """A picture of an object rendered on the server (PNG)."""
+    if who.streams is not None:
+        visible(who, svc.reads.objects.get_object(object_id), f"object {object_id}")
     png = svc.pictures.get((object_id, name))
     if png is None:
         png = draw(svc.reads.objects, object_id, name)
@@ -48,9 +50,7 @@ def object_view(object_id: PathId, name: ViewName, svc: Services, who: SignedIn)
 def object_cloud(object_id: PathId, objects: ObjectsDB, who: SignedIn) -> Response:
     """An RGB-D crop as a coloured point cloud (.npy, n × 6 float32: x y z r g b),
     back-projected through a Kinect's pinhole; LiDAR points are at ``/media/points``."""
-    row = objects.get_object(object_id)
-    if row is None:
-        raise NotFound(f"no object {object_id}")
+    visible(who, objects.get_object(object_id), f"object {object_id}")
     depth = objects.get_media(object_id, "depth")
     if depth is None:
         raise NotFound(f"object {object_id} has no depth crop to make a point cloud of")

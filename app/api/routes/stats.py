@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 from ...services.labelset import LabelSet
-from ..deps import ObjectsDB, Services, SignedIn, StreamFilter, known_stream
+from ..deps import ObjectsDB, Services, SignedIn, StreamFilter, known_stream, one_stream
 from ..schemas import StatsPublic
 
 __all__ = ["router"]
@@ -49,6 +49,7 @@ def stats(svc: Services, who: SignedIn, stream: StreamFilter = None) -> StatsPub
     """Objects, clusters, queries asked/answered/pending/withdrawn, labels by source:
     of every stream, or of ``stream`` only (404 for a stream that does not exist;
     ``last_event_id`` is then that stream's newest event)."""
+    stream = one_stream(who, stream)
     known_stream(svc, stream)
     return StatsPublic(
         **svc.reads.streams.stats(stream),
@@ -66,6 +67,7 @@ def labels(
     With ``stream``, every label of its label set is listed too (``count`` 0 if none
     uses it yet), each with its fixed ``key`` (1–9 or null) and ``colour``.
     """
+    stream = one_stream(who, stream)
     known = objects.known_labels(stream)
     data: list[dict[str, Any]] = [{"label": lab, "count": n} for lab, n in known]
     row = next((r for r in svc.repo.streams() if r["name"] == stream), None) if stream else None

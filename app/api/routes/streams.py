@@ -21,7 +21,7 @@ from fastapi import APIRouter, Depends, Path, Query
 from ...errors import NotFound
 from ...services.labelset import LabelSet
 from ..bodies import json_body, request_body
-from ..deps import Admin, Services, SignedIn, StreamsDB, known_stream
+from ..deps import Admin, Services, SignedIn, StreamsDB, known_stream, visible_stream
 from ..public import stream_public
 from ..schemas import (
     STREAM_PATTERN,
@@ -65,7 +65,8 @@ def list_streams(
     rows = [
         stream_public(r)
         for r in streams.stream_summaries()
-        if include_archived or r["archived_at"] is None
+        if (include_archived or r["archived_at"] is None)
+        and (who.streams is None or r["name"] in who.streams)
     ]
     return StreamsPublic(data=rows, count=len(rows))
 
@@ -73,6 +74,7 @@ def list_streams(
 @router.get("/streams/{name}")
 def get_stream(name: StreamPath, svc: Services, who: SignedIn) -> StreamPublic:
     """One stream (archived or not), its label set with the objects of each label."""
+    visible_stream(who, name)
     return _one(svc, name)
 
 
@@ -107,6 +109,7 @@ async def update_stream(
 @router.get("/streams/{name}/labels")
 def get_labels(name: StreamPath, svc: Services, who: SignedIn) -> LabelSetPublic:
     """The stream's label set, with the objects of each label."""
+    visible_stream(who, name)
     return _one(svc, name).label_set
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, Field, StringConstraints, ValidationInfo, field_validator
 
 from ...security import MAX_PASSWORD, password_problem
-from ._common import PRINTABLE_SCHEMA, AccountName, Printable, Strict
+from ._common import PRINTABLE_SCHEMA, AccountName, Printable, StreamName, Strict
 
 __all__ = ["KeyCreate", "KeyCreated", "KeyPublic", "TokenPublic", "UserCreate", "UserPublic"]
 
@@ -50,6 +50,12 @@ class UserPublic(BaseModel):
 
 class KeyCreate(Strict):
     name: AccountName
+    streams: list[StreamName] | None = Field(
+        None,
+        min_length=1,
+        max_length=100,
+        description="the only streams the key may post to and read; absent: every stream",
+    )
 
 
 class KeyPublic(BaseModel):
@@ -58,6 +64,7 @@ class KeyPublic(BaseModel):
     prefix: str
     created_at: str
     revoked_at: str | None
+    streams: list[str] | None = Field(None, description="its streams; null: every stream")
 
 
 class KeyCreated(KeyPublic):

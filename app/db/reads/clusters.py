@@ -3,6 +3,7 @@ similarity, and the typical similarity of a stream's satellites."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Engine, case, func, select
@@ -26,8 +27,10 @@ class ClusterReads:
         sort: str = "size",
         limit: int = 50,
         offset: int = 0,
+        streams: Sequence[str] | None = None,
     ) -> tuple[list[dict[str, Any]], int]:
-        """Clusters (centers) with their member counts by label source, and the total.
+        """Clusters (centers) with their member counts by label source, and the total
+        (of ``stream`` and of ``streams`` if given).
 
         ``label_source`` filters on the center's own source (the cluster's label);
         ``sort`` is ``size`` (most members first), ``pending`` (most members without a
@@ -62,6 +65,8 @@ class ClusterReads:
         conds: list[Any] = [c.c.role == 1]
         if stream is not None:
             conds.append(s.c.name == stream)
+        if streams is not None:
+            conds.append(s.c.name.in_(streams))
         if label_source is not None:
             conds.append(c.c.label_source == label_source)
         order = {

@@ -33,14 +33,23 @@ class ObjectReads:
         return rows[0] if rows else None
 
     def list_objects(
-        self, *, stream: str | None, after: int, limit: int, label_source: str | None = None
+        self,
+        *,
+        stream: str | None,
+        after: int,
+        limit: int,
+        label_source: str | None = None,
+        streams: Sequence[str] | None = None,
     ) -> list[dict[str, Any]]:
+        """A page of objects, id > ``after``: of ``stream`` and of ``streams`` if given."""
         o = objects_t
         stmt = select(o.c.id).where(o.c.id > after).order_by(o.c.id).limit(limit)
+        if stream is not None or streams is not None:
+            stmt = stmt.join(streams_t, streams_t.c.id == o.c.stream_id)
         if stream is not None:
-            stmt = stmt.join(streams_t, streams_t.c.id == o.c.stream_id).where(
-                streams_t.c.name == stream
-            )
+            stmt = stmt.where(streams_t.c.name == stream)
+        if streams is not None:
+            stmt = stmt.where(streams_t.c.name.in_(streams))
         if label_source is not None:
             stmt = stmt.where(o.c.label_source == label_source)
         with self.engine.connect() as conn:
