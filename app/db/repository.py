@@ -48,6 +48,8 @@ from .tables import (
 __all__ = ["SOURCES", "GraphRows", "Repository", "WriteSet", "aware", "utcnow"]
 
 lease_t: Table = WriterLease.__table__  # type: ignore[assignment]
+# The sequence of each table whose ids the writer assigns (PostgreSQL; migration 0006).
+_SEQUENCES = {t: f"{t}_id_seq" for t in ("streams", "objects", "queries", "answers", "events")}
 
 
 @dataclass
@@ -202,6 +204,38 @@ class Repository:
                 conn.execute(insert(answers_t), ws.answers)
             if ws.events:
                 conn.execute(insert(events_t), ws.events)
+
+    @property
+    def has_sequences(self) -> bool:
+        """Whether the writer's ids come from sequences (PostgreSQL), see :mod:`app.db.ids`."""
+        return self.engine.dialect.name == "postgresql"
+
+    def reserve_ids(self, table: str, n: int) -> list[int]:
+        """``n`` fresh ids of ``table`` from its sequence (PostgreSQL), in increasing order.
+
+        ``nextval`` is never rolled back: an id reserved is never handed out again,
+        whether or not a commit ever uses it.
+        """
+        if table not in _SEQUENCES:
+            raise ValueError(f"no id sequence for {table!r}")
+        stmt = text(f"SELECT nextval('{_SEQUENCES[table]}') FROM generate_series(1, :n)")
+        with self.engine.connect() as conn:
+            ids = [int(i) for i in conn.execute(stmt, {"n": n}).scalars()]
+            conn.commit()
+        return sorted(ids)
+
+    def rewind_ids(self) -> None:
+        """Set each sequence so that its next id is ``max(id) + 1`` (PostgreSQL): the ids
+        reserved and never committed are handed out again (the fenced owner's loads
+        only, see :mod:`app.db.ids`)."""
+        with self.engine.begin() as conn:
+            for table, seq in _SEQUENCES.items():
+                conn.execute(
+                    text(
+                        f"SELECT setval('{seq}', (SELECT coalesce(max(id), 0) + 1 FROM {table}),"
+                        " false)"
+                    )
+                )
 
     def next_ids(self) -> dict[str, int]:
         """One past the largest id of every table whose ids the writer assigns."""

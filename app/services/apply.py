@@ -2,12 +2,12 @@
 
 :class:`Sessions` holds one :class:`~oscl_core.session.StreamSession` per stream,
 finds the one an object or a query belongs to, hands out the ids the writer
-assigns, loads the sessions from the store, and applies a
-:mod:`~app.services.commands` record: the few rules that span streams (a request's
-objects validated together before the first is inserted, one lease per supervisor
-across all streams, all-or-none imports) and the session's for the rest. It
-returns the command's result and the typed changes the writer stages; it writes
-nothing itself.
+assigns (drawn from the store: :mod:`app.db.ids`), loads the sessions from the
+store, and applies a :mod:`~app.services.commands` record: the few rules that span
+streams (a request's objects validated together before the first is inserted, one
+lease per supervisor across all streams, all-or-none imports) and the session's for
+the rest. It returns the command's result and the typed changes the writer stages;
+it writes nothing itself.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from oscl_core.session import (
 from oscl_core.session import changes as ch
 from oscl_core.session.queue import Query
 
+from ..db.ids import StoreIds
 from ..db.repository import Repository
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
 from ..settings import Settings
@@ -66,13 +67,12 @@ class Sessions:
         self.repo = repo
         self.settings = settings
         self.by_name: dict[str, StreamSession] = {}
-        self._next: dict[str, int] = {}
+        self.ids = StoreIds(repo)
 
     def alloc(self, table: str) -> int:
-        """The next id of ``table`` (streams, objects, queries, answers, events)."""
-        i = self._next[table]
-        self._next[table] = i + 1
-        return i
+        """The next id of ``table`` (streams, objects, queries, answers, events), from
+        the store (:mod:`app.db.ids`); raises :class:`~app.db.ids.IdsUnavailable`."""
+        return self.ids(table)
 
     def clear(self) -> None:
         self.by_name = {}
@@ -97,7 +97,7 @@ class Sessions:
             self.by_name = {}
         else:
             self.by_name = {n: st for n, st in self.by_name.items() if st.id not in only}
-        self._next = self.repo.next_ids()
+        self.ids.reset()
         for row in self.repo.streams():
             if only is None or row["id"] in only:
                 st = restore_stream(self.repo, row, self.alloc)

@@ -37,6 +37,7 @@ from oscl_core.session import StreamSession
 
 from ..clock import utcnow
 from ..db.faults import StoreFault, StoreHealth, classify, sqlite_folder
+from ..db.ids import IdsUnavailable
 from ..db.repository import Repository, WriteSet
 from ..db.writes import stage
 from ..errors import ServiceError, Unavailable
@@ -235,11 +236,17 @@ class Writer(c.Commands):
             except (ServiceError, OsclError) as exc:
                 results.append((q, None, exc))  # refused: nothing changed, nothing staged
                 continue
+            except IdsUnavailable as exc:  # halfway through: recover as from a failed commit
+                self._no_ids(batch, ws, exc)
+                return None
             except BaseException as exc:  # a bug: the sessions may be half-updated
                 self._bug(batch, q, exc)
                 return None
             try:
                 stage(ws, changes, self.sessions.alloc)
+            except IdsUnavailable as exc:
+                self._no_ids(batch, ws, exc)
+                return None
             except BaseException as exc:  # (a value the store cannot hold: a bug too)
                 self._bug(batch, q, exc)
                 return None
@@ -250,6 +257,13 @@ class Writer(c.Commands):
                 if name in self._streams:
                     touched.add(self._streams[name].id)
         return ws, results, touched
+
+    def _no_ids(self, batch: list[Queued], ws: WriteSet, exc: IdsUnavailable) -> None:
+        """The store handed out no ids (it is unreachable): a store fault, the batch
+        fails and the sessions reload, as after a failed commit (nothing was written)."""
+        log.debug("reserving ids failed", exc_info=True)
+        cause = exc.__cause__ if isinstance(exc.__cause__, Exception) else exc
+        self._store_failed(batch, ws, classify(cause, self._folder))
 
     def _bug(self, batch: list[Queued], q: Queued, exc: BaseException) -> None:
         log.exception("writer command %s failed", _kind(q), exc_info=exc)
