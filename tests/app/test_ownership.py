@@ -27,7 +27,7 @@ from app.db.repository import Repository, WriteSet
 from app.errors import NotOwner, Unavailable
 from app.services.writer import NewObject, Writer
 from tests.app.conftest import ServiceFactory, make_settings, vec, writer_opener
-from tests.live import free_port
+from tests.support.live import free_port
 
 D = 8
 WAIT_S = 30.0

@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 from app.cli import main
 from app.main import create_app
 from tests.app.conftest import make_settings, vec
-from tests.live import REPO, free_port
+from tests.support.live import REPO, free_port
 
 PASSWORD = "a long password"  # the CLI holds new accounts to the password policy
 

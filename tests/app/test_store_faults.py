@@ -33,7 +33,7 @@ from app.errors import Unavailable
 from app.services.writer import NewObject, Writer
 from oscl_core.exceptions import InvalidInputError
 from tests.app.conftest import ServiceFactory, make_settings, vec, writer_opener
-from tests.live import free_port
+from tests.support.live import free_port
 
 D = 8
 WAIT_S = 30.0

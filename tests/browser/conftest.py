@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.live import free_port, run_oscl
+from tests.support.live import free_port, run_oscl
 
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "test-artifacts" / "screenshots"

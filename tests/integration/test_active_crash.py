@@ -32,8 +32,7 @@ import numpy as np
 import pytest
 
 from oscl_core import ActiveLearner, ExemplarClusterer
-
-from .support import (
+from tests.support.api import (
     OBJECTS,
     all_objects,
     all_queries,

@@ -11,7 +11,15 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from .support import OBJECTS, all_objects, all_queries, clustered, credentials, ok, post_all
+from tests.support.api import (
+    OBJECTS,
+    all_objects,
+    all_queries,
+    clustered,
+    credentials,
+    ok,
+    post_all,
+)
 
 if TYPE_CHECKING:
     import httpx

@@ -64,8 +64,7 @@ import numpy as np
 import pytest
 
 from oscl_core import ExemplarClusterer
-
-from .support import (
+from tests.support.api import (
     OBJECTS,
     all_queries,
     check_acknowledged,

@@ -21,8 +21,17 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
+from tests.support.api import (
+    OBJECTS,
+    all_objects,
+    check_consistent,
+    clustered,
+    credentials,
+    ok,
+    with_refs,
+)
+
 from .conftest import PASSWORD
-from .support import OBJECTS, all_objects, check_consistent, clustered, credentials, ok, with_refs
 
 if TYPE_CHECKING:
     from .conftest import Live, LiveServer

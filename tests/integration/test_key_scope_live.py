@@ -18,7 +18,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from .support import OBJECTS, all_objects, clustered, credentials, ok
+from tests.support.api import OBJECTS, all_objects, clustered, credentials, ok
 
 if TYPE_CHECKING:
     from .conftest import Live

@@ -17,8 +17,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.support.api import (
+    all_objects,
+    answer_all,
+    clustered,
+    credentials,
+    ok,
+    post_all,
+    with_refs,
+)
+
 from .conftest import PASSWORD, REPO, Live
-from .support import all_objects, answer_all, clustered, credentials, ok, post_all, with_refs
 
 
 def _oscl(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess[str]:

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from .support import OBJECTS, all_objects, answer_all, clustered, credentials, ok, post_all
+from tests.support.api import OBJECTS, all_objects, answer_all, clustered, credentials, ok, post_all
 
 if TYPE_CHECKING:
     from .conftest import Live

@@ -22,7 +22,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from .support import (
+from tests.support.api import (
     DIM,
     OBJECTS,
     all_objects,

@@ -20,9 +20,9 @@ from app.db.models import Event
 from app.db.ownership import Ownership
 from app.db.repository import Repository, WriteSet
 from app.errors import NotOwner
+from tests.support.api import clustered, credentials, post_all, stats, with_refs
 
 from .conftest import PG_ADMIN_URL, ServerError
-from .support import clustered, credentials, post_all, stats, with_refs
 
 if TYPE_CHECKING:
     from .conftest import Backend, Live

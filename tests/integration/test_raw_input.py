@@ -30,10 +30,10 @@ from oscl_core.dictionaries import learn_hmp_dictionaries, synthetic_scenes
 from oscl_core.features import FeatureExtractor, prepare_rgbd
 from oscl_core.hmp import HMPDictionaries
 from oscl_core.readers import iter_kitti_crops, read_rgbd_crop
+from tests.support.api import OBJECTS, ok
 
 from ..conftest import SHARED, need
 from .conftest import Backend, Live, LiveServer
-from .support import OBJECTS, ok
 
 pytestmark = pytest.mark.slow
 

@@ -47,8 +47,7 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import pytest
 
-from .conftest import PG_ADMIN_URL, ServerError
-from .support import (
+from tests.support.api import (
     OBJECTS,
     Pair,
     all_objects,
@@ -65,6 +64,8 @@ from .support import (
     stripped,
     with_refs,
 )
+
+from .conftest import PG_ADMIN_URL, ServerError
 
 if TYPE_CHECKING:
     from .conftest import Backend, Live, LiveServer

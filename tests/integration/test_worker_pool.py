@@ -49,9 +49,9 @@ from threadpoolctl import threadpool_limits
 from app.services.remote import POLL_EVERY_S
 from oscl_core.features import FeatureExtractor
 from oscl_core.hmp import HMPDictionaries
+from tests.support.api import OBJECTS, ok
 
 from .conftest import REPO, Backend, Live, LiveServer
-from .support import OBJECTS, ok
 from .test_raw_input import (  # noqa: F401 - the module's dictionaries fixture
     _lidar_objects,
     _reference,

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 
 if TYPE_CHECKING:
-    from .conftest import Live, LiveServer
+    from tests.integration.conftest import Live, LiveServer
 
 OBJECTS = "/api/v1/objects"
 DIM = 16

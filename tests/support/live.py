@@ -1,4 +1,4 @@
-"""What the suites that start real ``oscl serve`` processes share: a free port, the CLI."""
+"""What the suites that start real ``oscl`` processes share: a free port, the CLI."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def free_port() -> int:
