@@ -16,7 +16,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from oscl_core.experiment import ExperimentConfig as _PAPER  # the learners' own defaults
+from oscl_core.evaluation.experiment import ExperimentConfig as _PAPER  # the learners' own defaults
 
 __all__ = ["Settings", "get_settings"]
 

@@ -33,8 +33,8 @@ from numpy.typing import NDArray
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from oscl_core.metrics import timing_summary  # noqa: E402
-from oscl_core.synthetic import make_stream  # noqa: E402
+from oscl_core.evaluation.metrics import timing_summary  # noqa: E402
+from oscl_core.evaluation.synthetic import make_stream  # noqa: E402
 
 __all__ = [
     "API",

@@ -29,9 +29,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from oscl_core.dictionaries import default_dictionaries, synthetic_scenes  # noqa: E402
-from oscl_core.features import FeatureExtractor  # noqa: E402
-from oscl_core.hmp import HMPDictionaries, StageTimes  # noqa: E402
+from oscl_core.features.dictionaries import default_dictionaries, synthetic_scenes  # noqa: E402
+from oscl_core.features.hmp import HMPDictionaries, StageTimes  # noqa: E402
+from oscl_core.features.pipeline import FeatureExtractor  # noqa: E402
 
 KITTI = ROOT.parent / "shared" / "data" / "kitti_raw_2011_09_26_drive_0001"
 
@@ -121,7 +121,7 @@ def main() -> None:
     total = sum(r[2] for r in results)
     slowest = max(r[0] for r in results)
     stages = {k: v / results[0][2] * 1e3 for k, v in results[0][1].items()}
-    from oscl_core.features import prepare_lidar, prepare_rgbd  # noqa: F401  (for the note)
+    from oscl_core.features.pipeline import prepare_lidar, prepare_rgbd  # noqa: F401  (for the note)
 
     report = {
         "kind": args.kind,

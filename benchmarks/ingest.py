@@ -61,7 +61,7 @@ from _live import (  # noqa: E402
     start_server,
 )
 
-from oscl_core.dictionaries import synthetic_scenes  # noqa: E402
+from oscl_core.features.dictionaries import synthetic_scenes  # noqa: E402
 
 KITTI = ROOT.parent.parent / "shared" / "data" / "kitti_raw_2011_09_26_drive_0001"
 WARM_UP = 4  # objects per worker before the clock: the workers load and compile

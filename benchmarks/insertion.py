@@ -30,10 +30,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from oscl_core import ActiveLearner, warm_up
-from oscl_core.exemplar import ExemplarClusterer
-from oscl_core.metrics import timing_summary
-from oscl_core.star import OnlineStarClustering
-from oscl_core.synthetic import stream_chunks
+from oscl_core.cluster.exemplar import ExemplarClusterer
+from oscl_core.cluster.star import OnlineStarClustering
+from oscl_core.evaluation.metrics import timing_summary
+from oscl_core.evaluation.synthetic import stream_chunks
 
 PREGENERATE_BYTES = 1 << 30
 ACTIVE, EXEMPLAR = ActiveLearner.default_params(), ExemplarClusterer.default_params()

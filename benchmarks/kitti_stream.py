@@ -42,8 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.cli import main as oscl  # noqa: E402
-from oscl_core.datasets import load_dataset  # noqa: E402
-from oscl_core.experiment import ExperimentConfig, run_experiment  # noqa: E402
+from oscl_core.evaluation.datasets import load_dataset  # noqa: E402
+from oscl_core.evaluation.experiment import ExperimentConfig, run_experiment  # noqa: E402
 
 KITTI = ROOT.parent / "shared" / "data" / "kitti_raw_2011_09_26_drive_0001"
 PAPER_STREAM = 41_876  # the paper's RGB-D stream, for which τ = 2e-4 was chosen

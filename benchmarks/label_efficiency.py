@@ -45,13 +45,13 @@ from numpy.typing import NDArray
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from oscl_core.active import ActiveLearner  # noqa: E402
-from oscl_core.datasets import Dataset, load_dataset  # noqa: E402
-from oscl_core.experiment import ExperimentConfig, run_experiment  # noqa: E402
-from oscl_core.kernels import InverseCityBlock  # noqa: E402
-from oscl_core.learner import Learner  # noqa: E402
-from oscl_core.metrics import cluster_quality  # noqa: E402
-from oscl_core.synthetic import make_stream  # noqa: E402
+from oscl_core.cluster.kernels import InverseCityBlock  # noqa: E402
+from oscl_core.evaluation.datasets import Dataset, load_dataset  # noqa: E402
+from oscl_core.evaluation.experiment import ExperimentConfig, run_experiment  # noqa: E402
+from oscl_core.evaluation.metrics import cluster_quality  # noqa: E402
+from oscl_core.evaluation.synthetic import make_stream  # noqa: E402
+from oscl_core.labelling.active import ActiveLearner  # noqa: E402
+from oscl_core.labelling.learner import Learner  # noqa: E402
 
 SHARED = ROOT.parent / "shared"
 KITTI = SHARED / "data" / "kitti_raw_2011_09_26_drive_0001"

@@ -13,7 +13,7 @@ warm-up objects (kernels compile off the clock), then for ``--duration`` seconds
   connection each) post one object per request (``--batch N``: N per
   ``/objects/batch`` request) and send the next as soon as the last is
   acknowledged, which is the highest rate the machine sustains. The objects are
-  one seeded stream of clustered unit vectors (``oscl_core.synthetic``,
+  one seeded stream of clustered unit vectors (``oscl_core.evaluation.synthetic``,
   ``--classes`` classes, as in ``service.py``), each with a unique ``source_ref``
   and its class as ``ground_truth``, so new centers, and with them queries, keep
   appearing all along;
@@ -184,7 +184,7 @@ def _generate(
     """The generator process: ``(first index, bodies, classes)`` chunks, until terminated."""
     from threadpoolctl import threadpool_limits
 
-    from oscl_core.synthetic import stream_chunks
+    from oscl_core.evaluation.synthetic import stream_chunks
 
     start = 0
     # One BLAS thread: a spinning pool would compete with the server for the cores.

@@ -59,7 +59,7 @@ sys.path.insert(0, str(ROOT))
 
 from _live import free_port, process_tree, rss_bytes  # noqa: E402
 
-from oscl_core.synthetic import stream_chunks  # noqa: E402
+from oscl_core.evaluation.synthetic import stream_chunks  # noqa: E402
 
 PAPER_N, PAPER_D, PAPER_CLASSES = 41_876, 42_000, 51
 PASSWORD = "long-stream-password"

@@ -7,9 +7,9 @@ The HMP coding problems, on a seeded random unit-norm dictionary and Gaussian
 signals: 5×5 gray/depth patches (m = 25, K = 75, 5 atoms), 5×5 RGB/normal patches
 (m = 75, K = 150, 5 atoms), layer 2 (m = 1200, K = 500 and m = 2400, K = 1000,
 10 atoms). The Gram matrix is computed once outside the timings, as when one
-dictionary codes many images. "total" is :func:`oscl_core.omp.batch_omp` (the
+dictionary codes many images. "total" is :func:`oscl_core.features.omp.batch_omp` (the
 BLAS ``X D`` plus the OMP plus the dense output); "omp only" is
-:func:`oscl_core.omp.omp_gram` given ``X D``; scikit-learn is
+:func:`oscl_core.features.omp.omp_gram` given ``X D``; scikit-learn is
 ``orthogonal_mp_gram(G, Dᵀ Xᵀ)`` including that product. Each figure is the best
 of ``--repeat`` runs, in µs per signal. Serial and scikit-learn cases run first,
 the parallel ones last, so that numba's spinning threads never sit beside a BLAS
@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sklearn.linear_model import orthogonal_mp_gram
 
-from oscl_core.omp import batch_omp, omp_gram
-from oscl_core.omp import warm_up as omp_warm_up
+from oscl_core.features.omp import batch_omp, omp_gram
+from oscl_core.features.omp import warm_up as omp_warm_up
 
 # name, m, K, n_nonzero, signals for numba, signals for scikit-learn
 CASES = [

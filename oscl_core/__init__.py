@@ -6,21 +6,34 @@ default one (:class:`ActiveLearner`: novelty queries under a label budget, label
 from the nearest answers), metrics and the experiment runner. Imports numpy, scipy,
 scikit-learn and numba only (matplotlib lazily, for plots).
 
+The package is laid out as the system is:
+
+* :mod:`oscl_core.cluster` — online clustering of the stream (the paper's exemplar
+  clustering, Online Star Clustering, kernels, the events an insertion returns);
+* :mod:`oscl_core.labelling` — from clusters and a few answers to labels (the paper's
+  learner, label propagation, the default :class:`ActiveLearner`);
+* :mod:`oscl_core.session` — one stream's labelling session as a service holds it
+  (queue, leases, suggestions, label changes), without threads, storage or HTTP;
+* :mod:`oscl_core.features` — from depth images and LiDAR crops to HMP features;
+* :mod:`oscl_core.readers` — the raw data formats (KITTI, Washington RGB-D);
+* :mod:`oscl_core.evaluation` — experiments, metrics, reports, synthetic streams.
+
 ``__all__`` is the online-learning API: the learners and clusterers, their
 propagation rules, the events and labels they return, the kernels, and every
-error and warning the library raises on purpose. The feature pipeline, the file
-readers, the metrics and the experiment runner are used as modules
-(``oscl_core.features``, ``oscl_core.readers``, ``oscl_core.metrics``, ...).
+error and warning the library raises on purpose. The other subpackages are used as
+modules (``oscl_core.features.pipeline``, ``oscl_core.evaluation.metrics``, ...).
 Modules whose name starts with ``_`` (the row store, the validation tables) are
 internal.
 """
 
 from __future__ import annotations
 
-from . import exemplar as _exemplar
-from . import kernels as _kernels
-from .active import ActiveLearner
-from .events import Dissolved, InsertEvent, Move, Promoted, Role
+from .cluster import exemplar as _exemplar
+from .cluster import kernels as _kernels
+from .cluster.events import Dissolved, InsertEvent, Move, Promoted, Role
+from .cluster.exemplar import ExemplarClusterer
+from .cluster.kernels import Cosine, Gaussian, InverseCityBlock, make_kernel
+from .cluster.star import OnlineStarClustering
 from .exceptions import (
     ConvergenceWarning,
     DimensionMismatchError,
@@ -33,9 +46,8 @@ from .exceptions import (
     StateError,
     UnknownVertexError,
 )
-from .exemplar import ExemplarClusterer
-from .kernels import Cosine, Gaussian, InverseCityBlock, make_kernel
-from .learner import (
+from .labelling.active import ActiveLearner
+from .labelling.learner import (
     PENDING,
     CenterCopy,
     GraphPropagation,
@@ -45,8 +57,7 @@ from .learner import (
     Learner,
     Propagation,
 )
-from .propagation import LabelPropagation, affinity_from_edges
-from .star import OnlineStarClustering
+from .labelling.propagation import LabelPropagation, affinity_from_edges
 
 __all__ = [
     "PENDING",

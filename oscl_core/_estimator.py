@@ -7,7 +7,7 @@ the base classes). Everything else is derived from those two, as in scikit-learn
 
 Example
 -------
->>> from oscl_core.exemplar import ExemplarClusterer
+>>> from oscl_core.cluster.exemplar import ExemplarClusterer
 >>> oc = ExemplarClusterer(omega=5)
 >>> oc.get_params()["omega"], ExemplarClusterer.default_params()["omega"]
 (5, 25)

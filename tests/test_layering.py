@@ -1,7 +1,8 @@
 """Who may import whom: the layers of the two packages, checked on their source.
 
 ``oscl_core`` never imports the web stack, a database, the app package or the
-environment. In ``app``, the store (``app.db``) and the services (``app.services``)
+environment; inside it data flows one way (readers and features, then clustering, then
+labelling, then the session), and the session imports no thread, clock or file. In ``app``, the store (``app.db``) and the services (``app.services``)
 sit below the command line, the HTTP layer, the pages and the app factory, and never
 import them (the store not the services either). The pages (``app.web``) read
 through the store and the services, never through the API's route modules; the API
@@ -78,7 +79,7 @@ def test_imported_modules_resolves_relative_imports() -> None:
         "app.settings",
         "app.settings.Settings",
         "app.services.dictionaries",
-        "oscl_core.extraction",
+        "oscl_core.features.extraction",
     }
 
 
@@ -90,6 +91,82 @@ def test_core_imports_only_the_numeric_stack() -> None:
         if name.split(".")[0] in CORE_FORBIDDEN
     ]
     assert offenders == []
+
+
+# The session is what a service holds per stream, minus the plumbing: no threads, no
+# processes, no event loop, no clock (``now`` is passed in), no files.
+SESSION_FORBIDDEN = {"threading", "concurrent", "multiprocessing", "asyncio", "time", "pathlib"}
+# Inside the core, data flows one way: readers and features make vectors, clusterers group
+# them, learners label the groups, the session serves a learner, evaluation runs them all.
+CORE_BELOW = {
+    "oscl_core/readers": {
+        "oscl_core.cluster",
+        "oscl_core.labelling",
+        "oscl_core.session",
+        "oscl_core.evaluation",
+    },
+    "oscl_core/features": {
+        "oscl_core.cluster",
+        "oscl_core.labelling",
+        "oscl_core.session",
+        "oscl_core.evaluation",
+    },
+    "oscl_core/cluster": {
+        "oscl_core.labelling",
+        "oscl_core.session",
+        "oscl_core.evaluation",
+        "oscl_core.features",
+        "oscl_core.readers",
+    },
+    "oscl_core/labelling": {
+        "oscl_core.session",
+        "oscl_core.evaluation",
+        "oscl_core.features",
+        "oscl_core.readers",
+    },
+    "oscl_core/session": {"oscl_core.evaluation", "oscl_core.features", "oscl_core.readers"},
+}
+
+
+def core_offences(files: Iterable[tuple[Path, str | None]]) -> list[str]:
+    """``path: module`` for each import in ``files`` that the core's inner rules forbid."""
+    offenders = []
+    for path, source in files:
+        rel = path.relative_to(ROOT).as_posix()
+        for name in imported_modules(path, source):
+            if rel.startswith("oscl_core/session/") and name.split(".")[0] in SESSION_FORBIDDEN:
+                offenders.append(f"{rel}: {name}")
+            for folder, above in CORE_BELOW.items():
+                if rel.startswith(f"{folder}/") and _is_in(name, above):
+                    offenders.append(f"{rel}: {name}")
+    return sorted(set(offenders))
+
+
+def test_the_core_subpackages_import_only_those_below() -> None:
+    assert core_offences(_sources("oscl_core")) == []
+
+
+@pytest.mark.parametrize(
+    ("where", "source", "offence"),
+    [
+        ("oscl_core/session/x.py", "import threading", "threading"),
+        ("oscl_core/session/x.py", "def f():\n    from time import monotonic", "time"),
+        ("oscl_core/features/x.py", "from ..cluster.kernels import Cosine", "oscl_core.cluster"),
+        ("oscl_core/cluster/x.py", "from ..labelling import active", "oscl_core.labelling"),
+        ("oscl_core/labelling/x.py", "from ..session import StreamSession", "oscl_core.session"),
+        (
+            "oscl_core/readers/x.py",
+            "from oscl_core.evaluation import metrics",
+            "oscl_core.evaluation",
+        ),
+    ],
+)
+def test_each_core_rule_catches_a_module_that_breaks_it(
+    where: str, source: str, offence: str
+) -> None:
+    found = core_offences([(ROOT / where, source)])
+    assert found
+    assert all(f.startswith(f"{where}: {offence}") for f in found), found
 
 
 def _sources(folder: str) -> Iterator[tuple[Path, str | None]]:

@@ -40,7 +40,7 @@ def progress_bar(
 
 def open_dataset_folder(path: str) -> Any:
     """The dataset folder, each file it leaves out said on stderr (an RGB crop without depth)."""
-    from oscl_core.extraction import open_folder
+    from oscl_core.features.extraction import open_folder
 
     folder = open_folder(path)
     for file, why in folder.skipped:

@@ -18,7 +18,7 @@ __all__ = ["add_commands"]
 
 
 def _cmd_features(args: argparse.Namespace) -> int:
-    from oscl_core.extraction import compute_features
+    from oscl_core.features.extraction import compute_features
 
     folder = open_dataset_folder(args.data)
     dictionaries = resolve_dictionaries(args)
@@ -37,8 +37,12 @@ def _cmd_features(args: argparse.Namespace) -> int:
 
 
 def _cmd_learn_dictionaries(args: argparse.Namespace) -> int:
-    from oscl_core.dictionaries import DEFAULT_SIZES, default_dictionaries, learn_hmp_dictionaries
-    from oscl_core.features import prepare_lidar, prepare_rgbd
+    from oscl_core.features.dictionaries import (
+        DEFAULT_SIZES,
+        default_dictionaries,
+        learn_hmp_dictionaries,
+    )
+    from oscl_core.features.pipeline import prepare_lidar, prepare_rgbd
 
     say = None if args.quiet else lambda m: print(m, file=sys.stderr)
     if args.default_set:
@@ -117,7 +121,7 @@ def add_commands(sub: Any) -> None:
         "--default-set",
         action="store_true",
         help="learn the default set the package ships (synthetic scenes; the 4 K-SVD "
-        "iterations and sample sizes of oscl_core.dictionaries.default_dictionaries, "
+        "iterations and sample sizes of oscl_core.features.dictionaries.default_dictionaries, "
         "--seed is its seed); with --compact this is app/data/hmp-default.npz",
     )
     p.add_argument("--out", required=True, help="output .npz")

@@ -18,7 +18,7 @@ __all__ = ["add_commands"]
 
 
 def _add_method_params(p: argparse.ArgumentParser) -> None:
-    from oscl_core.experiment import ExperimentConfig as paper  # the learners' defaults
+    from oscl_core.evaluation.experiment import ExperimentConfig as paper  # the learners' defaults
 
     g = p.add_argument_group("method parameters (paper's names and defaults)")
     g.add_argument("--kernel", choices=("icb", "cosine", "gaussian"), default="icb")
@@ -57,7 +57,7 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
     """``--data`` itself, or, for a dataset folder, its features computed into ``out``."""
     if not Path(args.data).is_dir():
         return str(args.data)
-    from oscl_core.extraction import compute_features
+    from oscl_core.features.extraction import compute_features
 
     folder = open_dataset_folder(args.data)
     out.mkdir(parents=True, exist_ok=True)
@@ -72,9 +72,9 @@ def _features_path(args: argparse.Namespace, out: Path) -> str:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
-    from oscl_core.datasets import load_dataset
-    from oscl_core.experiment import ExperimentConfig, run_experiment
-    from oscl_core.report import write_experiment
+    from oscl_core.evaluation.datasets import load_dataset
+    from oscl_core.evaluation.experiment import ExperimentConfig, run_experiment
+    from oscl_core.evaluation.report import write_experiment
 
     tau_omega = args.tau if args.tau is not None else args.tau_omega
     tau_q = args.tau if args.tau is not None else args.tau_q
@@ -120,9 +120,9 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _cmd_similarity(args: argparse.Namespace) -> int:
-    from oscl_core.datasets import load_dataset
-    from oscl_core.kernels import Cosine, Gaussian, InverseCityBlock, Kernel
-    from oscl_core.similarity_analysis import similarity_analysis, write_similarity
+    from oscl_core.cluster.kernels import Cosine, Gaussian, InverseCityBlock, Kernel
+    from oscl_core.evaluation.datasets import load_dataset
+    from oscl_core.evaluation.similarity_analysis import similarity_analysis, write_similarity
 
     data = load_dataset(_features_path(args, Path(args.out)), dtype="float64")
     kernels: dict[str, Kernel] = {
@@ -148,7 +148,7 @@ def _cmd_similarity(args: argparse.Namespace) -> int:
 
 def add_commands(sub: Any) -> None:
     """Add ``experiment`` and ``similarity`` to the ``oscl`` subcommands."""
-    from oscl_core.experiment import ExperimentConfig  # the learners' defaults
+    from oscl_core.evaluation.experiment import ExperimentConfig  # the learners' defaults
 
     p = sub.add_parser(
         "experiment",
@@ -166,7 +166,7 @@ def add_commands(sub: Any) -> None:
     add_resolution_argument(p)
     p.add_argument(
         "--method",
-        choices=("active", "exemplar", "osc", "osc-lp"),  # oscl_core.experiment.METHODS
+        choices=("active", "exemplar", "osc", "osc-lp"),  # oscl_core.evaluation.experiment.METHODS
         default="active",
         help="active (the default learner), or the paper's exemplar, osc, osc-lp",
     )

@@ -86,7 +86,7 @@ class Object(Base):
     stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
     vertex: Mapped[int] = mapped_column(Integer)  # insertion index within the stream
     kind: Mapped[str] = mapped_column(String(16))  # features | rgbd | points
-    role: Mapped[int] = mapped_column(Integer)  # oscl_core.events.Role
+    role: Mapped[int] = mapped_column(Integer)  # oscl_core.cluster.events.Role
     center_id: Mapped[int] = mapped_column(Id)  # object id of its center (itself if a center)
     # δ = 1/s to its center as the clusterer stored it (NULL for a center).
     stored_delta: Mapped[float | None] = mapped_column(Float(precision=53))

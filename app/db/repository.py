@@ -28,7 +28,7 @@ from sqlalchemy import (
     update,
 )
 
-from oscl_core._store import RowStore
+from oscl_core.cluster._store import RowStore
 
 from ..clock import aware, utcnow
 from ..errors import NotOwner

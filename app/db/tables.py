@@ -21,7 +21,7 @@ __all__ = [
     "users_t",
 ]
 
-# Where a label comes from (oscl_core.learner.Label.source), in the order pages show them.
+# Where a label comes from (oscl_core.labelling.learner.Label.source), in the order pages show them.
 SOURCES = ("human", "propagated", "predicted", "pending")
 
 objects_t: Table = Object.__table__  # type: ignore[assignment]

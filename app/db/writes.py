@@ -14,7 +14,7 @@ import json
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from oscl_core.events import Role
+from oscl_core.cluster.events import Role
 from oscl_core.session import changes as ch
 from oscl_core.session.queue import Suggested
 

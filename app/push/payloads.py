@@ -71,7 +71,7 @@ def _points_payload(points: NDArray[np.floating[Any]]) -> dict[str, Any]:
 
 
 def _features_items(path: Path) -> tuple[int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
-    from oscl_core.datasets import load_dataset
+    from oscl_core.evaluation.datasets import load_dataset
 
     # dtype=None keeps the file's precision: float64 vectors are sent as float64.
     data = load_dataset(path, dtype=None)
@@ -92,7 +92,7 @@ def _features_items(path: Path) -> tuple[int, Iterator[tuple[str | None, str, di
 def _folder_items(
     path: Path, notice: Callable[[str], None] | None = None
 ) -> tuple[str, int, Iterator[tuple[str | None, str, dict[str, Any]]]]:
-    from oscl_core.extraction import open_folder
+    from oscl_core.features.extraction import open_folder
 
     folder = open_folder(path)
     if notice is not None:

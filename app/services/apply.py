@@ -20,10 +20,10 @@ from typing import Any, assert_never
 import numpy as np
 from numpy.typing import NDArray
 
-from oscl_core.active import ActiveLearner
+from oscl_core.cluster.exemplar import ExemplarClusterer
 from oscl_core.exceptions import DimensionMismatchError, InvalidInputError, OsclError
-from oscl_core.exemplar import ExemplarClusterer
-from oscl_core.learner import Learner
+from oscl_core.labelling.active import ActiveLearner
+from oscl_core.labelling.learner import Learner
 from oscl_core.session import (
     Change,
     SessionConflict,

@@ -1,7 +1,7 @@
 """The HMP dictionaries features are computed with: a given file, or the default set.
 
 The default set is shipped with the package (``app/data/hmp-default.npz``, 3.5 MiB):
-the K-SVD dictionaries of :func:`oscl_core.dictionaries.default_dictionaries`, learned
+the K-SVD dictionaries of :func:`oscl_core.features.dictionaries.default_dictionaries`, learned
 from seeded synthetic scenes and stored with 8-bit layer-2 atoms
 (``HMPDictionaries.save(compact=True)``), so that nothing is learned at set-up or
 first use. ``oscl learn-dictionaries --default-set --compact --out FILE`` makes it
@@ -17,8 +17,8 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from oscl_core.dictionaries import default_dictionaries
-from oscl_core.hmp import HMPDictionaries
+from oscl_core.features.dictionaries import default_dictionaries
+from oscl_core.features.hmp import HMPDictionaries
 
 __all__ = ["SHIPPED", "default_dictionaries_path", "load_dictionaries"]
 

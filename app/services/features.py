@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from oscl_core.extraction import init_worker, worker_extractor
-from oscl_core.features import FeatureExtractor
+from oscl_core.features.extraction import init_worker, worker_extractor
+from oscl_core.features.pipeline import FeatureExtractor
 
 from ..settings import Settings
 from .dictionaries import default_dictionaries_path, load_dictionaries

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from oscl_core.exceptions import InvalidInputError
-from oscl_core.learner import MAX_LABEL_LENGTH
+from oscl_core.labelling.learner import MAX_LABEL_LENGTH
 
 from ..errors import Conflict, NotFound
 

@@ -48,7 +48,7 @@ from aio_pika.abc import AbstractChannel, AbstractConnection, AbstractIncomingMe
 from numpy.typing import NDArray
 
 from oscl_core.exceptions import InvalidInputError
-from oscl_core.features import FeatureExtractor
+from oscl_core.features.pipeline import FeatureExtractor
 
 from ..errors import Misconfigured, Unavailable
 from ..settings import Settings
@@ -155,7 +155,7 @@ class RemoteFeatureService:
         path, _ = self._dictionaries()
         with self._dict_lock:
             if self._dims is None:
-                from oscl_core.hmp import HMPDictionaries
+                from oscl_core.features.hmp import HMPDictionaries
 
                 probe = FeatureExtractor(HMPDictionaries.load(path))
                 self._dims = (probe.rgbd_dim, probe.lidar_dim)

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from oscl_core.metrics import cluster_quality
+from oscl_core.evaluation.metrics import cluster_quality
 
 from ..db.tables import SOURCES
 

@@ -38,8 +38,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from oscl_core.exceptions import OsclError
-from oscl_core.features import FeatureExtractor
-from oscl_core.hmp import HMPDictionaries
+from oscl_core.features.hmp import HMPDictionaries
+from oscl_core.features.pipeline import FeatureExtractor
 
 from .protocol import Job, decode_job
 

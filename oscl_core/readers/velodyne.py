@@ -129,7 +129,7 @@ def read_pcd(path: PathLike) -> Float32Array:
             f"{p}: PCD rows have {table.shape[1]} numbers, FIELDS/COUNT say {width}"
         )
     # Parsed as float64 and rounded once to float32: the derived .bin crops of
-    # drive 0001 hold exactly these values (tests/core/test_readers.py).
+    # drive 0001 hold exactly these values (tests/core/readers/test_readers.py).
     pts = np.ascontiguousarray(table[:, wanted], dtype=np.float32)
     _check_finite(p, pts)
     return pts

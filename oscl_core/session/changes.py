@@ -16,8 +16,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ..events import Role
-from ..learner import Label
+from ..cluster.events import Role
+from ..labelling.learner import Label
 from .queue import Suggested
 
 __all__ = [
@@ -104,7 +104,7 @@ class ControllerChanged:
     """The default learner's query controller (its thresholds) moved."""
 
     stream_id: int
-    state: str  # :meth:`~oscl_core.active.ActiveLearner.controller_state`
+    state: str  # :meth:`~oscl_core.labelling.active.ActiveLearner.controller_state`
 
 
 @dataclass(frozen=True)

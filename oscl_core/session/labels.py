@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from ..learner import check_label
+from ..labelling.learner import check_label
 
 __all__ = ["PlainLabels"]
 

@@ -23,7 +23,7 @@ class Leasing(SessionState):
 
     def gain(self, q: Query, out: list[Change]) -> float:
         """The queue's order as of now: the default learner's
-        :meth:`~oscl_core.active.ActiveLearner.value`, else the cluster size; a
+        :meth:`~oscl_core.labelling.active.ActiveLearner.value`, else the cluster size; a
         stored priority that drifted is brought up to date."""
         if self.active is None:
             return float(q.cluster_size)

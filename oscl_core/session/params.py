@@ -4,8 +4,8 @@ The stored form is the clusterer's :meth:`get_params`, with the default learner'
 own under ``"learner"`` (``{"kind": "active", "budget": …}``); a stream of the
 paper's method has no ``"learner"`` entry.
 
->>> from oscl_core.active import ActiveLearner
->>> from oscl_core.exemplar import ExemplarClusterer
+>>> from oscl_core.labelling.active import ActiveLearner
+>>> from oscl_core.cluster.exemplar import ExemplarClusterer
 >>> p = stored_params(ActiveLearner(ExemplarClusterer(omega=3), budget=0.2))
 >>> p["omega"], p["learner"]["kind"], p["learner"]["budget"]
 (3, 'active', 0.2)
@@ -18,9 +18,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from ..active import ActiveLearner
-from ..exemplar import ExemplarClusterer
-from ..learner import Learner
+from ..cluster.exemplar import ExemplarClusterer
+from ..labelling.active import ActiveLearner
+from ..labelling.learner import Learner
 
 __all__ = ["learner_from_params", "split_params", "stored_params"]
 

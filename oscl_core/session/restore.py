@@ -19,12 +19,12 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from .._graph import STATE_VERSION
-from .._store import RowStore
-from ..active import ActiveLearner
+from ..cluster._graph import STATE_VERSION
+from ..cluster._store import RowStore
+from ..cluster.exemplar import ExemplarClusterer
 from ..exceptions import StateError
-from ..exemplar import ExemplarClusterer
-from ..learner import CenterCopy, Learner
+from ..labelling.active import ActiveLearner
+from ..labelling.learner import CenterCopy, Learner
 from .changes import LabelVocabulary
 from .params import learner_from_params, split_params
 from .queue import Query, Status, Suggestion

@@ -14,8 +14,8 @@ Example
 -------
 >>> from datetime import UTC, datetime
 >>> import numpy as np
->>> from oscl_core.exemplar import ExemplarClusterer
->>> from oscl_core.learner import Learner
+>>> from oscl_core.cluster.exemplar import ExemplarClusterer
+>>> from oscl_core.labelling.learner import Learner
 >>> counters = {"objects": 0, "queries": 0}
 >>> def ids(kind):
 ...     counters[kind] += 1
@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..events import InsertEvent, Role
-from ..learner import LabelChange
+from ..cluster.events import InsertEvent, Role
+from ..labelling.learner import LabelChange
 from . import changes as ch
 from .changes import Change, LabelVocabulary
 from .errors import SessionConflict
@@ -61,8 +61,8 @@ class StreamSession(Leasing, Views):
     Parameters
     ----------
     id, name : the stream's.
-    learner : a :class:`~oscl_core.learner.Learner` (the paper's method) or an
-        :class:`~oscl_core.active.ActiveLearner`, over an ExemplarClusterer.
+    learner : a :class:`~oscl_core.labelling.learner.Learner` (the paper's method) or an
+        :class:`~oscl_core.labelling.active.ActiveLearner`, over an ExemplarClusterer.
     ids : where new object and query ids come from.
     labels : the label set answers are normalised by (an open, empty one by default).
     """

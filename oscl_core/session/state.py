@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Generic, Literal, Protocol, TypeVar
 
-from ..active import ActiveLearner
-from ..exemplar import ExemplarClusterer
-from ..learner import Learner
+from ..cluster.exemplar import ExemplarClusterer
+from ..labelling.active import ActiveLearner
+from ..labelling.learner import Learner
 from . import changes as ch
 from .changes import Change, LabelVocabulary
 from .errors import UnknownItemError

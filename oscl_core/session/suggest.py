@@ -13,9 +13,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..active import ActiveLearner
-from ..exemplar import ExemplarClusterer
-from ..learner import Learner
+from ..cluster.exemplar import ExemplarClusterer
+from ..labelling.active import ActiveLearner
+from ..labelling.learner import Learner
 from .queue import Suggestion
 
 __all__ = ["answered_centers", "best_answered", "similarities"]

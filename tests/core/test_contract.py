@@ -22,8 +22,8 @@ from oscl_core import (
     OnlineStarClustering,
     UnknownVertexError,
 )
-from oscl_core.learner import PENDING
-from oscl_core.synthetic import make_stream
+from oscl_core.evaluation.synthetic import make_stream
+from oscl_core.labelling.learner import PENDING
 
 FACTORIES: dict[str, Callable[[], Learner | ActiveLearner]] = {
     "active": lambda: ActiveLearner(ExemplarClusterer(omega=3), budget=0.2),

@@ -56,7 +56,7 @@ from app.errors import AuthError
 from app.main import create_app
 from app.services.features import FeatureService
 from app.settings import Settings
-from oscl_core.features import prepare_lidar, prepare_rgbd
+from oscl_core.features.pipeline import prepare_lidar, prepare_rgbd
 
 PASSWORD = "fuzz-password-1"
 DIM = 8

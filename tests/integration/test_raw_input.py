@@ -26,9 +26,9 @@ from PIL import Image
 from threadpoolctl import threadpool_limits
 
 from oscl_core import ExemplarClusterer
-from oscl_core.dictionaries import learn_hmp_dictionaries, synthetic_scenes
-from oscl_core.features import FeatureExtractor, prepare_rgbd
-from oscl_core.hmp import HMPDictionaries
+from oscl_core.features.dictionaries import learn_hmp_dictionaries, synthetic_scenes
+from oscl_core.features.hmp import HMPDictionaries
+from oscl_core.features.pipeline import FeatureExtractor, prepare_rgbd
 from oscl_core.readers import iter_kitti_crops, read_rgbd_crop
 from tests.support.api import OBJECTS, ok
 

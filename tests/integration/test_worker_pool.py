@@ -47,8 +47,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from app.services.remote import POLL_EVERY_S
-from oscl_core.features import FeatureExtractor
-from oscl_core.hmp import HMPDictionaries
+from oscl_core.features.hmp import HMPDictionaries
+from oscl_core.features.pipeline import FeatureExtractor
 from tests.support.api import OBJECTS, ok
 
 from .conftest import REPO, Backend, Live, LiveServer

@@ -1,0 +1,343 @@
+"""Similarity kernels of the paper: cosine (Eq. 1), Gaussian (Eq. 3), inverse city block (Eq. 4).
+
+Every kernel answers one-vs-many questions: the similarity ``s(x, X[r])`` of a
+query vector to selected rows of a stored matrix, computed in one fused pass
+over memory (no temporary ``X - x`` matrix) and on all cores once the work is
+large enough to pay for the threads.
+
+The clusterers never look at the kernel's formula. They work on the
+*dissimilarity* ``δ = 1 / s``: Algorithm 1 only compares ratios of similarities
+(Eqs. 7, 8 and the selection rule s(v,c) > q_t·s(v,c_max)), and those ratio tests
+read the same with δ (s(v,c) > q·s(v,c') ⇔ δ(v,c) < δ(v,c')/q). For the inverse
+city block δ is the L1 distance plus ξ, so with ξ = 0 the clusterer performs
+exactly the arithmetic of the authors' C++, which worked on L1 distances.
+
+A similarity that is zero or negative (cosine of an obtuse angle, a Gaussian
+that underflows) has δ = +inf: "not similar at all".
+
+Example
+-------
+>>> import numpy as np
+>>> X = np.array([[0.0, 0.0], [1.0, 2.0]], dtype=np.float32)
+>>> InverseCityBlock(xi=1.0).similarity(np.zeros(2, np.float32), X)
+array([1.  , 0.25])
+>>> InverseCityBlock(xi=0.0).dissimilarity(np.zeros(2, np.float32), X)
+array([0., 3.])
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Protocol, runtime_checkable
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from .._validation import Options, Param, validate_params
+from ..exceptions import DimensionMismatchError
+
+__all__ = ["Cosine", "Gaussian", "InverseCityBlock", "Kernel", "make_kernel"]
+
+FloatArray = NDArray[np.floating[Any]]
+IndexArray = NDArray[np.int64]
+
+# Work (rows × dims) below which one thread is faster than waking the pool.
+_PARALLEL_MIN_WORK = 1 << 17
+
+# Reassociation lets LLVM vectorise the float64 reductions (several partial
+# sums). The result is still a pure function of the two rows and their length,
+# so a distance computed twice — alone or among other rows — is bit-identical,
+# which the stored satellite–center distances rely on.
+_FASTMATH = {"reassoc", "nsz", "contract"}
+
+
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _l1(a: Any, b: Any) -> float:  # pragma: no cover - compiled
+    acc = 0.0
+    for j in range(a.shape[0]):
+        acc += abs(np.float64(a[j]) - np.float64(b[j]))
+    return acc
+
+
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _sq(a: Any, b: Any) -> float:  # pragma: no cover - compiled
+    acc = 0.0
+    for j in range(a.shape[0]):
+        t = np.float64(a[j]) - np.float64(b[j])
+        acc += t * t
+    return acc
+
+
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _cos(a: Any, b: Any) -> float:  # pragma: no cover - compiled
+    # Both norms are accumulated in the same pass, so s(a, b) == s(b, a) bit for bit.
+    dot = 0.0
+    na = 0.0
+    nb = 0.0
+    for j in range(a.shape[0]):
+        aj = np.float64(a[j])
+        bj = np.float64(b[j])
+        dot += aj * bj
+        na += aj * aj
+        nb += bj * bj
+    den = np.sqrt(na) * np.sqrt(nb)
+    return dot / den if den > 0.0 else 0.0
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _l1_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(rows.shape[0]):
+        out[k] = _l1(x, X[rows[k]])
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _l1_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(rows.shape[0]):
+        out[k] = _l1(x, X[rows[k]])
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _sq_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(rows.shape[0]):
+        out[k] = _sq(x, X[rows[k]])
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _sq_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(rows.shape[0]):
+        out[k] = _sq(x, X[rows[k]])
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _cos_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(rows.shape[0]):
+        out[k] = _cos(x, X[rows[k]])
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(rows.shape[0]):
+        out[k] = _cos(x, X[rows[k]])
+
+
+_ARANGE_CACHE: list[IndexArray] = [np.arange(0, dtype=np.int64)]
+
+
+def all_rows(n: int) -> IndexArray:
+    """``arange(n)`` as int64, from a cache that grows by doubling."""
+    cached = _ARANGE_CACHE[0]
+    if cached.shape[0] < n:
+        cached = np.arange(max(n, 2 * cached.shape[0], 1024), dtype=np.int64)
+        _ARANGE_CACHE[0] = cached
+    return cached[:n]
+
+
+def _prepare(
+    x: FloatArray, X: FloatArray, rows: IndexArray | None
+) -> tuple[FloatArray, IndexArray, bool]:
+    if x.ndim != 1 or X.ndim != 2 or X.shape[1] != x.shape[0]:
+        raise DimensionMismatchError(
+            f"query of shape {x.shape} does not match stored rows of shape {X.shape}"
+        )
+    if x.dtype != X.dtype:
+        x = x.astype(X.dtype)
+    idx = all_rows(X.shape[0]) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
+    parallel = idx.shape[0] > 1 and idx.shape[0] * X.shape[1] >= _PARALLEL_MIN_WORK
+    return x, idx, parallel
+
+
+def _numpy_rows(X: FloatArray, rows: IndexArray | None) -> NDArray[np.float64]:
+    sub = X if rows is None else X[np.asarray(rows, dtype=np.int64)]
+    return sub.astype(np.float64, copy=False)
+
+
+@runtime_checkable
+class Kernel(Protocol):
+    """What a clusterer needs from a similarity kernel."""
+
+    name: str
+
+    def similarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        """``s(x, X[r])`` for each ``r`` in ``rows`` (all rows if None), float64."""
+        ...
+
+    def dissimilarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        """``δ = 1/s`` (``+inf`` where ``s <= 0``), float64; smaller is more similar."""
+        ...
+
+    def params(self) -> dict[str, float | str]:
+        """The kernel's name and parameters, for saving and reports."""
+        ...
+
+
+class _KernelBase:
+    name = "kernel"
+    _table: dict[str, Param | Options] = {"backend": Options(("numba", "numpy"))}
+
+    def __init__(self, backend: str) -> None:
+        self.backend = backend
+
+    def params(self) -> dict[str, float | str]:
+        return {"kernel": self.name, "backend": self.backend}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.params().items() if k != "kernel")
+        return f"{type(self).__name__}({args})"
+
+    def similarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        raise NotImplementedError
+
+    def dissimilarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        s = self.similarity(x, X, rows)
+        with np.errstate(divide="ignore"):
+            return np.where(s > 0.0, 1.0 / np.where(s > 0.0, s, 1.0), np.inf)
+
+
+class InverseCityBlock(_KernelBase):
+    """Eq. (4): ``s(a, b) = 1 / (Σ_k |a_k − b_k| + ξ)``; ``δ = L1 + ξ``.
+
+    ``xi = 0`` is what the authors' code used (identical vectors then have
+    s = +inf, δ = 0); the default ξ = 1e-6 keeps s finite and changes the
+    ratio tests of Algorithm 1 only in the last digits for L1 ~ 100.
+    """
+
+    name = "icb"
+    _table = {**_KernelBase._table, "xi": Param(float, 0.0)}
+
+    def __init__(self, xi: float = 1e-6, backend: str = "numba") -> None:
+        validate_params(self._table, {"xi": xi, "backend": backend})
+        super().__init__(backend)
+        self.xi = float(xi)
+
+    def params(self) -> dict[str, float | str]:
+        return {**super().params(), "xi": self.xi}
+
+    def l1(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        """Plain L1 distances (without ξ)."""
+        if self.backend == "numpy":
+            d: NDArray[np.float64] = np.abs(_numpy_rows(X, rows) - x.astype(np.float64)).sum(1)
+            return d
+        x, idx, parallel = _prepare(x, X, rows)
+        out = np.empty(idx.shape[0], dtype=np.float64)
+        (_l1_parallel if parallel else _l1_serial)(X, idx, x, out)
+        return out
+
+    def dissimilarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        d = self.l1(x, X, rows)
+        if self.xi:
+            d += self.xi
+        return d
+
+    def similarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        with np.errstate(divide="ignore"):
+            return 1.0 / self.dissimilarity(x, X, rows)
+
+
+class Gaussian(_KernelBase):
+    """Eq. (3): ``s(a, b) = exp(−‖a − b‖² / (2σ²))``.
+
+    The paper's form with σ²; the authors' code divided by 2σ instead (σ as a
+    variance): pass ``sigma = sqrt(σ_code)`` to reproduce it.
+    """
+
+    name = "gaussian"
+    _table = {**_KernelBase._table, "sigma": Param(float, 0.0, low_open=True)}
+
+    def __init__(self, sigma: float = 1.0, backend: str = "numba") -> None:
+        validate_params(self._table, {"sigma": sigma, "backend": backend})
+        super().__init__(backend)
+        self.sigma = float(sigma)
+
+    def params(self) -> dict[str, float | str]:
+        return {**super().params(), "sigma": self.sigma}
+
+    def squared_distance(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        if self.backend == "numpy":
+            diff = _numpy_rows(X, rows) - x.astype(np.float64)
+            sq: NDArray[np.float64] = np.einsum("ij,ij->i", diff, diff)
+            return sq
+        x, idx, parallel = _prepare(x, X, rows)
+        out = np.empty(idx.shape[0], dtype=np.float64)
+        (_sq_parallel if parallel else _sq_serial)(X, idx, x, out)
+        return out
+
+    def similarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        return np.exp(-self.squared_distance(x, X, rows) / (2.0 * self.sigma**2))
+
+    def dissimilarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        # 1/s = exp(+‖a−b‖²/2σ²), computed directly; overflow to +inf is the intended limit.
+        with np.errstate(over="ignore"):
+            return np.exp(self.squared_distance(x, X, rows) / (2.0 * self.sigma**2))
+
+
+class Cosine(_KernelBase):
+    """Eq. (1): ``s(a, b) = ⟨a, b⟩ / (‖a‖ ‖b‖)``, 0 where a norm is 0."""
+
+    name = "cosine"
+
+    def __init__(self, backend: str = "numba") -> None:
+        validate_params(self._table, {"backend": backend})
+        super().__init__(backend)
+
+    def similarity(
+        self, x: FloatArray, X: FloatArray, rows: IndexArray | None = None
+    ) -> NDArray[np.float64]:
+        if self.backend == "numpy":
+            xf = x.astype(np.float64)
+            xnorm = math.sqrt(float(xf @ xf))
+            sub = _numpy_rows(X, rows)
+            den = xnorm * np.sqrt(np.einsum("ij,ij->i", sub, sub))
+            dot = sub @ xf
+            cos: NDArray[np.float64] = np.divide(dot, den, out=np.zeros_like(dot), where=den > 0)
+            return cos
+        x, idx, parallel = _prepare(x, X, rows)
+        out = np.empty(idx.shape[0], dtype=np.float64)
+        (_cos_parallel if parallel else _cos_serial)(X, idx, x, out)
+        return out
+
+
+def make_kernel(
+    name: str, *, xi: float = 1e-6, sigma: float = 1.0, backend: str = "numba"
+) -> InverseCityBlock | Gaussian | Cosine:
+    """Build a kernel from its name (``icb``, ``gaussian``, ``cosine``) and parameters."""
+    Options(("icb", "gaussian", "cosine")).check("kernel", name)
+    if name == "icb":
+        return InverseCityBlock(xi=xi, backend=backend)
+    if name == "gaussian":
+        return Gaussian(sigma=sigma, backend=backend)
+    return Cosine(backend=backend)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel variant for float32 and float64.
+
+    The first call of a numba function compiles it; a service calls this at
+    start-up so that no request pays for it.
+    """
+    for dt in (np.float32, np.float64):
+        X = np.zeros((2, 4), dtype=dt)
+        rows = np.arange(2, dtype=np.int64)
+        out = np.empty(2)
+        for fn in (_l1_serial, _l1_parallel, _sq_serial, _sq_parallel, _cos_serial, _cos_parallel):
+            fn(X, rows, X[0], out)

@@ -1,0 +1,500 @@
+"""The default learner: ask by novelty under a label budget, label from every human answer.
+
+The paper's method asks about every new center and labels each satellite with
+its center's answer. Measured at equal numbers of answers, that loses to asking
+at random and predicting each object by its nearest human-labelled object:
+answered centers are dissolved later and their answers then label only
+themselves, and a satellite never follows a closer human label that arrives
+later. :class:`ActiveLearner` keeps the clusterer (centers and satellites are
+how a supervisor sees the stream) but decides the two things that matter for
+accuracy per answer by itself:
+
+*Whom to ask.* An object is *novel* when its L1 distance to the nearest object
+already asked about (answered or still pending) exceeds a threshold θ. θ is
+steered online so that the share of objects asked tracks the label ``budget``
+b: after each insertion, ``log θ += step · (novel − b)`` (a Robbins–Monro
+quantile tracker: on a stationary stream the ask rate converges to b, and a
+burst of new objects — a new kind of object in view — is asked about at once,
+paid back later; the step starts larger, 1/√t, while θ finds its scale).
+Optionally a share of the budget (``uncertainty``) goes to objects whose two
+nearest differently-labelled answers are almost equally near, with a second
+threshold on that ratio steered the same way, and novelty gets the rest. It is
+off by default: on KITTI it raised the accuracy at posting time but now and
+then starved the search for a new kind of object (a whole class missed).
+
+*What to predict.* Every object gets the label of its nearest human-labelled
+object (L1); the label's ``confidence`` is that label's share of the votes of
+the ``k`` nearest answers, weighted by 1/(ξ + d)² (1 when they all agree, lower
+as nearby answers disagree); the source is ``predicted``. When an answer
+arrives, exactly the objects whose k nearest answers it enters are updated
+(found with the triangle inequality, without a pass over the stream: an object
+u whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a
+only if d(a, p) − D₁ < D_k), and every label that changes is returned.
+
+Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
+asked so far; an answer is one pass over the answered objects plus one over
+the objects it may reach.
+
+Example
+-------
+>>> import numpy as np
+>>> from oscl_core.cluster.exemplar import ExemplarClusterer
+>>> lr = ActiveLearner(ExemplarClusterer(omega=1, dtype="float64"), budget=0.5)
+>>> lr.insert(np.array([0.0])).ask     # nothing asked yet: everything is novel
+True
+>>> lr.insert(np.array([0.1])).ask
+False
+>>> [(c.vertex, c.new.value, c.new.source) for c in lr.answer(0, "mug")]
+[(0, 'mug', 'human'), (1, 'mug', 'predicted')]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._estimator import Estimator
+from .._validation import Param
+from ..cluster._graph import StreamGraph
+from ..cluster.exemplar import ExemplarClusterer
+from ..cluster.kernels import InverseCityBlock
+from ..exceptions import StateError
+from .learner import PENDING, Insertion, Label, LabelChange, check_label
+
+__all__ = ["FIRST", "ActiveLearner"]
+
+# Confidences are reported in steps of 1/100: finer changes are noise, and a
+# change of the reported label is what the service stores and pushes.
+_CONFIDENCE_DIGITS = 2
+_XI = 1e-6  # keeps the vote weight of an identical vector finite (as ICB's ξ)
+FIRST = 1e6  # the value of a question while nothing is answered (finite: it goes to JSON)
+
+
+class ActiveLearner(Estimator):
+    """Novelty-and-budget queries, k-nearest-answer labels with a confidence.
+
+    Parameters
+    ----------
+    clusterer : an empty or filled :class:`~oscl_core.cluster.exemplar.ExemplarClusterer`
+        (or another :class:`~oscl_core.cluster._graph.StreamGraph`); its clusters are
+        kept for the supervisors' views, its own queries are not used.
+    budget : target share of the objects to ask about, in (0, 1].
+    k : answered neighbours whose vote gives the confidence.
+    uncertainty : share of the budget for objects between two labels, in [0, 1).
+    rate : step of the threshold controllers (log scale).
+    """
+
+    _parameter_table: ClassVar[dict[str, Param]] = {
+        "budget": Param(float, 0.0, 1.0, low_open=True),
+        "k": Param(int, 1, 50),
+        "uncertainty": Param(float, 0.0, 1.0, high_open=True),
+        "rate": Param(float, 0.0, 1.0, low_open=True),
+    }
+    name = "active"
+    _components: ClassVar[tuple[str, ...]] = ("clusterer",)
+    _fixed: ClassVar[frozenset[str]] = frozenset({"k"})  # the neighbour lists hold k entries
+
+    def __init__(
+        self,
+        clusterer: StreamGraph,
+        budget: float = 0.1,
+        k: int = 3,
+        uncertainty: float = 0.0,
+        rate: float = 0.05,
+    ) -> None:
+        self.budget = budget
+        self.k = k
+        self.uncertainty = uncertainty
+        self.rate = rate
+        self._validate()
+        self.budget, self.k = float(budget), int(k)
+        self.uncertainty, self.rate = float(uncertainty), float(rate)
+        self.clusterer = clusterer
+        self._metric = InverseCityBlock(xi=0.0, backend=getattr(clusterer, "backend", "numba"))
+        self._human: dict[int, str] = {}
+        self._codes: dict[str, int] = {}  # label → small integer, for vectorised votes
+        self._code = np.full(0, -1, dtype=np.int64)  # per vertex: its human label's code, −1
+        self._queried = np.zeros(0, dtype=np.bool_)  # per vertex: asked about at insertion
+        self._covered: list[int] = []  # asked about or labelled: what novelty is measured to
+        self._covered_set: set[int] = set()
+        self._covered_a: NDArray[np.int64] | None = None  # array cache of _covered
+        self._log_theta = math.nan  # novelty threshold (log L1); set by the first distance
+        self._log_margin = math.log(0.8)  # uncertainty threshold on log(D₁ / D₂)
+        # Per vertex, its k nearest answered vertices (−1: none) and their L1 distances,
+        # ascending by (distance, vertex).
+        self._nn = np.full((0, self.k), -1, dtype=np.int64)
+        self._nd = np.full((0, self.k), np.inf, dtype=np.float64)
+
+    # ----------------------------------------------------------- parameters
+    # get_params / set_params / clone: Estimator. A new budget steers from the current
+    # thresholds on; nothing already asked is taken back. k is fixed (``_fixed``).
+
+    def __len__(self) -> int:
+        return len(self.clusterer)
+
+    # ----------------------------------------------------------------- read
+    def label(self, vertex: int) -> Label:
+        """The current label of ``vertex``: human, predicted (with confidence) or pending."""
+        return self._label(self.clusterer.check_vertex(vertex))
+
+    def labels(self) -> list[Label]:
+        return [self._label(v) for v in range(len(self.clusterer))]
+
+    def human_labels(self) -> dict[int, str]:
+        return dict(self._human)
+
+    def unanswered(self) -> list[int]:
+        """Vertices asked about that no human has labelled yet, ascending."""
+        n = len(self.clusterer)
+        return [v for v in np.flatnonzero(self._queried[:n]).tolist() if v not in self._human]
+
+    def queried(self) -> NDArray[np.bool_]:
+        """``queried()[v]`` is True if this learner asked about vertex ``v``."""
+        return self._queried[: len(self.clusterer)].copy()
+
+    @property
+    def n_queries(self) -> int:
+        return int(self._queried.sum())
+
+    @property
+    def threshold(self) -> float:
+        """The novelty threshold θ (an L1 distance; NaN before the second object)."""
+        return math.exp(self._log_theta) if math.isfinite(self._log_theta) else math.nan
+
+    def predict(self, x: Any) -> Label:
+        """The label a vector would get now, without inserting it."""
+        xv = self.clusterer._accept(x)  # validated exactly as insert would
+        answered = np.fromiter(self._human, dtype=np.int64, count=len(self._human))
+        if answered.size == 0:
+            return PENDING
+        d = self._metric.l1(xv, self.clusterer.features(), answered)
+        return self._vote(*_top_k(answered, d, self.k))
+
+    def value(self, vertex: int) -> float:
+        """What an answer about ``vertex`` is worth, for the order of the queue: its
+        distance to the nearest answer in units of the novelty threshold θ (farthest
+        first), 0 once it is answered, and :data:`FIRST` while nothing is answered yet.
+
+        A supervisor who falls behind then covers the stream as widely as possible
+        first. Weighting by the mass of the vertex's cluster, or by the doubt of its
+        label, measured worse when the queue is answered long after the stream (after
+        10 % of the queue: 0.51 instead of 0.81 on the synthetic stream of
+        ``benchmarks/label_efficiency.py``, 0.66 instead of 0.86 on a shuffled KITTI):
+        the big clusters are mostly of one big kind.
+        """
+        v = self.clusterer.check_vertex(vertex)
+        if v in self._human:
+            return 0.0
+        d1, theta = float(self._nd[v, 0]), self.threshold
+        if not (math.isfinite(d1) and theta > 0):  # (NaN θ: too early to have a scale)
+            return FIRST
+        return min(d1 / theta, FIRST)
+
+    # --------------------------------------------------------------- mutate
+    def insert(self, x: Any) -> Insertion:
+        """Insert one vector; the event's ``queries`` is this learner's decision to ask."""
+        event = self.clusterer.insert(x)  # validates before it mutates
+        v = event.vertex
+        self._grow(v + 1)
+        ask = True  # nothing asked yet: everything is novel
+        covered = self._covered_array()
+        if covered.size:
+            X = self.clusterer.features()
+            d = self._metric.l1(X[v], X, covered)
+            codes = self._code[covered]
+            labelled = codes >= 0
+            if labelled.any():
+                self._nn[v], self._nd[v] = _top_k(covered[labelled], d[labelled], self.k)
+            ask = self._steer(float(d.min()), d[labelled], codes[labelled])
+        if ask:
+            self._queried[v] = True
+            self._cover(v)
+        event = dataclasses.replace(event, queries=(v,) if ask else ())
+        return Insertion(event, self._label(v), ())
+
+    def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
+        """Record a human label for ``vertex``; returns every label that changed."""
+        v = self.clusterer.check_vertex(vertex)
+        value = check_label(label)
+        if self._human.get(v) == value:
+            return ()
+        if v in self._human:  # a relabel: the neighbour lists stay, their votes change
+            touched = np.flatnonzero((self._nn == v).any(axis=1))
+            old = {u: self._label(u) for u in [v, *touched.tolist()]}
+            self._set_human(v, value)
+            return self._diff(old)
+        entering, dist = self._entering(v, self._reach(v))
+        old = {u: self._label(u) for u in [v, *entering.tolist()]}
+        self._set_human(v, value)
+        self._admit(v, entering, dist)
+        return self._diff(old)
+
+    def forget(self, vertex: int) -> tuple[LabelChange, ...]:
+        """Withdraw the human label of ``vertex`` (undo); the labels it gave follow."""
+        v = self.clusterer.check_vertex(vertex)
+        if v not in self._human:
+            return ()
+        touched = np.flatnonzero((self._nn == v).any(axis=1))
+        old = {u: self._label(u) for u in [v, *touched.tolist()]}
+        self._set_human(v, None)
+        if not self._queried[v]:  # a correction withdrawn: v covers nothing any more
+            self._covered.remove(v)
+            self._covered_set.discard(v)
+            self._covered_a = None
+        self._rebuild(touched)
+        return self._diff(old)
+
+    def rename(self, mapping: Mapping[str, str]) -> tuple[LabelChange, ...]:
+        """Give every human label ``old`` in ``mapping`` the label ``mapping[old]`` (a
+        rename, or a merge when two olds map to one); returns every label that changed.
+
+        The neighbour lists stay (no answer moved); the votes of the objects whose
+        nearest answers were renamed are recounted, so a merge also raises the
+        confidence of labels that two spellings shared.
+        """
+        new = {old: check_label(label) for old, label in mapping.items() if old != label}
+        moved = np.array(sorted(v for v, lab in self._human.items() if lab in new), dtype=np.int64)
+        if moved.size == 0:
+            return ()
+        n = len(self.clusterer)
+        touched = np.flatnonzero(np.isin(self._nn[:n], moved).any(axis=1))
+        old = {u: self._label(u) for u in {*moved.tolist(), *touched.tolist()}}
+        for v in moved.tolist():
+            self._set_human(v, new[self._human[v]])
+        return self._diff(old)
+
+    def refresh(self) -> tuple[LabelChange, ...]:
+        """Labels here are always current (no lazy global view): nothing to report."""
+        return ()
+
+    # ------------------------------------------------------------- querying
+    def _steer(self, novelty: float, d: NDArray[np.float64], codes: NDArray[np.int64]) -> bool:
+        """Decide whether to ask; move each threshold toward its share of the budget.
+
+        Robbins–Monro on log θ: E[Δ] = step · (P(score > θ) − target) is zero exactly
+        when the ask rate equals the target, and the log scale makes it unit-free.
+        The step starts at 1/√t (θ's first value, the first distance seen, is only a
+        guess of the scale) and settles at ``rate``, which keeps tracking a stream
+        whose kinds of objects change.
+        """
+        log_n = math.log(max(novelty, 1e-300))
+        if not math.isfinite(self._log_theta):
+            self._log_theta = log_n  # the scale of the first distance seen
+        novel = log_n > self._log_theta
+        target = self.budget * (1.0 - self.uncertainty)
+        step = max(self.rate, 1.0 / math.sqrt(len(self.clusterer)))
+        self._log_theta += step * (float(novel) - target)
+        if self.uncertainty == 0.0 or d.size == 0:
+            return novel
+        nearest = int(np.argmin(d))
+        rival = d[codes != codes[nearest]]
+        if rival.size == 0:
+            return novel  # one label known: no boundary yet
+        d2 = float(rival.min())
+        margin = float(d[nearest]) / d2 if d2 > 0 else 1.0  # 1: halfway between two labels
+        unsure = math.log(max(margin, 1e-300)) > self._log_margin
+        step = float(unsure) - self.budget * self.uncertainty
+        self._log_margin = min(0.0, self._log_margin + self.rate * step)
+        return novel or unsure
+
+    def _cover(self, v: int) -> None:
+        if v not in self._covered_set:
+            self._covered.append(v)
+            self._covered_set.add(v)
+            self._covered_a = None
+
+    def _covered_array(self) -> NDArray[np.int64]:
+        if self._covered_a is None:
+            self._covered_a = np.asarray(self._covered, dtype=np.int64)
+        return self._covered_a
+
+    def _set_human(self, v: int, value: str | None) -> None:
+        if value is None:
+            del self._human[v]
+            self._code[v] = -1
+            return
+        self._human[v] = value
+        self._code[v] = self._codes.setdefault(value, len(self._codes))
+        self._cover(v)
+
+    # ------------------------------------------------------------ prediction
+    def _label(self, v: int) -> Label:
+        value = self._human.get(v)
+        if value is not None:
+            return Label(value, "human", 1.0)
+        return self._vote(self._nn[v], self._nd[v])
+
+    def _vote(self, idx: NDArray[np.int64], dist: NDArray[np.float64]) -> Label:
+        """The nearest answer's label; confidence: its share of the k nearest answers'
+        votes, weighted 1/(ξ + d)². (A weighted majority as the label itself measured
+        worse at posting time on KITTI, where the first answers of a new object are few.)"""
+        scores: dict[str, float] = {}
+        for u, du in zip(idx.tolist(), dist.tolist(), strict=True):
+            if u < 0:
+                break
+            lab = self._human[u]
+            scores[lab] = scores.get(lab, 0.0) + 1.0 / (_XI + du) ** 2
+        if not scores:
+            return PENDING
+        nearest = next(iter(scores))  # dicts keep the order of the neighbours
+        share = scores[nearest] / sum(scores.values())
+        return Label(nearest, "predicted", round(share, _CONFIDENCE_DIGITS))
+
+    # ---------------------------------------------------------- neighbours
+    def _grow(self, n: int) -> None:
+        if self._nn.shape[0] >= n:
+            return
+        size = max(n, 2 * self._nn.shape[0], 64)
+        m = self._nn.shape[0]
+        nn = np.full((size, self.k), -1, dtype=np.int64)
+        nd = np.full((size, self.k), np.inf, dtype=np.float64)
+        code = np.full(size, -1, dtype=np.int64)
+        queried = np.zeros(size, dtype=np.bool_)
+        nn[:m], nd[:m], code[:m], queried[:m] = self._nn, self._nd, self._code, self._queried
+        self._nn, self._nd, self._code, self._queried = nn, nd, code, queried
+
+    def _reach(self, a: int) -> NDArray[np.int64]:
+        """Vertices whose k nearest answers a new answer ``a`` may enter (a superset).
+
+        For u with nearest answer p at D₁ and k-th at D_k: d(a, u) ≥ d(a, p) − D₁
+        (triangle inequality), so ``a`` can enter only if d(a, p) − D₁ < D_k.
+        """
+        n = len(self.clusterer)
+        nn, nd = self._nn[:n], self._nd[:n]
+        reach = nd[:, -1] == np.inf  # fewer than k answers: always reachable
+        others = np.array([u for u in self._human if u != a], dtype=np.int64)
+        if others.size:
+            X = self.clusterer.features()
+            to_answer = np.full(n + 1, np.inf)  # index −1 (no answer) reads the last: inf
+            to_answer[others] = self._metric.l1(X[a], X, others)
+            reach |= to_answer[nn[:, 0]] - nd[:, 0] < nd[:, -1]
+        reach[a] = True
+        return np.flatnonzero(reach).astype(np.int64)
+
+    def _entering(
+        self, a: int, reach: NDArray[np.int64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Of the vertices ``reach``, those whose k nearest answers a new answer ``a`` enters
+        (it beats their k-th by (distance, vertex)), with their distances to ``a``."""
+        if reach.size == 0:
+            return reach, np.empty(0)
+        X = self.clusterer.features()
+        d = self._metric.l1(X[a], X, reach)
+        last_i, last_d = self._nn[reach, -1], self._nd[reach, -1]
+        beats = (last_i < 0) | (d < last_d) | ((d == last_d) & (a < last_i))
+        return reach[beats], d[beats]
+
+    def _admit(self, a: int, rows: NDArray[np.int64], dist: NDArray[np.float64]) -> None:
+        """Enter the new answer ``a`` at distances ``dist`` into the lists of ``rows``."""
+        for u, du in zip(rows.tolist(), dist.tolist(), strict=True):
+            row_i, row_d = self._nn[u], self._nd[u]
+            # Insert at the place of (du, a) in the (distance, vertex) order.
+            pos = 0
+            while pos < self.k and row_i[pos] >= 0 and (row_d[pos], row_i[pos]) < (du, a):
+                pos += 1
+            row_i[pos + 1 :] = row_i[pos:-1].copy()
+            row_d[pos + 1 :] = row_d[pos:-1].copy()
+            row_i[pos], row_d[pos] = a, du
+
+    def _rebuild(self, rows: Iterable[int]) -> None:
+        """Recompute the neighbour lists of ``rows`` from every answer (after an undo)."""
+        X = self.clusterer.features()
+        answered = np.array(sorted(self._human), dtype=np.int64)
+        for u in rows:
+            if answered.size == 0:
+                self._nn[u], self._nd[u] = -1, np.inf
+                continue
+            d = self._metric.l1(X[u], X, answered)
+            self._nn[u], self._nd[u] = _top_k(answered, d, self.k)
+
+    def _diff(self, old: Mapping[int, Label]) -> tuple[LabelChange, ...]:
+        out = []
+        for u in sorted(old):
+            new = self._label(u)
+            if new != old[u]:
+                out.append(LabelChange(u, old[u], new))
+        return tuple(out)
+
+    # ------------------------------------------------------------------ state
+    def get_state(self) -> dict[str, NDArray[Any]]:
+        """Everything as plain arrays: the clusterer's, the answers, the controller."""
+        state = {f"clusterer.{k}": v for k, v in self.clusterer.get_state().items()}
+        verts = np.array(sorted(self._human), dtype=np.int64)
+        state["learner.kind"] = np.array(self.name)
+        state["learner.params"] = np.array(json.dumps(self.get_params(), sort_keys=True))
+        state["learner.human_vertex"] = verts
+        state["learner.human_label"] = np.array([self._human[int(v)] for v in verts], dtype=str)
+        state["learner.queried"] = self.queried()
+        state["learner.controller"] = np.array(self.controller_state())
+        return state
+
+    def controller_state(self) -> str:
+        """The query controller as JSON: what a store keeps besides graph, labels, queries."""
+        theta = self._log_theta if math.isfinite(self._log_theta) else None
+        return json.dumps({"log_theta": theta, "log_margin": self._log_margin}, sort_keys=True)
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> ActiveLearner:
+        """Rebuild from :meth:`get_state`; the neighbour lists are recomputed exactly."""
+        sub = {k[len("clusterer.") :]: v for k, v in state.items() if k.startswith("clusterer.")}
+        try:
+            params = json.loads(str(state["learner.params"]))
+            verts = np.asarray(state["learner.human_vertex"], dtype=np.int64)
+            labs = np.asarray(state["learner.human_label"]).astype(str)
+            queried = np.asarray(state["learner.queried"], dtype=np.bool_)
+            controller = str(state["learner.controller"])
+        except KeyError as exc:
+            raise StateError(f"learner state lacks {exc}") from exc
+        if verts.shape != labs.shape:
+            raise StateError("human label arrays differ in length")
+        human = dict(zip(verts.tolist(), labs.tolist(), strict=True))
+        clusterer = ExemplarClusterer.from_state(sub)
+        return cls.restore(clusterer, human, queried, controller, **params)
+
+    @classmethod
+    def restore(
+        cls,
+        clusterer: StreamGraph,
+        human: Mapping[int, str],
+        queried: NDArray[np.bool_],
+        controller: str | None,
+        **params: Any,
+    ) -> ActiveLearner:
+        """A learner over a restored clusterer from what a store keeps: the human labels,
+        which vertices were asked about, and :meth:`controller_state` (None: start afresh).
+        """
+        lr = cls(clusterer, **params)
+        n = len(clusterer)
+        if queried.shape != (n,):
+            raise StateError(f"queried flags for {queried.shape[0]} vertices, the graph has {n}")
+        if any(not 0 <= v < n for v in human):
+            raise StateError("a human label refers to a vertex out of range")
+        lr._grow(n)
+        lr._queried[:n] = queried
+        for v in np.flatnonzero(queried).tolist():
+            lr._cover(v)
+        for v in sorted(human):
+            lr._set_human(v, check_label(human[v]))
+        if controller:
+            c = json.loads(controller)
+            lr._log_theta = math.nan if c["log_theta"] is None else float(c["log_theta"])
+            lr._log_margin = float(c["log_margin"])
+        lr._rebuild(range(n))
+        return lr
+
+
+def _top_k(
+    rows: NDArray[np.int64], d: NDArray[np.float64], k: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The k nearest of ``rows`` by (distance, vertex), padded with (−1, inf)."""
+    order = np.lexsort((rows, d))[:k]
+    idx = np.full(k, -1, dtype=np.int64)
+    dist = np.full(k, np.inf, dtype=np.float64)
+    idx[: order.size], dist[: order.size] = rows[order], d[order]
+    return idx, dist
