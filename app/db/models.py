@@ -3,8 +3,10 @@
 The persisted graph is the source of truth: ``objects`` holds each vertex's role,
 center and stored dissimilarity, ``features`` its vector, and together they rebuild
 the clusterer exactly (``StreamGraph.from_state``) without re-running insertions.
-Ids are assigned by the single writer (``app.services.engine``), not by the
-database, so that a batch of rows is written in one ``executemany``.
+The writer gives rows their ids before the commit, so that a batch is written in one
+``executemany``; it takes them from the database (:mod:`app.db.ids`: PostgreSQL
+sequences reserved in blocks; on SQLite, whose lock file admits one writer,
+``max(id) + 1`` read at each load).
 """
 
 from __future__ import annotations
