@@ -2,8 +2,10 @@
 
 ``oscl_core`` never imports the web stack, a database, the app package or the
 environment; inside it data flows one way (readers and features, then clustering, then
-labelling, then the session), and the session imports no thread, clock or file. In ``app``, the store (``app.db``) and the services (``app.services``)
-sit below the command line, the HTTP layer, the pages and the app factory, and never
+labelling, then the session), and the session imports no thread, clock or file.
+
+In ``app``, the store (``app.db``) and the services (``app.services``) sit below the
+command line, the HTTP layer, the pages and the app factory, and never
 import them (the store not the services either). The pages (``app.web``) read
 through the store and the services, never through the API's route modules; the API
 uses the web layer's pictures and timelines but not the pages, which sit beside it
