@@ -240,8 +240,10 @@ class Sessions:
     ) -> Applied:
         """Known labels (as a supervisor's relabels: they propagate and are pushed) and
         pre-annotations (the guess a query shows), checked whole before any is applied."""
-        for oid, _, _ in items:
-            self.of_object(oid).check_lease_of(oid, user_id, now)
+        for oid, label, _ in items:
+            st = self.of_object(oid)
+            st.check_lease_of(oid, user_id, now)
+            st.labels.canonical(label)  # a closed set refuses a label it lacks
         human: dict[str, dict[int, str]] = {}  # per stream, as the rows apply
         result = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
         out: list[Change] = []

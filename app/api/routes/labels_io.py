@@ -30,7 +30,10 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
+from oscl_core.exceptions import InvalidInputError
+
 from ...errors import PayloadTooLarge
+from ...services.labelset import LabelSet
 from ..bodies import large_body
 from ..deps import Services, ServiceState, SignedIn, Supervisor, known_stream, visible_stream
 from ..label_files import (
@@ -142,8 +145,10 @@ def _sniff(content_type: str, body: bytes) -> str:
 def _resolve(
     svc: ServiceState, name: str, rows: list[ImportRow], bad: list[dict[str, Any]]
 ) -> list[tuple[int, str, str]]:
-    """The ``(object id, label, kind)`` of each row; the rows that name no one object go
-    to ``bad``."""
+    """The ``(object id, label, kind)`` of each row; the rows that name no one object,
+    or a label the stream's closed label set lacks, go to ``bad``."""
+    row = next((r for r in svc.repo.streams() if r["name"] == name), None)
+    labels = LabelSet.from_json(row.get("label_set") if row else None)
     ids = sorted({r.object_id for r in rows if r.object_id is not None})
     refs = sorted({r.source_ref for r in rows if r.source_ref is not None})
     found = svc.reads.streams.stream_objects(name, ids=ids, refs=refs)
@@ -186,6 +191,11 @@ def _resolve(
             (oid,) = match
         if oid in first:
             bad.append({"row": r.line, "problem": f"object {oid} is also in row {first[oid]}"})
+            continue
+        try:
+            labels.canonical(r.label)  # a closed set refuses a label it lacks
+        except InvalidInputError as exc:
+            bad.append({"row": r.line, "problem": str(exc)})
             continue
         first[oid] = r.line
         items.append((oid, r.label, r.kind))

@@ -14,6 +14,7 @@ from alembic.config import Config
 from sqlalchemy import text
 
 from app.db.engine import MIGRATIONS, make_engine
+from oscl_core.exceptions import InvalidInputError
 from tests.app.conftest import PASSWORD, Service, ServiceFactory, vec
 
 STREAMS = "/api/v1/streams"
@@ -102,6 +103,44 @@ def test_a_closed_set_refuses_an_unknown_label_and_changes_nothing(
     assert svc.queries(sup, stream="s")[0]["status"] == "pending"
     svc.answer(sup, q["id"], "MUG")
     assert svc.obj(sup, q["object_id"])["label"] == "mug"
+
+
+def test_an_import_into_a_closed_set_refuses_the_unknown_labels_by_row(
+    make_service: ServiceFactory,
+) -> None:
+    svc = make_service()
+    admin, robot, sup = svc.user("root", "admin"), svc.robot(), svc.user("sup")
+    body = {"name": "s", "label_set": {"closed": True, "labels": [{"name": "mug"}]}}
+    assert svc.client.post(STREAMS, json=body, headers=admin).status_code == 201
+    a, b = _post(svc, robot, "s", "AB")
+    rows = f"object_id,label,kind\n{a['id']},MUG,human\n{b['id']},bowl,suggestion\n"
+    r = svc.client.post(f"{STREAMS}/s/labels:import", content=rows.encode(), headers=sup)
+    assert r.status_code == 422, r.text
+    assert r.json()["errors"] == [
+        {
+            "row": 3,
+            "problem": "'bowl' is not in this stream's label set, which is closed "
+            "(its labels: 'mug')",
+        }
+    ]
+    assert svc.obj(sup, a["id"])["label_source"] == "pending"  # nothing applied
+    r = svc.client.post(
+        f"{STREAMS}/s/labels:import",
+        content=rows.encode(),
+        headers=sup,
+        params={"partial": "true"},
+    )
+    assert r.status_code == 200, r.text
+    assert (r.json()["human"], r.json()["refused"]) == (1, 1)
+    assert svc.obj(sup, a["id"])["label"] == "mug"
+    # Past the route's check (the set closed meanwhile), the writer refuses the whole
+    # import before changing anything: 422, not an internal error.
+    items = [(a["id"], "mug", "human"), (b["id"], "bowl", "human")]
+    before = svc.obj(sup, b["id"])
+    with pytest.raises(InvalidInputError, match="'bowl' is not in"):
+        svc.state.writer.import_labels(items, None).result()
+    after = svc.obj(sup, b["id"])
+    assert (after["label"], after["label_source"]) == (before["label"], before["label_source"])
 
 
 def test_set_edits_refuse_by_name_and_are_for_admins(make_service: ServiceFactory) -> None:
