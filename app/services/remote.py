@@ -176,6 +176,23 @@ class RemoteFeatureService:
     def lidar(self, points: NDArray[np.float32]) -> Future[NDArray[np.float32]]:
         return self._submit("lidar", {"points": points})
 
+    def health(self) -> dict[str, Any]:
+        """For ``/healthz``: whether the broker is reachable, its queue, the ready jobs
+        and the workers consuming them (as last polled), and why it is not reachable."""
+        channel = self._channel
+        connected = channel is not None and not channel.is_closed
+        with self._lock:
+            depth, workers = self._depth, self._consumers
+        body: dict[str, Any] = {
+            "status": "ok" if connected else "unreachable",
+            "queue": self.settings.broker_queue,
+            "ready_jobs": depth if connected else None,
+            "workers": workers if connected else None,
+        }
+        if not connected:
+            body["problem"] = self._down or "not connected yet"
+        return body
+
     def _retry_after(self, depth: int) -> int:
         per_worker = depth * self._job_s / max(1, self._consumers)
         return int(min(60, max(1, math.ceil(per_worker))))
@@ -321,6 +338,10 @@ class RemoteFeatureService:
                 )
             channel = self._channel
             if channel is None or channel.is_closed:
+                # Reconnect in the background too (at most every RECONNECT_EVERY_S), so
+                # that /healthz sees the broker back without waiting for a post.
+                with contextlib.suppress(Unavailable):
+                    await self._connect()
                 continue
             try:
                 q = await channel.declare_queue(self.settings.broker_queue, passive=True)

@@ -489,6 +489,20 @@ class _Proxy:
             self._socks.clear()
 
 
+def _healthz_broker(client: Any, until: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+    """``/healthz``'s ``feature_broker`` once ``until`` holds (the server polls the broker
+    every POLL_EVERY_S); the process itself stays ``ok`` throughout."""
+    deadline = time.monotonic() + WAIT_S
+    while True:
+        r = client.get("/healthz")
+        assert r.status_code == 200, r.text
+        assert r.json()["status"] == "ok", r.text
+        broker: dict[str, Any] = r.json()["feature_broker"]
+        if until(broker) or time.monotonic() > deadline:
+            return broker
+        time.sleep(0.1)
+
+
 def test_a_full_queue_or_the_broker_down_503_and_nothing_acknowledged_is_lost(
     live: Live,
     pool: Callable[..., Pool],
@@ -510,6 +524,8 @@ def test_a_full_queue_or_the_broker_down_503_and_nothing_acknowledged_is_lost(
     with server.robot(key) as robot:
         for doc in lidar[:3]:
             acked.append(ok(robot.post(OBJECTS, json=doc), 201))
+        broker = _healthz_broker(robot, lambda b: (b["workers"] or 0) >= 1)
+        assert (broker["status"], broker["queue"]) == ("ok", queue), broker
         # With no worker, two posts wait in the queue: it is full (the bound is 2).
         workers.close()
         waiting: list[dict[str, Any]] = [{}, {}]
@@ -530,6 +546,8 @@ def test_a_full_queue_or_the_broker_down_503_and_nothing_acknowledged_is_lost(
         r = robot.post(OBJECTS, json=lidar[5])
         assert r.status_code == 503, r.text
         assert "broker" in r.json()["detail"], r.text
+        broker = _healthz_broker(robot, lambda b: b["status"] == "unreachable")
+        assert "broker" in broker["problem"], broker  # and the process is still "ok"
         assert int(r.headers["Retry-After"]) >= 1
         # Objects with a feature vector need no broker.
         ok(robot.post(OBJECTS, json={"features": [1.0, 2.0], "stream": "vectors"}), 201)

@@ -8,6 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 
 from ...services.labelset import LabelSet
+from ...services.remote import RemoteFeatureService
 from ..deps import ObjectsDB, Services, SignedIn, StreamFilter, known_stream, one_stream
 from ..schemas import StatsPublic
 
@@ -28,7 +29,10 @@ async def healthz(svc: Services) -> JSONResponse:
     On SQLite, ``wal_checkpoints`` reports the background WAL checkpoints the same
     way: while they fail (a full disk) the WAL file only grows. A writer that another
     took the store over from (``app.db.ownership``) takes no more writes: ``down``
-    (503), ``writer`` is ``fenced``.
+    (503), ``writer`` is ``fenced``. With a worker pool (``OSCL_BROKER_URL``),
+    ``feature_broker`` says whether the broker is reachable, the jobs waiting and the
+    workers consuming them; a broker that is down leaves ``status`` ``ok`` (objects
+    with a feature vector are still taken; crops get 503 until it is back).
     """
     running = svc.writer.running
     fenced = svc.writer.fenced is not None
@@ -41,6 +45,8 @@ async def healthz(svc: Services) -> JSONResponse:
     }
     if svc.checkpointer is not None:
         body["wal_checkpoints"] = svc.checkpointer.health.public()
+    if isinstance(svc.features, RemoteFeatureService):
+        body["feature_broker"] = svc.features.health()
     return JSONResponse(body, status_code=200 if up else 503)
 
 

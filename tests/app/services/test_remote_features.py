@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import time
 from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
@@ -214,3 +215,21 @@ def test_a_workers_500_reaches_the_robot_as_a_500_naming_the_mismatch() -> None:
     assert isinstance(exc, Misconfigured)
     assert status_of(exc) == 500
     assert str(exc) == "a feature worker: this worker has not the server's dictionaries"
+
+
+def test_health_names_an_unreachable_broker() -> None:
+    svc = RemoteFeatureService(Settings(broker_url="amqp://guest:guest@127.0.0.1:9/"))
+    try:
+        deadline = time.monotonic() + 10
+        while not svc.health().get("problem", "").startswith("the feature broker is unreachable"):
+            assert time.monotonic() < deadline, svc.health()
+            time.sleep(0.05)
+        health = svc.health()
+    finally:
+        svc.close()
+    assert health["status"] == "unreachable"
+    assert (health["queue"], health["ready_jobs"], health["workers"]) == (
+        "oscl.features",
+        None,
+        None,
+    )
