@@ -116,20 +116,24 @@ def writer_opener(
 ) -> Iterator[Callable[..., tuple[Writer, Any]]]:
     """``open_(db_path, publish=None, start=True, **settings_overrides)`` → (writer, store).
 
-    Each call migrates a SQLite file, wraps it in ``repository`` and loads a
-    :class:`Writer` on it (started unless ``start=False``); every writer is stopped
-    and every engine disposed on exit.
+    Each call migrates a SQLite file (or the database at a URL given as a string), wraps
+    it in ``repository`` and loads a :class:`Writer` on it (started unless
+    ``start=False``); every writer is stopped and every engine disposed on exit.
     """
     engines: list[Any] = []
     writers: list[Writer] = []
 
     def open_(
-        path: Path,
+        path: Path | str,
         publish: Callable[[list[dict[str, Any]]], None] | None = None,
         start: bool = True,
         **overrides: Any,
     ) -> tuple[Writer, Any]:
-        engine = make_engine(f"sqlite:///{path}", sqlite_synchronous="NORMAL")
+        engine = (
+            make_engine(path)
+            if isinstance(path, str)
+            else make_engine(f"sqlite:///{path}", sqlite_synchronous="NORMAL")
+        )
         migrate(engine)
         engines.append(engine)
         repo = repository(engine)

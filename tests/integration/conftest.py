@@ -14,10 +14,8 @@ Without a reachable PostgreSQL the postgres case is skipped, unless
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import secrets
 import signal
 import subprocess
 import sys
@@ -33,10 +31,9 @@ import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from tests.support.live import free_port, run_oscl
+from tests.support.postgres import PG_SERVER_URL, postgres_database, require_postgres
 
 REPO = Path(__file__).resolve().parents[2]
-PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
-PG_SERVER_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/{db}"
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 30.0
 HTTP_TIMEOUT_S = 60.0
@@ -52,44 +49,13 @@ class Backend:
     env: dict[str, str] = field(default_factory=dict)
 
 
-def _postgres_unreachable() -> str | None:
-    try:
-        import psycopg
-    except ImportError as exc:  # pragma: no cover - psycopg is a dev dependency
-        return f"psycopg is not installed: {exc}"
-    try:
-        with psycopg.connect(PG_ADMIN_URL, connect_timeout=5) as conn:
-            conn.execute("SELECT 1")
-    except psycopg.Error as exc:
-        return f"PostgreSQL at {PG_ADMIN_URL} is unreachable: {' '.join(str(exc).split())}"
-    return None
-
-
-@contextlib.contextmanager
-def _postgres_database() -> Iterator[str]:
-    import psycopg
-
-    name = f"oscl_it_{secrets.token_hex(6)}"
-    with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-    try:
-        yield name
-    finally:
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
 @pytest.fixture(params=["sqlite", "postgres"])
 def backend(request: pytest.FixtureRequest) -> Iterator[Backend]:
     if request.param == "sqlite":
         yield Backend("sqlite")
         return
-    reason = _postgres_unreachable()
-    if reason is not None:
-        if os.environ.get("OSCL_REQUIRE_POSTGRES") == "1":
-            pytest.fail(f"OSCL_REQUIRE_POSTGRES=1 but {reason}")
-        pytest.skip(reason)
-    with _postgres_database() as db:
+    require_postgres()
+    with postgres_database() as db:
         # A session time zone other than UTC (libpq reads PGTZ): times must still come
         # back as UTC, equal to those the server returned before storing them.
         env = {"OSCL_DATABASE_URL": PG_SERVER_URL.format(db=db), "PGTZ": "Asia/Kolkata"}

@@ -21,8 +21,9 @@ from app.db.ownership import Ownership
 from app.db.repository import Repository, WriteSet
 from app.errors import NotOwner
 from tests.support.api import clustered, credentials, post_all, stats, with_refs
+from tests.support.postgres import PG_ADMIN_URL
 
-from .conftest import PG_ADMIN_URL, ServerError
+from .conftest import ServerError
 
 if TYPE_CHECKING:
     from .conftest import Backend, Live

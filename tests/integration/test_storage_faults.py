@@ -64,8 +64,9 @@ from tests.support.api import (
     stripped,
     with_refs,
 )
+from tests.support.postgres import PG_ADMIN_URL
 
-from .conftest import PG_ADMIN_URL, ServerError
+from .conftest import ServerError
 
 if TYPE_CHECKING:
     from .conftest import Backend, Live, LiveServer

@@ -7,8 +7,6 @@ and are skipped without one, unless ``OSCL_REQUIRE_POSTGRES=1``, where they fail
 
 from __future__ import annotations
 
-import os
-import secrets
 import sqlite3
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -19,15 +17,14 @@ import pytest
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import OperationalError
 
-from app.db.engine import make_engine, migrate
+from app.db.engine import migrate
 from app.db.ids import TABLES
 from app.db.repository import Repository, WriteSet
 from app.errors import Unavailable
 from app.services.writer import NewObject, Writer
 from tests.app.conftest import make_settings, writer_opener
+from tests.support.postgres import PG_SERVER_URL, postgres_database, require_postgres
 
-PG_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/postgres"
-PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/{db}"
 WAIT_S = 30.0
 D = 4
 
@@ -69,48 +66,17 @@ class FlakyRepository(Repository):
 @pytest.fixture
 def pg_url() -> Iterator[str]:
     """The URL of a fresh PostgreSQL database (dropped afterwards)."""
-    try:
-        import psycopg
-
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as conn:
-            name = f"oscl_ids_{secrets.token_hex(6)}"
-            conn.execute(f'CREATE DATABASE "{name}"')
-    except Exception as exc:
-        if os.environ.get("OSCL_REQUIRE_POSTGRES") == "1":
-            pytest.fail(f"OSCL_REQUIRE_POSTGRES=1 but PostgreSQL is unreachable: {exc}")
-        pytest.skip(f"PostgreSQL at {PG_ADMIN_URL} is unreachable: {exc}")
-    try:
-        yield PG_URL.format(db=name)
-    finally:
-        with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    require_postgres()
+    with postgres_database("oscl_ids") as name:
+        yield PG_SERVER_URL.format(db=name)
 
 
 @pytest.fixture
 def open_pg(tmp_path: Path, pg_url: str) -> Iterator[Callable[..., tuple[Writer, Any]]]:
     """``open_pg()``: a started writer on the PostgreSQL database, and its FlakyRepository."""
     settings = make_settings(tmp_path, omega=4, tau=0.05)
-    engines: list[Engine] = []
-    writers: list[Writer] = []
-
-    def open_() -> tuple[Writer, FlakyRepository]:
-        engine = make_engine(pg_url)
-        engines.append(engine)
-        migrate(engine)
-        repo = FlakyRepository(engine)
-        w = Writer(repo, settings)
-        w.load()
-        w.start()
-        writers.append(w)
-        return w, repo
-
-    try:
-        yield open_
-    finally:
-        for w in writers:
-            w.stop()
-        for e in engines:
-            e.dispose()
+    with writer_opener(settings, FlakyRepository) as open_:
+        yield lambda: open_(pg_url)
 
 
 def _xs(n: int, seed: int = 0) -> list[np.ndarray]:
