@@ -171,6 +171,32 @@ class Settings(BaseSettings):
         "changes made by another process); revocations made here close it at once",
     )
 
+    # Roles (PostgreSQL only). "all": this one process is the whole service and owns the
+    # whole store, as always (SQLite or PostgreSQL). "writer": owns streams through
+    # per-stream leases (app.db.leases), applies their commands, serves no HTTP writes
+    # of its own. "api": no graphs in memory; auth, validation, reads, pages, WebSocket;
+    # each write is forwarded to its stream's owner through the store's inbox.
+    role: Literal["all", "api", "writer"] = Field(
+        "all",
+        description="all (one process, the default), api or writer (PostgreSQL only: "
+        "stateless API replicas in front of writers that own streams)",
+    )
+    stream_lease_s: float = Field(
+        5.0,
+        gt=0,
+        description="a writer's lease on a stream lasts this long unless renewed; another "
+        "writer takes a stream whose lease expired",
+    )
+    heartbeat_s: float = Field(
+        1.0, gt=0, description="how often a writer renews its stream leases (role writer)"
+    )
+    forward_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="how long an api process waits for a stream's owner to commit a "
+        "forwarded write before answering 503 with Retry-After",
+    )
+
     log_level: str = "INFO"
     log_format: Literal["json", "text"] = "json"
 
@@ -178,6 +204,13 @@ class Settings(BaseSettings):
     def _resolve(self) -> Settings:
         if self.database_url is None:
             self.database_url = f"sqlite:///{(self.data_dir / 'oscl.db').as_posix()}"
+        if self.role != "all" and self.database_url.startswith("sqlite"):
+            raise ValueError(
+                f"role {self.role!r} needs PostgreSQL (OSCL_DATABASE_URL); "
+                "an SQLite store is served by one process, role all"
+            )
+        if self.heartbeat_s >= self.stream_lease_s:
+            raise ValueError("heartbeat_s must be shorter than stream_lease_s")
         return self
 
     @property

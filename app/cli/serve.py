@@ -41,13 +41,28 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import signal
 
     import uvicorn
+    from pydantic import ValidationError
 
     from app.main import create_app
 
     extra: dict[str, Any] = {}
     if args.dev:
         extra["dev"] = True
-    settings = service_settings(args, **extra)
+    if args.role is not None:
+        extra["role"] = args.role
+    try:
+        settings = service_settings(args, **extra)
+    except ValidationError as exc:
+        sock.close()
+        why = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
+        print(f"oscl: error: cannot serve: {why}", file=sys.stderr)
+        return 2
+    if settings.role != "all":  # being built (issue 14): the setting exists for the others
+        sock.close()
+        print(
+            f"oscl: error: cannot serve: role {settings.role!r} is not built yet", file=sys.stderr
+        )
+        return 2
     # A store that another oscl serve owns, or that cannot take writes (full, read-only,
     # unreachable), stops the start-up here with one line naming the cause, not with a
     # traceback from the lifespan. The ownership is held until the process exits.
@@ -119,5 +134,13 @@ def add_commands(sub: Any) -> None:
         "--dev",
         action="store_true",
         help="development mode: creates the admin dev/dev and the robot key oscl-dev-key",
+    )
+    p.add_argument(
+        "--role",
+        choices=("all", "api", "writer"),
+        default=None,
+        help="all: the whole service in this one process (the default, $OSCL_ROLE); "
+        "with PostgreSQL also api (stateless: auth, reads, pages, WebSocket; writes are "
+        "forwarded to their stream's owner) or writer (owns streams by leases)",
     )
     p.set_defaults(func=_cmd_serve)
