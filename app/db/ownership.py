@@ -19,8 +19,29 @@ The same update writes the batch's marker (``last_batch``), from which the write
 recovery tells a commit that failed after the database stored it from one that
 really failed (``Repository.committed``).
 
-Ids are still assigned by the (now single, fenced) writer from ``max(id) + 1``;
-sequences come with the roles for several processes.
+Ids come from the database (:mod:`app.db.ids`).
+
+**Per role** (``oscl serve --role``, :mod:`app.settings`):
+
+* ``all`` (the default; SQLite or PostgreSQL): everything above. One process owns
+  the whole store: the exclusive lock, and the ``writer_lease`` epoch in every commit.
+* ``writer`` and ``api`` (PostgreSQL only): many processes share the database, so
+  none may take the exclusive lock. Each takes the same advisory key in *shared*
+  mode (:meth:`Ownership.acquire` with ``shared=True``): any number of writers and
+  API processes together, but never beside an ``all`` process (which asks for the
+  key exclusively), either way round, with the same one line naming the holder.
+  A writer also takes the ``writer_lease`` epoch once at start (:meth:`claim`), which
+  fences an ``all`` process that lost its lock without noticing; its own commits do
+  not carry that epoch (the one row would serialize every writer's commits).
+  Instead a writer owns *streams*, each by a lease with its own epoch checked inside
+  every commit (:mod:`app.db.leases`), and recovery's "stored or not" is the inbox:
+  a forwarded command is marked done, with its result, in the transaction that
+  applied it (:mod:`app.db.inbox`); one not marked is applied again by the stream's
+  owner, whoever that is by then. An API process writes nothing of the learning
+  loop: it holds the shared key only so that an ``all`` process cannot start beside
+  writers that would never read its inbox.
+
+:func:`migration_lock` serializes the schema upgrade of processes that start at once.
 """
 
 from __future__ import annotations
@@ -30,6 +51,7 @@ import fcntl
 import os
 import socket
 import time
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -42,11 +64,13 @@ from ..errors import NotOwner, Unavailable
 from .faults import classify
 from .models import WriterLease
 
-__all__ = ["LEASE_ID", "Ownership"]
+__all__ = ["LEASE_ID", "Ownership", "migration_lock"]
 
 LEASE_ID = 1  # the one row of writer_lease
 # "osclwrit" as a signed 64-bit key; advisory locks are per database.
 PG_LOCK_KEY = 0x6F73636C77726974
+# "osclmigr": held while one process upgrades the schema.
+PG_MIGRATION_KEY = 0x6F73636C6D696772
 PG_CONNECT_TIMEOUT_S = 10
 # A holder that was just SIGKILLed keeps its PostgreSQL session until the server reads
 # the closed socket (milliseconds on loopback): a restart right after waits that long.
@@ -68,8 +92,10 @@ class Ownership:
     :meth:`release` at exit. Constructing one does no I/O.
     """
 
-    def __init__(self, url: str, owner: str | None = None) -> None:
+    def __init__(self, url: str, owner: str | None = None, shared: bool = False) -> None:
         self.url = url
+        # The writer and api roles share the store; see the module's docstring.
+        self.shared = shared
         self.owner = owner or f"oscl serve pid {os.getpid()} on {socket.gethostname()}"
         self._epoch: int | None = None
         self._fd: int | None = None
@@ -113,8 +139,9 @@ class Ownership:
             os.close(fd)  # closing the last descriptor drops the flock
         conn, self._pg = self._pg, None
         if conn is not None:
+            unlock = "pg_advisory_unlock_shared" if self.shared else "pg_advisory_unlock"
             with contextlib.suppress(Exception):  # a cut session has let go already
-                conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": PG_LOCK_KEY})
+                conn.execute(text(f"SELECT {unlock}(:k)"), {"k": PG_LOCK_KEY})
             with contextlib.suppress(Exception):
                 conn.close()
         engine, self._pg_engine = self._pg_engine, None
@@ -130,6 +157,11 @@ class Ownership:
 
     def _refused(self, holder: str | None) -> NotOwner:
         who = f" ({holder})" if holder else ""
+        if self.shared:
+            return NotOwner(
+                f"the store at {self._shown} is served by a single oscl serve{who} (role all); "
+                "stop it before starting writer and api processes"
+            )
         return NotOwner(
             f"the store at {self._shown} is served by another oscl serve{who}; {ONE_LINE}"
         )
@@ -181,7 +213,7 @@ class Ownership:
         try:
             # Autocommit: the session holds the lock, not an idle open transaction.
             conn = engine.connect().execution_options(isolation_level="AUTOCOMMIT")
-            got, holder = _try_pg_lock(conn)
+            got, holder = _try_pg_lock(conn, self.shared)
         except DBAPIError as exc:
             engine.dispose()
             fault = classify(exc)
@@ -225,16 +257,37 @@ class Ownership:
         return self._epoch
 
 
-def _try_pg_lock(conn: Connection) -> tuple[bool, str | None]:
+def _try_pg_lock(conn: Connection, shared: bool = False) -> tuple[bool, str | None]:
     """Take the advisory lock, waiting up to ``PG_LOCK_WAIT_S``; else name its holder."""
     deadline = time.monotonic() + PG_LOCK_WAIT_S
+    take = text(f"SELECT pg_try_advisory_lock{'_shared' if shared else ''}(:k)")
     while True:
-        got = conn.execute(text("SELECT pg_try_advisory_lock(:k)"), {"k": PG_LOCK_KEY}).scalar_one()
+        got = conn.execute(take, {"k": PG_LOCK_KEY}).scalar_one()
         if got:
             return True, None
         if time.monotonic() >= deadline:
             return False, _pg_holder(conn)
         time.sleep(0.1)
+
+
+@contextlib.contextmanager
+def migration_lock(url: str) -> Iterator[None]:
+    """Hold a session advisory lock on PostgreSQL while the schema is upgraded, so that
+    processes of the writer and api roles that start together migrate one at a time
+    (the others wait, then find the schema current). Nothing on SQLite."""
+    if make_url(url).get_backend_name() == "sqlite":
+        yield
+        return
+    engine = create_engine(url, poolclass=NullPool)
+    try:
+        with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+            conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": PG_MIGRATION_KEY})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": PG_MIGRATION_KEY})
+    finally:
+        engine.dispose()
 
 
 def _pg_holder(conn: Connection) -> str | None:
