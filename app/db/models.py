@@ -38,6 +38,7 @@ __all__ = [
     "Media",
     "Object",
     "Query",
+    "Review",
     "Stream",
     "Token",
     "User",
@@ -154,6 +155,30 @@ class Answer(Base):
     user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
     action: Mapped[str] = mapped_column(String(16))  # answer | relabel | undo
     label: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+
+
+class Review(Base):
+    """A supervisor's second look at a label no human gave (the review queue, issue 16).
+
+    Written by :class:`app.db.reviews.ReviewStore`, not by the writer: a verdict is a
+    record about the graph, never a change of it (an agreement or a correction goes to
+    the writer as a human label first, and is recorded here once that is stored).
+    """
+
+    __tablename__ = "reviews"
+    __table_args__ = (Index("ix_reviews_stream_verdict", "stream_id", "verdict"),)
+    id: Mapped[int] = mapped_column(Id, primary_key=True)
+    stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), index=True)
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"))
+    verdict: Mapped[str] = mapped_column(String(16))  # agree | correct | skip
+    reason: Mapped[str] = mapped_column(String(16))  # uncertain | sampled: why it was shown
+    # The label as the reviewer saw it.
+    shown_label: Mapped[str | None] = mapped_column(String(200))
+    shown_source: Mapped[str] = mapped_column(String(16))  # propagated | predicted
+    shown_confidence: Mapped[float | None] = mapped_column(Float)
+    label: Mapped[str | None] = mapped_column(String(200))  # the correction, as stored
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
 
 

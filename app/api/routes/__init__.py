@@ -5,8 +5,9 @@
 label sets, with ``labels_io`` (export and import of a stream's labels); ``auth``
 (tokens, the browser session) and ``me`` (one's own answers); ``admin`` (accounts
 and robot keys); ``stats`` (liveness, counts, labels in use) and ``metrics`` (the
-dashboard's timeline); ``events`` (the WebSocket). The routes read through
-:mod:`app.db.reads`, write through the writer and serialise with :mod:`app.api.public`.
+dashboard's timeline); ``events`` (the WebSocket); ``review`` (a second look at the
+labels no human gave). The routes read through :mod:`app.db.reads`, write through the
+writer and serialise with :mod:`app.api.public`.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from . import (
     objects,
     pictures,
     queries,
+    review,
     stats,
     streams,
 )
@@ -46,5 +48,6 @@ ROUTERS: tuple[APIRouter, ...] = tuple(
         me,
         clusters,
         metrics,
+        review,
     )
 )
