@@ -37,6 +37,7 @@ __all__ = [
     "Feature",
     "Media",
     "Object",
+    "ObjectNeighbours",
     "Query",
     "Review",
     "Stream",
@@ -111,6 +112,21 @@ class Feature(Base):
     object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), primary_key=True)
     dtype: Mapped[str] = mapped_column(String(16))
     data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class ObjectNeighbours(Base):
+    """An object's k nearest human answers (the default learner's), kept for restarts.
+
+    ``answer_ids``: their object ids, ``distances``: their L1 distances, nearest first,
+    each k little-endian 8-byte values (int64, float64 bit for bit; −1 / inf pad a list
+    of fewer than k). Written with the change that moves the list (migration 0007); an
+    object without a row has its list recomputed at load.
+    """
+
+    __tablename__ = "object_neighbours"
+    object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), primary_key=True)
+    answer_ids: Mapped[bytes] = mapped_column(LargeBinary)
+    distances: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class Media(Base):
