@@ -32,24 +32,29 @@ then have a gap, which nothing relies on. ``--role writer`` processes, which wil
 share the sequences, must not rewind (``StoreIds(rewind=False)``): they keep the
 gaps of what they reserved and never committed.
 
-Event order: ``GET /api/v1/events?after=<id>`` replays the events stored after an
-id, so event ids must increase in commit order. With one fenced owner they do: one
-thread assigns them, batch after batch, from blocks the sequence hands out in
-increasing order, and commits those batches one after another. A writer that takes
-the store over starts its sequence at ``max(id) + 1`` of the stored events, past
-every event its predecessor committed, and the predecessor can commit nothing after
-the takeover (the epoch checked inside each commit, which the takeover's update
-waits on): every later event id is larger than every earlier one. Several writers
-at once (the ``--role writer`` processes) break this: their blocks interleave (A
-holds 1–256, B 257–512; B commits 257, a reader replays ``after=257``, then A
-commits 3, which is never replayed). Those roles need either the event id taken
-inside the commit, under a lock held until it commits (``nextval`` after
-``pg_advisory_xact_lock`` on the events), so that ids become visible in id order,
-or ordering per stream: each stream has one owner at a time, its events' ids
-increase in its commits' order as long as a new owner draws a fresh block after it
-takes the stream (a value ``nextval`` gives later is larger than every one it gave
-before, whoever holds them), so a replay cursor per stream (``after`` per stream,
-not one global id) stays gap-free across owners.
+Event order: ``WS /api/v1/events?after=<id>`` replays the events stored after an
+id, so event ids must increase in commit order, globally (one cursor for every
+stream) and so per stream across owners and takeovers. On SQLite one fenced owner
+numbers them (``max(id) + 1``) and commits its batches one after another. On
+PostgreSQL several writers commit at once (``--role writer``), and ids drawn ahead
+from blocks would interleave (A holds 1-256, B 257-512; B commits 257, a reader
+replays ``after=257``, then A commits 3, which is never replayed). So event ids are
+not drawn ahead: :class:`StoreIds` hands the writer placeholders (negative, unique
+in the process) and :meth:`~app.db.repository.Repository.write` numbers the batch's
+events inside its transaction, just before it inserts them: it takes
+``pg_advisory_xact_lock`` on one key for the event log, then ``nextval`` of
+``events_id_seq`` for each event, and holds the lock until the transaction ends.
+PostgreSQL makes a commit visible before it releases the transaction's locks, so the
+next commit (of any writer) draws its ids only once every smaller id is visible: ids
+become visible in id order, and a reader that has seen id *n* will never see a
+smaller one appear (the relay, :mod:`app.services.relay`, relies on it too). A
+takeover changes nothing: the new owner draws from the same sequence, under the
+same lock. The cost is that the tails of commits that write events (the insert of
+the events, the NOTIFY and the COMMIT's flush) run one at a time across writers; the
+NOTIFY sent in the same transaction already serializes commits that way in
+PostgreSQL (its queue lock is held to the end of the commit). A rewind at a load
+sets ``events_id_seq`` to ``max(id) + 1`` as for the other tables (one fenced owner
+only).
 """
 
 from __future__ import annotations
@@ -89,6 +94,7 @@ class StoreIds:
         self.rewind = rewind and self.sequences
         self._held: dict[str, deque[int]] = {t: deque() for t in TABLES}
         self._next: dict[str, int] = {}
+        self._placeholder = 0  # the last event placeholder handed out (PostgreSQL)
 
     def reset(self) -> None:
         """Forget every id in hand (at each load): SQLite reads ``max(id) + 1`` again,
@@ -107,6 +113,10 @@ class StoreIds:
             i = self._next[table]
             self._next[table] = i + 1
             return i
+        if table == "events":
+            # A placeholder: the commit numbers its events itself (see Event order).
+            self._placeholder -= 1
+            return self._placeholder
         held = self._held[table]
         if not held:
             try:

@@ -9,6 +9,7 @@ routes and pages are in :mod:`app.db.reads`, the accounts' SQL in :mod:`app.db.a
 
 from __future__ import annotations
 
+import json
 import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -45,11 +46,30 @@ from .tables import (
     streams_t,
 )
 
-__all__ = ["SOURCES", "GraphRows", "Repository", "WriteSet", "aware", "utcnow"]
+__all__ = [
+    "EVENTS_CHANNEL",
+    "EVENTS_LOCK_KEY",
+    "SOURCES",
+    "GraphRows",
+    "Repository",
+    "WriteSet",
+    "aware",
+    "utcnow",
+]
+
 
 lease_t: Table = WriterLease.__table__  # type: ignore[assignment]
 # The sequence of each table whose ids the writer assigns (PostgreSQL; migration 0006).
 _SEQUENCES = {t: f"{t}_id_seq" for t in ("streams", "objects", "queries", "answers", "events")}
+# PostgreSQL: every group commit that writes events takes this transaction-level advisory
+# lock ("osclevnt") just before it numbers them, and holds it until it commits, so event
+# ids are handed out and made visible in one order across writers (see app.db.ids).
+EVENTS_LOCK_KEY = 0x6F73636C65766E74
+# ... and then sends one NOTIFY on this channel (delivered at the commit): the relay of
+# every API process reads the new rows (app.services.relay).
+EVENTS_CHANNEL = "oscl_events"
+# A NOTIFY payload must stay under 8000 bytes: past this, the stream names are left out.
+_PAYLOAD_MAX = 4000
 
 
 @dataclass
@@ -125,6 +145,37 @@ def _bulk_update(conn: Connection, table: Table, rows: Mapping[int, Mapping[str,
             .values({c: bindparam(c) for c in cols})
         )
         conn.execute(stmt, params)
+
+
+def _number_events(conn: Connection, ws: WriteSet) -> None:
+    """Give the batch's events their final ids inside its transaction (PostgreSQL).
+
+    The ids the writer staged them with (placeholders, :mod:`app.db.ids`) are replaced
+    by fresh ``nextval``\ s taken under :data:`EVENTS_LOCK_KEY`, which is held until the
+    commit: a later commit, of any writer, waits for the lock and so draws larger ids
+    only after this one is visible. The pushed copies get the same ids.
+    """
+    conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": EVENTS_LOCK_KEY})
+    fresh = conn.execute(
+        text(f"SELECT nextval('{_SEQUENCES['events']}') FROM generate_series(1, :n)"),
+        {"n": len(ws.events)},
+    ).scalars()
+    renumbered = {
+        row["id"]: new for row, new in zip(ws.events, sorted(int(i) for i in fresh), strict=True)
+    }
+    for row in ws.events:
+        row["id"] = renumbered[row["id"]]
+    for event in ws.pushed:
+        event["id"] = renumbered.get(event["id"], event["id"])
+
+
+def _notify_events(conn: Connection, ws: WriteSet) -> None:
+    """One NOTIFY for the batch: its last event id and the streams it touched."""
+    streams = sorted({str(e["stream"]) for e in ws.pushed if e.get("stream") is not None})
+    payload = json.dumps({"last": max(row["id"] for row in ws.events), "streams": streams})
+    if len(payload) > _PAYLOAD_MAX:
+        payload = json.dumps({"last": max(row["id"] for row in ws.events), "streams": None})
+    conn.execute(text("SELECT pg_notify(:c, :p)"), {"c": EVENTS_CHANNEL, "p": payload})
 
 
 class Repository:
@@ -203,7 +254,11 @@ class Repository:
             if ws.answers:
                 conn.execute(insert(answers_t), ws.answers)
             if ws.events:
+                if self.has_sequences:
+                    _number_events(conn, ws)
                 conn.execute(insert(events_t), ws.events)
+                if self.has_sequences:
+                    _notify_events(conn, ws)
 
     @property
     def has_sequences(self) -> bool:
