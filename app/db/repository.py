@@ -151,7 +151,7 @@ def _number_events(conn: Connection, ws: WriteSet) -> None:
     """Give the batch's events their final ids inside its transaction (PostgreSQL).
 
     The ids the writer staged them with (placeholders, :mod:`app.db.ids`) are replaced
-    by fresh ``nextval``\ s taken under :data:`EVENTS_LOCK_KEY`, which is held until the
+    by fresh sequence values taken under :data:`EVENTS_LOCK_KEY`, which is held until the
     commit: a later commit, of any writer, waits for the lock and so draws larger ids
     only after this one is visible. The pushed copies get the same ids.
     """
