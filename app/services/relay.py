@@ -4,7 +4,7 @@ A process that serves WebSockets but writes nothing (``oscl serve --role api``) 
 no commit of its own. Every group commit that writes events on PostgreSQL sends one
 ``NOTIFY oscl_events`` in its transaction (:meth:`app.db.repository.Repository.write`),
 delivered when it commits, with its last event id and its streams. The relay holds
-one dedicated connection (psycopg, autocommit) that ``LISTEN``\\ s on that channel; on
+one dedicated connection (psycopg, autocommit) that listens (``LISTEN``) on that channel; on
 each notification it reads the logged events after the last id it pushed, in id
 order (:meth:`~app.db.reads.EventReads.events_after`), and publishes them into the
 hub, which queues them for its clients as the writer's own events are queued.
@@ -19,7 +19,7 @@ Gap-free, because the store is the source of truth and the notification only a w
   events inside its transaction under an advisory lock held until it commits
   (:mod:`app.db.ids`), so once id *n* is visible no smaller id can appear later;
 * on a lost connection (the database restarted, the socket cut) it reconnects every
-  ``retry_s``, ``LISTEN``\\ s again and only then catches up from its cursor, so a
+  ``retry_s``, listens again and only then catches up from its cursor, so a
   commit made while it was away is read and one made during the catch-up is
   notified.
 
