@@ -29,7 +29,7 @@ from .api.errors import install_error_handlers
 from .api.routes import ROUTERS
 from .db.accounts import Accounts
 from .db.engine import Checkpointer, make_engine, migrate
-from .db.ownership import Ownership
+from .db.ownership import Ownership, migration_lock
 from .db.reads import Reads
 from .db.repository import Repository
 from .logs import configure_logging
@@ -97,10 +97,11 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # The store is this process's before it is migrated or loaded: a second
         # server on it stops here (NotOwner), and one that was taken over is fenced.
-        owner = ownership or Ownership(settings.url)
+        owner = ownership or Ownership(settings.url, shared=settings.role != "all")
         owner.acquire()
         try:
-            async with _serving(app, owner):
+            serving = _serving if settings.role == "all" else _serving_role
+            async with serving(app, owner):
                 yield
         finally:
             if ownership is None:
@@ -156,6 +157,59 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
                 checkpointer.stop()
             engine.dispose()
 
+    @asynccontextmanager
+    async def _serving_role(app: FastAPI, owner: Ownership) -> AsyncIterator[None]:
+        # --role writer / api (PostgreSQL): app.services.owner, app.services.forward.
+        from .services.forward import Forwarder
+        from .services.owner import LeasedRepository, StreamOwner
+
+        engine = make_engine(settings.url)
+        if settings.role == "writer":
+            # A writer stopped inside a transaction would hold its leases' rows, and so
+            # block their takeover, forever: the server ends such a session.
+            _idle_in_transaction_timeout(engine, settings.stream_lease_s)
+        with migration_lock(settings.url):
+            migrate(engine)
+        repo = LeasedRepository(engine)
+        accounts = Accounts(engine)
+        auth_service = AuthService(accounts, settings)
+        if settings.dev:
+            log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
+            auth_service.ensure_dev()
+        hub = Hub(asyncio.get_running_loop(), settings.ws_queue)
+        stream_owner: StreamOwner | None = None
+        if settings.role == "writer":
+            owner.claim(engine)  # fences a role-all process that lost its lock unawares
+            stream_owner = StreamOwner(repo, settings, publish=hub.publish_threadsafe)
+            stream_owner.start()
+        forwarder = Forwarder(engine, settings, owner=stream_owner)
+        forwarder.start()
+        threading.Thread(target=warm_up, name="oscl-warm-up", daemon=True).start()
+        log.info("serving", extra={"role": settings.role})
+        features: FeatureService | RemoteFeatureService = (
+            RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
+        )
+        app.state.oscl = ServiceState(
+            settings=settings,
+            repo=repo,
+            reads=Reads.of(engine),
+            accounts=accounts,
+            auth=auth_service,
+            writer=forwarder,
+            features=features,
+            hub=hub,
+            pictures=Pictures(),
+            timelines=Timelines(),
+        )
+        try:
+            yield
+        finally:
+            forwarder.stop()
+            if stream_owner is not None:
+                stream_owner.stop()
+            features.close()
+            engine.dispose()
+
     app = FastAPI(
         title="oscl",
         version="0.1.0",
@@ -184,6 +238,20 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         # own handling off, which would trust 127.0.0.1 by default).
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.proxies)
     return app
+
+
+def _idle_in_transaction_timeout(engine: Any, seconds: float) -> None:
+    """Every connection of ``engine`` ends a transaction left idle longer than ``seconds``."""
+    from sqlalchemy import event
+
+    ms = max(1000, int(seconds * 1000))
+
+    @event.listens_for(engine, "connect")
+    def _timeout(dbapi_conn: Any, _record: Any) -> None:
+        cur = dbapi_conn.cursor()
+        cur.execute(f"SET idle_in_transaction_session_timeout = {ms}")
+        cur.close()
+        dbapi_conn.commit()
 
 
 def app_factory() -> Any:

@@ -24,6 +24,7 @@ from ..errors import AuthError, Forbidden, NotFound
 from ..security import Principal, digest, same_digest
 from ..services.auth import AuthService
 from ..services.features import FeatureService
+from ..services.forward import Forwarder
 from ..services.notifier import Hub
 from ..services.remote import RemoteFeatureService
 from ..services.writer import Writer
@@ -94,7 +95,7 @@ class ServiceState:
     reads: Reads
     accounts: Accounts
     auth: AuthService
-    writer: Writer
+    writer: Writer | Forwarder  # Forwarder: the api and writer roles
     features: FeatureService | RemoteFeatureService
     hub: Hub
     pictures: Pictures

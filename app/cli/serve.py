@@ -57,31 +57,32 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         why = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
         print(f"oscl: error: cannot serve: {why}", file=sys.stderr)
         return 2
-    if settings.role != "all":  # being built (issue 14): the setting exists for the others
-        sock.close()
-        print(
-            f"oscl: error: cannot serve: role {settings.role!r} is not built yet", file=sys.stderr
-        )
-        return 2
     # A store that another oscl serve owns, or that cannot take writes (full, read-only,
     # unreachable), stops the start-up here with one line naming the cause, not with a
     # traceback from the lifespan. The ownership is held until the process exits.
+    from contextlib import nullcontext
+
     from app.db.engine import check_store
-    from app.db.ownership import Ownership
+    from app.db.ownership import Ownership, migration_lock
     from app.errors import Unavailable
 
-    ownership = Ownership(settings.url)
+    # The writer and api roles share the store (app.db.ownership); role all owns it.
+    ownership = Ownership(settings.url, shared=settings.role != "all")
     try:
         ownership.acquire()
-        check_store(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
+        # Processes of the writer and api roles that start at once migrate one by one.
+        with nullcontext() if settings.role == "all" else migration_lock(settings.url):
+            check_store(settings.url, sqlite_synchronous=settings.sqlite_synchronous)
     except Unavailable as exc:
         ownership.release()
         sock.close()
         print(f"oscl: error: cannot serve: {exc}", file=sys.stderr)
         return 1
     app = create_app(settings, ownership)
+    role = "" if settings.role == "all" else f", role {settings.role}"
     print(
-        f"oscl serving on http://{args.host}:{args.port} (store: {settings.url})", file=sys.stderr
+        f"oscl serving on http://{args.host}:{args.port} (store: {settings.url}{role})",
+        file=sys.stderr,
     )
     # One process: the clusterer of a stream has one writer (see app.services.writer),
     # and the store one owner (app.db.ownership).

@@ -53,6 +53,9 @@ _CLAIM = text(
     "INSERT INTO stream_leases (stream, owner, epoch, expires) "
     "SELECT s, :owner, 1, clock_timestamp() + make_interval(secs => :ttl) "
     "FROM unnest(CAST(:names AS text[])) AS s "
+    # A live lease is left out before the upsert, which would lock its row for nothing.
+    "WHERE NOT EXISTS (SELECT 1 FROM stream_leases l "
+    "WHERE l.stream = s AND l.expires > clock_timestamp()) "
     "ON CONFLICT (stream) DO UPDATE SET owner = EXCLUDED.owner, "
     "epoch = stream_leases.epoch + 1, expires = EXCLUDED.expires, last_batch = NULL "
     "WHERE stream_leases.expires <= clock_timestamp() "
