@@ -8,11 +8,18 @@ streams (a request's objects validated together before the first is inserted, on
 lease per supervisor across all streams, all-or-none imports) and the session's for
 the rest. It returns the command's result and the typed changes the writer stages;
 it writes nothing itself.
+
+Leases: with one process (role ``all``) they live here, in the sessions, and reach
+the store through the group commits. Beside API replicas (role ``writer``; the
+replicas claim in the store, :mod:`app.db.claims`) the store's lease rows are the
+truth: a claim, lease or release that reaches the writer is done in the store too
+(the sessions keep no lease), and an answer or a label for a query another
+supervisor holds in the store is refused (409), as the sessions refuse one they hold.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from datetime import datetime, timedelta
 from typing import Any, assert_never
@@ -34,6 +41,7 @@ from oscl_core.session import (
 from oscl_core.session import changes as ch
 from oscl_core.session.queue import Query
 
+from ..db.claims import QueryClaims
 from ..db.ids import StoreIds
 from ..db.repository import Repository
 from ..errors import Conflict, NotFound, ServiceError, Unavailable
@@ -68,6 +76,8 @@ class Sessions:
         self.settings = settings
         self.by_name: dict[str, StreamSession] = {}
         self.ids = StoreIds(repo)
+        # The leases in the store (beside API replicas), else None: in the sessions.
+        self.claims = QueryClaims(repo.engine, settings.lease_s) if settings.role != "all" else None
 
     def alloc(self, table: str) -> int:
         """The next id of ``table`` (streams, objects, queries, answers, events), from
@@ -151,16 +161,29 @@ class Sessions:
             case Insert():
                 return self._insert(cmd.objects, now)
             case Answer():
-                step = self.of_query(cmd.query_id).answer(cmd.query_id, cmd.label, cmd.user_id, now)
+                st = self.of_query(cmd.query_id)
+                self._stored_lease(cmd.query_id, cmd.user_id, now)
+                step = st.answer(cmd.query_id, cmd.label, cmd.user_id, now)
                 return step.result, step.changes
             case SetLabel():
                 st = self.of_object(cmd.object_id)
+                self._stored_lease_of(st, cmd.object_id, cmd.user_id, now)
                 step = st.set_label(cmd.object_id, cmd.label, cmd.user_id, now)
                 return step.result, step.changes
             case LabelMany():
+                for oid, _ in cmd.labels:
+                    self._stored_lease_of(self.of_object(oid), oid, cmd.user_id, now)
                 return self._label_many(cmd.labels, cmd.user_id, now)
             case ImportLabels():
+                for oid, _, _ in cmd.items:
+                    self._stored_lease_of(self.of_object(oid), oid, cmd.user_id, now)
                 return self._import(cmd.items, cmd.user_id, now)
+            case Claim() if self.claims is not None:
+                return self._in_store(lambda c: c.claim(cmd.user_id, cmd.stream, cmd.skip, now)), []
+            case Lease() if self.claims is not None:
+                return self._in_store(lambda c: c.lease(cmd.query_id, cmd.user_id, now)), []
+            case Release() if self.claims is not None:
+                return self._in_store(lambda c: c.release(cmd.query_id, cmd.user_id)), []
             case Claim():
                 return self._claim(cmd.stream, cmd.user_id, cmd.skip, now)
             case Lease():
@@ -274,6 +297,31 @@ class Sessions:
         return result, out
 
     # -------------------------------------------------------------- leases
+    def _in_store(self, op: Callable[[QueryClaims], Any]) -> Any:
+        """Run a lease operation on the store's rows; the store unreachable is a 503
+        (a refusal: the sessions did not change)."""
+        assert self.claims is not None
+        try:
+            return op(self.claims)
+        except ServiceError:
+            raise
+        except Exception as exc:
+            raise Unavailable(f"the store's leases cannot be read: {_short(exc)}") from exc
+
+    def _stored_lease(self, query_id: int, user_id: int | None, now: datetime) -> None:
+        """Refuse (409) to act on a query another supervisor holds in the store."""
+        if self.claims is not None:
+            self._in_store(lambda c: c.check(query_id, user_id, now))
+
+    def _stored_lease_of(
+        self, st: StreamSession, object_id: int, user_id: int | None, now: datetime
+    ) -> None:
+        """As :meth:`_stored_lease`, for the open query of an object (if it has one)."""
+        if self.claims is not None:
+            qid = st.open_query.get(st.vertex_of(object_id))
+            if qid is not None:
+                self._stored_lease(qid, user_id, now)
+
     def _until(self, now: datetime) -> datetime:
         return now + timedelta(seconds=self.settings.lease_s)
 
