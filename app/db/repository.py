@@ -22,18 +22,21 @@ from sqlalchemy import (
     Engine,
     Table,
     bindparam,
+    delete,
     func,
     insert,
     select,
     text,
     update,
 )
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 
 from oscl_core.cluster._store import RowStore
 
 from ..clock import aware, utcnow
 from ..errors import NotOwner
-from .models import WriterLease
+from .models import ObjectNeighbours, WriterLease
 from .ownership import LEASE_ID
 from .tables import (
     SOURCES,
@@ -59,6 +62,7 @@ __all__ = [
 
 
 lease_t: Table = WriterLease.__table__  # type: ignore[assignment]
+neighbours_t: Table = ObjectNeighbours.__table__  # type: ignore[assignment]
 # The sequence of each table whose ids the writer assigns (PostgreSQL; migration 0006).
 _SEQUENCES = {t: f"{t}_id_seq" for t in ("streams", "objects", "queries", "answers", "events")}
 # PostgreSQL: every group commit that writes events takes this transaction-level advisory
@@ -90,6 +94,8 @@ class WriteSet:
     query_updates: dict[int, dict[str, Any]] = field(default_factory=dict)
     answers: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
+    # object id → its neighbour list row (``object_neighbours``), inserted or replaced.
+    neighbours: dict[int, dict[str, Any]] = field(default_factory=dict)
     # The same events as they are pushed (not written: ``events`` holds their rows).
     pushed: list[dict[str, Any]] = field(default_factory=list)
     # The batch's marker, written in its own transaction (``writer_lease.last_batch``):
@@ -116,6 +122,7 @@ class WriteSet:
                 self.query_updates,
                 self.answers,
                 self.events,
+                self.neighbours,
             )
         )
 
@@ -155,10 +162,14 @@ def _number_events(conn: Connection, ws: WriteSet) -> None:
     commit: a later commit, of any writer, waits for the lock and so draws larger ids
     only after this one is visible. The pushed copies get the same ids.
     """
-    conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": EVENTS_LOCK_KEY})
+    # One round trip: the lock is the InitPlan of a one-time filter, which PostgreSQL
+    # evaluates before it produces the first row, so before the first nextval.
     fresh = conn.execute(
-        text(f"SELECT nextval('{_SEQUENCES['events']}') FROM generate_series(1, :n)"),
-        {"n": len(ws.events)},
+        text(
+            f"SELECT nextval('{_SEQUENCES['events']}') FROM generate_series(1, :n)"
+            " WHERE (SELECT pg_advisory_xact_lock(:k)) IS NOT NULL"
+        ),
+        {"n": len(ws.events), "k": EVENTS_LOCK_KEY},
     ).scalars()
     renumbered = {
         row["id"]: new for row, new in zip(ws.events, sorted(int(i) for i in fresh), strict=True)
@@ -176,6 +187,25 @@ def _notify_events(conn: Connection, ws: WriteSet) -> None:
     if len(payload) > _PAYLOAD_MAX:
         payload = json.dumps({"last": max(row["id"] for row in ws.events), "streams": None})
     conn.execute(text("SELECT pg_notify(:c, :p)"), {"c": EVENTS_CHANNEL, "p": payload})
+
+
+def _upsert_neighbours(conn: Connection, rows: list[dict[str, Any]]) -> None:
+    """Insert or replace neighbour list rows (one executemany): a new object's row is
+    new, a moved list replaces its row, and a stream stored before migration 0007 gets
+    the rows it lacks as its lists move."""
+    t = neighbours_t
+    name = conn.dialect.name
+    if name in ("sqlite", "postgresql"):
+        dialect_insert = sqlite_insert if name == "sqlite" else pg_insert
+        stmt = dialect_insert(t)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=[t.c.object_id],
+            set_={"answer_ids": stmt.excluded.answer_ids, "distances": stmt.excluded.distances},
+        )
+        conn.execute(stmt, rows)
+        return
+    conn.execute(delete(t).where(t.c.object_id.in_([r["object_id"] for r in rows])))
+    conn.execute(insert(t), rows)
 
 
 class Repository:
@@ -245,6 +275,8 @@ class Repository:
                 conn.execute(insert(media_t), ws.media)
             if ws.object_updates:
                 _bulk_update(conn, objects_t, ws.object_updates)
+            if ws.neighbours:
+                _upsert_neighbours(conn, list(ws.neighbours.values()))
             if ws.stream_updates:
                 _bulk_update(conn, streams_t, ws.stream_updates)
             if ws.queries:
@@ -356,6 +388,34 @@ class Repository:
             X=X,
             human={int(r[0]): str(r[5]) for r in rows if r[4] == "human"},
         )
+
+    def load_neighbours(
+        self, stream_id: int, k: int
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """The stored neighbour lists of a stream's objects, in vertex order (as
+        :meth:`load_graph`): answer object ids (n, k), distances (n, k), and which rows
+        are stored (an object without a row, or one whose bytes are not k values, is
+        not: its list is recomputed)."""
+        o, nb = objects_t, neighbours_t
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(nb.c.answer_ids, nb.c.distances)
+                .select_from(o.outerjoin(nb, nb.c.object_id == o.c.id))
+                .where(o.c.stream_id == stream_id)
+                .order_by(o.c.vertex)
+            ).all()
+        width = 8 * k
+        known = np.array(
+            [a is not None and len(a) == width and len(d) == width for a, d in rows],
+            dtype=np.bool_,
+        )
+        ids = np.full((len(rows), k), -1, dtype=np.int64)
+        dist = np.full((len(rows), k), np.inf, dtype=np.float64)
+        if known.any():
+            good = [r for r, ok in zip(rows, known.tolist(), strict=True) if ok]
+            ids[known] = np.frombuffer(b"".join(a for a, _ in good), dtype="<i8").reshape(-1, k)
+            dist[known] = np.frombuffer(b"".join(d for _, d in good), dtype="<f8").reshape(-1, k)
+        return ids, dist, known
 
     def load_queries(self, stream_id: int) -> list[dict[str, Any]]:
         """Every query of a stream (the writer keeps the pending ones and the status of all)."""
