@@ -36,6 +36,7 @@ from .logs import configure_logging
 from .services.auth import AuthService
 from .services.features import FeatureService
 from .services.notifier import Hub
+from .services.relay import Relay
 from .services.remote import RemoteFeatureService
 from .services.writer import Writer
 from .settings import Settings, get_settings
@@ -177,10 +178,15 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
             auth_service.ensure_dev()
         hub = Hub(asyncio.get_running_loop(), settings.ws_queue)
+        # The hub of every process of a fleet is fed from the store's event log, in id
+        # order, whoever committed the events (app.services.relay); a writer's own events
+        # come that way too, so that its clients see the one order of every stream.
+        relay = Relay(engine, hub.publish_threadsafe)
+        relay.start()
         stream_owner: StreamOwner | None = None
         if settings.role == "writer":
             owner.claim(engine)  # fences a role-all process that lost its lock unawares
-            stream_owner = StreamOwner(repo, settings, publish=hub.publish_threadsafe)
+            stream_owner = StreamOwner(repo, settings)
             stream_owner.start()
         forwarder = Forwarder(engine, settings, owner=stream_owner)
         forwarder.start()
@@ -207,6 +213,7 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             forwarder.stop()
             if stream_owner is not None:
                 stream_owner.stop()
+            relay.stop()
             features.close()
             engine.dispose()
 
