@@ -1,5 +1,5 @@
-"""The page routes: labelling, clusters, dashboard, streams, admin (signing in and out
-is :mod:`app.web.signin`'s).
+"""The page routes: labelling, review, clusters, dashboard, streams, admin (signing in
+and out is :mod:`app.web.signin`'s).
 
 Each page is a shell (:func:`app.web.shell.show_page`) filled from the store's reads and
 the services; ``/admin`` and ``/streams`` need the role ``admin``.
@@ -15,6 +15,7 @@ from fastapi.responses import RedirectResponse
 from ..api.deps import INT64_MAX, get_services
 from ..api.public import object_views
 from ..api.schemas import FAR_RATIO
+from ..db.reads.review import ReviewReads
 from .shell import guard, show_page, stream_choice, templates
 
 __all__ = ["FAR_RATIO", "SOURCES", "closeness", "router", "templates"]
@@ -180,6 +181,22 @@ def dashboard_page(request: Request, stream: str = "") -> Response:
         streams=streams,
         stream=chosen or "",
     )
+
+
+@router.get("/review")
+def review_page(request: Request, stream: str = "") -> Response:
+    """A second look at the labels no human gave, one stream at a time (by default the
+    one with the most of them); the agreement rate beside it."""
+    who = guard(request)
+    if isinstance(who, Response):
+        return who
+    svc = get_services(request)
+    streams, chosen = stream_choice(svc, stream)
+    rates = ReviewReads(svc.reads.objects.engine).stats(streams)
+    if chosen is None and rates:
+        chosen = max(rates, key=lambda r: int(r["waiting"]))["stream"]
+    boot = {"stream": chosen, "user": who.name}
+    return show_page(request, "review.html", who, streams=streams, stream=chosen or "", boot=boot)
 
 
 @router.get("/streams")

@@ -3,7 +3,7 @@
 import { api } from "./api.js";
 import { drawChart, drawXY } from "./charts.js";
 import { live } from "./common.js";
-import { $, throttle } from "./dom.js";
+import { $, plural, throttle } from "./dom.js";
 
 function pct(v) {
   return v === null || v === undefined ? "–" : `${(v * 100).toFixed(1)}%`;
@@ -140,9 +140,39 @@ async function refresh() {
       api.get(`/api/v1/stats${only}`),
     ]);
     render(t, stats);
+    await refreshAgreement();
   } catch (err) {
     $("#updated").textContent = `Could not update: ${err.message || err}`;
   }
+}
+
+// The review queue's agreement rate (GET /review/stats): of the stream, or pooled over
+// every stream with one line each; always with its number of reviews (1 of 1 is no 100 %).
+function agreementText(r) {
+  return r.reviews ? `${Math.round(r.rate * 100)} % of ${r.reviews}` : "no review yet";
+}
+
+async function refreshAgreement() {
+  const stats = await api.get(`/api/v1/review/stats${only}`);
+  const rows = stats.data;
+  const agreed = rows.reduce((a, s) => a + s.overall.agreed, 0);
+  const n = rows.reduce((a, s) => a + s.overall.reviews, 0);
+  $("#t-agreement").textContent = n ? `${Math.round((100 * agreed) / n)} %` : "–";
+  const one = rows.length === 1 ? rows[0] : null;
+  const reviews = `${agreed} of ${plural(n, "review")} agreed`;
+  $("#t-agreement-sub").textContent = !n
+    ? "no review yet"
+    : one
+      ? `${reviews}; uncertain ${agreementText(one.by_reason.uncertain)}, sampled ${agreementText(one.by_reason.sampled)}`
+      : `${reviews}, every stream`;
+  const list = $("#t-agreement-streams");
+  list.replaceChildren(
+    ...(one ? [] : rows.filter((s) => s.overall.reviews || s.waiting)).map((s) => {
+      const li = document.createElement("li");
+      li.textContent = `${s.stream}: ${agreementText(s.overall)}`;
+      return li;
+    }),
+  );
 }
 
 // Choosing a stream shows it at once (the button is there for keyboards without scripts).

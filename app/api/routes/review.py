@@ -25,13 +25,14 @@ import asyncio
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
+from sqlalchemy.exc import SQLAlchemyError
 
 from oscl_core.exceptions import InvalidInputError
 
 from ...clock import iso
 from ...db.reads.review import MACHINE, ReviewReads
 from ...db.reviews import ReviewStore, Verdict
-from ...errors import Conflict, NotFound
+from ...errors import Conflict, NotFound, Unavailable
 from ...services.labelset import LabelSet, fold
 from ...web.pictures import points_in
 from ..bodies import json_body, request_body
@@ -217,7 +218,11 @@ async def give_verdict(
         shown_confidence=row.get("label_confidence"),
         label=stored,
     )
-    review_id, at = ReviewStore(svc.accounts.engine).record(verdict)
+    try:
+        review_id, at = ReviewStore(svc.accounts.engine).record(verdict)
+    except SQLAlchemyError as exc:
+        kept = "" if body.verdict == "skip" else f"; the label of object {object_id} is stored"
+        raise Unavailable(f"the verdict could not be stored ({type(exc).__name__}){kept}") from exc
     out = _public(
         {**verdict.__dict__, "id": review_id, "created_at": at, "by": who.name}, row["stream"]
     )

@@ -1,98 +1,17 @@
 // The card: the center's views, its cluster's members, its suggestion and current label.
 
 import { announce, clear, confidenceText, el, isUnsure, plural, sourceBadge } from "../dom.js";
-import { createViewer } from "../pointviewer.js";
+import { closeness, num, renderViews as drawViews } from "../objectviews.js";
 import { setSplit, toggleMember } from "./split.js";
 import { S, setButtons, ui } from "./state.js";
 import { closeOptions } from "./typeahead.js";
 
+export { closeness } from "../objectviews.js";
+
 const SUGGESTION_GRACE_MS = 600;
 
-const CAPTIONS = {
-  rgb: "RGB",
-  depth: "Depth · near bright, far dark",
-  top: "Top · looking down",
-  side: "Side · from its right",
-  front: "Front · from ahead",
-  features: "Feature vector (no picture sent)",
-};
-
-// One viewer for the page (a WebGL context each card would soon hit the browser's limit).
-const viewerRoot = el("div", { class: "viewer", id: "viewer" });
-const viewer = createViewer(viewerRoot);
-const viewerPick = el("div", { class: "viewer-pick", role: "group", "aria-label": "Show in 3D" });
-
-/** The similarity in words, against the cluster's own (the median member's). */
-export function closeness(similarity, typical) {
-  if (similarity === null || similarity === undefined || !typical) return null;
-  const ratio = similarity / typical;
-  if (ratio >= 0.8) return "close";
-  if (ratio >= 0.5) return "fairly close";
-  return "far";
-}
-
-function num(x) {
-  return Number(x).toPrecision(3);
-}
-
-function figure(v, extra = "") {
-  return el(
-    "figure",
-    { class: `view view-${v.name}${extra}` },
-    el("img", { src: v.url, alt: v.alt, width: 240, height: 240, decoding: "async" }),
-    el("figcaption", {}, CAPTIONS[v.name] || v.name),
-  );
-}
-
-function show3d(kind, url, title, button) {
-  for (const b of viewerPick.querySelectorAll("button")) b.setAttribute("aria-pressed", String(b === button));
-  viewer.show(url, kind, title);
-}
-
 function renderViews(card) {
-  const c = card.center;
-  const best = card.members.best;
-  clear(ui.views);
-  ui.views.dataset.kind = c.kind;
-  if (c.cloud) {
-    clear(viewerPick);
-    const own = el("button", { type: "button", class: "small", "aria-pressed": "true" }, `Center #${c.id}`);
-    own.addEventListener("click", () => show3d(c.kind, c.cloud, `Object ${c.id} in 3D`, own));
-    viewerPick.append(own);
-    if (best && best.views.length && c.kind === best.kind) {
-      const url = c.kind === "points" ? `/api/v1/objects/${best.id}/media/points` : `/api/v1/objects/${best.id}/cloud.npy`;
-      const b = el("button", { type: "button", class: "small", "aria-pressed": "false" }, `Member #${best.id}`);
-      b.addEventListener("click", () => show3d(c.kind, url, `Object ${best.id} in 3D`, b));
-      viewerPick.append(b);
-    }
-    ui.views.append(
-      el("figure", { class: "view view-3d" }, viewerRoot, el("figcaption", {}, "3D · ", viewerPick)),
-    );
-    viewer.show(c.cloud, c.kind, `Object ${c.id} in 3D`);
-  }
-  for (const v of c.views) ui.views.append(figure(v));
-  if (best && best.views.length) {
-    const v = best.views[0];
-    const words = closeness(best.similarity, card.members.typical_similarity);
-    const bits = [`Most informative member #${best.id}`];
-    if (best.points !== null && best.points !== undefined) bits.push(plural(best.points, "point"));
-    if (best.similarity !== null) bits.push(`similarity ${num(best.similarity)}${words ? ` (${words})` : ""}`);
-    ui.views.append(
-      el(
-        "figure",
-        { class: `view view-${v.name} view-best`, dataset: { id: best.id } },
-        el("img", { src: v.url, alt: `${v.alt}: the cluster's most informative member`, width: 240, height: 240, decoding: "async" }),
-        el("figcaption", {}, bits.join(" · "), el("span", { class: "why" }, ` — ${best.why}`)),
-      ),
-    );
-  }
-  const facts = [];
-  if (c.points !== null && c.points !== undefined) facts.push(`The center has ${plural(c.points, "point")}`);
-  if (c.extent) {
-    const [x, y, z] = c.extent.map((d) => d.toFixed(2));
-    facts.push(`size (x × y × z) ${x} × ${y} × ${z} m`);
-  }
-  if (facts.length) ui.views.append(el("p", { class: "extent" }, facts.join(" · ")));
+  drawViews(ui.views, card);
 }
 
 function renderMembers(card) {

@@ -371,3 +371,21 @@ def test_rate_and_its_interval(agreed: int, corrected: int, want: float | None) 
     if want is not None:
         assert 0.0 <= r["low"] <= want <= r["high"] <= 1.0
         assert r["high"] - r["low"] > 0  # never a bare 100 %
+
+
+def test_the_review_page_picks_the_stream_with_most_to_review(
+    svc: Service, robot: dict[str, str], sup: dict[str, str]
+) -> None:
+    r = svc.client.get("/review", headers=sup)
+    assert r.status_code == 200
+    assert "data-stream=" not in r.text  # no stream yet: the script says so
+    _labelled(svc, robot, sup)
+    svc.post(robot, _vec("D"), stream="quiet")
+    r = svc.client.get("/review", headers=sup)
+    assert r.status_code == 200
+    assert 'data-stream="default"' in r.text
+    assert 'href="/review" aria-current="page"' in r.text
+    r = svc.client.get("/review", params={"stream": "quiet"}, headers=sup)
+    assert 'data-stream="quiet"' in r.text
+    assert '<option value="">' not in r.text  # no "All streams": a review never mixes them
+    assert svc.client.get("/review", follow_redirects=False).status_code == 303
