@@ -21,7 +21,9 @@ CPU counted over the server and its workers; then, in this process, a
 ``--probe`` jobs one after the other: the broker's overhead per job is the round
 trip less the worker's extraction time (encoding, publishing with its
 confirmation, delivery, the worker's hand-off to its extraction process, the
-confirmed reply).
+confirmed reply), for crops one at a time (each its own job) and for bursts of
+``--burst`` crops posted at once (jobs of several crops; the overhead per crop is
+the burst's wall time less its crops' extraction, over the crops).
 """
 
 from __future__ import annotations
@@ -243,21 +245,31 @@ def run(kind: str, workers: int, args: argparse.Namespace, remote: bool = False)
 
 
 def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
-    """Jobs one at a time through RemoteFeatureService and one worker: the per-job overhead."""
+    """The broker's overhead through RemoteFeatureService and one worker, two ways.
+
+    Alone: ``--probe`` crops one after the other, each its own job; per crop the round
+    trip less its extraction (the worker's own clock, in the reply): what one crop's
+    latency pays. In bursts: ``--probe`` crops in bursts of ``--burst`` posted at once
+    (as robots do at once), which the service sends as jobs of several crops; per burst
+    its wall time less the extraction of its crops (one worker codes them one after the
+    other), divided by the crops: what the pool costs per crop when crops wait.
+    """
     from app.services.remote import RemoteFeatureService
     from app.settings import Settings
 
     queue = f"oscl.bench.{secrets.token_hex(4)}"
     env = {"OSCL_BROKER_URL": args.broker_url, "OSCL_BROKER_QUEUE": queue}
     jobs: list[tuple[str, tuple[Any, ...]]]
+    n = args.probe + WARM_UP
     if kind == "rgbd":
-        scenes = synthetic_scenes(args.probe + WARM_UP, size=100, seed=args.seed)
+        scenes = synthetic_scenes(n, size=100, seed=args.seed)
         jobs = [("rgbd", (rgb, depth, (200, 270))) for rgb, depth in scenes]
     else:
         crops = clouds(args.seed)
-        n = args.probe + WARM_UP
         jobs = [("lidar", (crops[i % len(crops)][:, :3].copy(),)) for i in range(n)]
-    rtt = []
+    rtt: list[float] = []
+    per_crop: list[float] = []
+    burst_extract: list[float] = []
     try:
         with remote_workers(1, env, args.startup_timeout):
             svc = RemoteFeatureService(Settings(broker_url=args.broker_url, broker_queue=queue))
@@ -265,25 +277,45 @@ def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
                 for i, (what, inputs) in enumerate(jobs):
                     if i == WARM_UP:
                         svc.overhead_ms.clear()
+                        svc.extract_ms.clear()
                     t0 = time.perf_counter()
                     getattr(svc, what)(*inputs).result(args.startup_timeout)
                     if i >= WARM_UP:
                         rtt.append(1e3 * (time.perf_counter() - t0))
                 overhead = np.array(svc.overhead_ms)
+                svc.job_crops.clear()
+                for start in range(WARM_UP, n - args.burst + 1, args.burst):
+                    svc.extract_ms.clear()
+                    t0 = time.perf_counter()
+                    futures = [getattr(svc, w)(*x) for w, x in jobs[start : start + args.burst]]
+                    for f in futures:
+                        f.result(args.startup_timeout)
+                    wall = 1e3 * (time.perf_counter() - t0)
+                    burst_extract.extend(svc.extract_ms)
+                    per_crop.append((wall - sum(svc.extract_ms)) / args.burst)
+                sizes = list(svc.job_crops)
             finally:
                 svc.close()
     finally:
         _delete_queue(args.broker_url, queue)
     round_trip = np.array(rtt)
     extract = round_trip - overhead
+    extract_p50 = float(np.median(extract))
+    burst_p50 = float(np.median(per_crop))
     return {
         "kind": kind,
         "probe_jobs": len(rtt),
         "round_trip_ms_p50": float(np.median(round_trip)),
-        "extract_ms_p50": float(np.median(extract)),
+        "extract_ms_p50": extract_p50,
         "overhead_ms_p50": float(np.median(overhead)),
         "overhead_ms_p90": float(np.percentile(overhead, 90)),
         "overhead_share_p50": float(np.median(overhead / extract)),
+        "burst": args.burst,
+        "bursts": len(per_crop),
+        "crops_per_job_mean": float(np.mean(sizes)) if sizes else 0.0,
+        "burst_overhead_ms_per_crop_p50": burst_p50,
+        "burst_extract_ms_p50": float(np.median(burst_extract)),
+        "burst_overhead_share": burst_p50 / float(np.median(burst_extract)),
     }
 
 
@@ -327,6 +359,9 @@ def main() -> None:
     p.add_argument(
         "--probe", type=int, default=100, help="jobs of the broker-overhead probe (default 100)"
     )
+    p.add_argument(
+        "--burst", type=int, default=8, help="crops posted at once in the probe's bursts (8)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--startup-timeout", type=float, default=120.0)
     p.add_argument("--json", type=Path)
@@ -343,10 +378,15 @@ def main() -> None:
             o = broker_overhead(args.kind, args)
             reports.append(o)
             print(
-                f"broker overhead per {o['kind']} job ({o['probe_jobs']} jobs one at a time, "
+                f"broker overhead per {o['kind']} crop alone ({o['probe_jobs']} one at a time, "
                 f"1 worker): p50 {o['overhead_ms_p50']:.2f} ms, p90 {o['overhead_ms_p90']:.2f} "
                 f"ms; extraction p50 {o['extract_ms_p50']:.1f} ms, so the overhead is "
-                f"{100 * o['overhead_share_p50']:.1f} % of it",
+                f"{100 * o['overhead_share_p50']:.1f} % of it\n"
+                f"broker overhead per {o['kind']} crop in bursts of {o['burst']} "
+                f"({o['bursts']} bursts, {o['crops_per_job_mean']:.1f} crops a job): p50 "
+                f"{o['burst_overhead_ms_per_crop_p50']:.2f} ms; extraction p50 "
+                f"{o['burst_extract_ms_p50']:.1f} ms, so "
+                f"{100 * o['burst_overhead_share']:.1f} % of it",
                 flush=True,
             )
     except BenchError as exc:

@@ -19,6 +19,16 @@ one event loop in a thread of its own, so the request loop never waits on the br
   (:mod:`app.worker.extract`). A worker without it answers 500, and the post gets a 500
   naming the digest (:class:`~app.errors.Misconfigured`): not a 503, since a robot's
   retry fails the same way until an operator gives that worker the server's file.
+* Several crops per job: this server keeps one job in flight per worker consuming,
+  and ``AHEAD`` more (the next for the first worker to finish); crops that come while
+  those are out wait here, in the outbox, and leave together, at most ``MAX_CROPS`` a
+  job (:func:`job_sizes`), when a job is answered. So a busy pool pays the broker's
+  round trip once per job rather than per crop, while a crop that comes to an idle
+  pool leaves at once, alone. The outbox counts against ``broker_max_queue`` like the
+  broker's queue, and its crops time out like the queued ones. Each crop has its own
+  reply; a job that crashed workers twice is split into one job per crop by the
+  worker that takes the dead letter, so a poison crop ends as a 422 for its object
+  only.
 * A reply that comes twice (a worker killed after it replied, before its
   acknowledgement, so the job ran again) resolves nothing the second time.
 * Order: :meth:`RemoteFeatureService.in_order` lets a robot's posts reach the writer
@@ -53,11 +63,14 @@ from oscl_core.features.pipeline import FeatureExtractor
 from ..errors import Misconfigured, Unavailable
 from ..settings import Settings
 from ..worker.extract import file_digest
-from ..worker.protocol import dead_queue, encode_job, job_queue_arguments
+from ..worker.protocol import MAX_CROPS, dead_queue, encode_job, job_queue_arguments
 from .dictionaries import default_dictionaries_path, load_dictionaries
 
-__all__ = ["PostingOrder", "RemoteFeatureService"]
+__all__ = ["PostingOrder", "RemoteFeatureService", "job_sizes"]
 
+#: Jobs in flight beyond one per consuming worker: each worker's next job waits in the
+#: broker's queue, so it need not wait for a publish once it has answered.
+AHEAD = 1
 CONNECT_TIMEOUT_S = 3.0
 RECONNECT_EVERY_S = 1.0
 POLL_EVERY_S = 0.5
@@ -68,6 +81,29 @@ class _Pending:
     future: Future[NDArray[np.float32]]
     deadline: float
     t0: float = field(default_factory=time.monotonic)
+    job: str | None = None  # the job it was sent in, once sent
+
+
+@dataclass
+class _Crop:
+    """A crop waiting in the outbox for the sender to put it in a job."""
+
+    ident: str
+    kind: str
+    arrays: dict[str, NDArray[Any]]
+    dictionaries: tuple[str, str]  # (path, digest)
+
+
+def job_sizes(waiting: int, free: int, most: int = MAX_CROPS) -> list[int]:
+    """How many crops each job gets when ``waiting`` crops may leave in up to ``free``
+    jobs: one crop a job while there are free jobs for them, else the crops spread over
+    the ``free`` jobs, at most ``most`` each (the rest waits); the sizes differ by one
+    at most, the larger first."""
+    jobs = min(waiting, free)
+    if jobs <= 0:
+        return []
+    small, extra = divmod(min(waiting, jobs * most), jobs)
+    return [small + 1] * extra + [small] * (jobs - extra)
 
 
 def _text(value: Any) -> str:
@@ -115,9 +151,15 @@ class RemoteFeatureService:
         self._depth = 0  # ready jobs in the broker's queue, as last polled
         self._consumers = 0
         self._job_s = 0.1  # a running mean of the time from publish to reply
-        #: The last replies' round trip less the worker's extraction time, in ms: what the
-        #: broker, the encoding and the worker's own hand-offs cost per job.
+        #: The last replies' round trip less the extraction it waited for (its own and that
+        #: of the crops before it in its job), in ms: what the broker, the encoding and the
+        #: worker's own hand-offs cost; ``extract_ms`` the crops' own extraction, and
+        #: ``job_crops`` the crops of the last jobs sent.
         self.overhead_ms: deque[float] = deque(maxlen=1000)
+        self.extract_ms: deque[float] = deque(maxlen=1000)
+        self.job_crops: deque[int] = deque(maxlen=1000)
+        self._outbox: list[_Crop] = []
+        self._unanswered: dict[str, int] = {}  # job sent → its crops not answered yet
         self._dict_lock = threading.Lock()
         self._path: Path | None = None
         self._stat: tuple[int, int, int] | None = None
@@ -131,6 +173,7 @@ class RemoteFeatureService:
         self._down = ""
         self._loop = asyncio.new_event_loop()
         self._connecting = asyncio.Lock()
+        self._wake = asyncio.Event()
         self._tasks: list[asyncio.Task[None]] = []
         self._thread = threading.Thread(target=self._run, name="oscl-broker", daemon=True)
         self._thread.start()
@@ -198,7 +241,7 @@ class RemoteFeatureService:
         return int(min(60, max(1, math.ceil(per_worker))))
 
     def _submit(self, kind: str, arrays: dict[str, NDArray[Any]]) -> Future[NDArray[np.float32]]:
-        path, digest = self._dictionaries()
+        dictionaries = self._dictionaries()
         bound = self.settings.broker_max_queue
         with self._lock:
             depth = max(self._depth, len(self._pending))
@@ -211,19 +254,37 @@ class RemoteFeatureService:
             fut: Future[NDArray[np.float32]] = Future()
             timeout = self.settings.broker_reply_timeout_s
             self._pending[ident] = _Pending(fut, time.monotonic() + timeout)
-        body, headers = encode_job(kind, arrays, path, digest, self.settings.resolution_deg)
-        asyncio.run_coroutine_threadsafe(self._publish(ident, body, headers), self._loop)
+            self._outbox.append(_Crop(ident, kind, arrays, dictionaries))
+            first = len(self._outbox) == 1
+        if first:  # else the sender has been woken already and has not taken the outbox
+            self._loop.call_soon_threadsafe(self._wake.set)
         return fut
 
-    def _fail(self, ident: str, exc: Exception) -> None:
+    def _take(self, ident: str) -> _Pending | None:
+        """The crop's waiting post, taken (once); its job is done when its last crop is."""
         with self._lock:
             p = self._pending.pop(ident, None)
+            if p is None or p.job is None:
+                return p
+            left = self._unanswered.get(p.job, 0) - 1
+            if left > 0:
+                self._unanswered[p.job] = left
+                return p
+            self._unanswered.pop(p.job, None)
+        with contextlib.suppress(RuntimeError):  # a loop closed at the very end
+            self._loop.call_soon_threadsafe(self._wake.set)  # room for a job
+        return p
+
+    def _fail(self, ident: str, exc: Exception) -> None:
+        p = self._take(ident)
         if p is not None and not p.future.done():
             p.future.set_exception(exc)
 
     def _fail_all(self, message: str) -> None:
         with self._lock:
             pending, self._pending = self._pending, {}
+            self._outbox.clear()
+            self._unanswered.clear()
         for p in pending.values():
             if not p.future.done():
                 p.future.set_exception(Unavailable(message))
@@ -234,6 +295,7 @@ class RemoteFeatureService:
         self._tasks = [
             self._loop.create_task(self._housekeeping()),
             self._loop.create_task(self._connect_early()),
+            self._loop.create_task(self._sender()),
         ]
         self._loop.run_forever()
 
@@ -281,8 +343,44 @@ class RemoteFeatureService:
                 self._depth = 0  # unknown until connected again; a post says why it fails
             self._fail_all(f"lost the connection to the feature broker ({exc}); retry")
 
-    async def _publish(self, ident: str, body: bytes, headers: dict[str, Any]) -> None:
+    async def _sender(self) -> None:
+        """Queue the outbox's crops in jobs, keeping at most one job per consuming worker
+        and ``AHEAD`` more (the next for the first worker to finish) in flight: crops that
+        come meanwhile wait here, and leave together in the next jobs (``job_sizes``)."""
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            jobs: list[tuple[str, list[_Crop]]] = []
+            with self._lock:
+                waiting = [c for c in self._outbox if c.ident in self._pending]
+                free = max(1, self._consumers) + AHEAD - len(self._unanswered)
+                for size in job_sizes(len(waiting), free):
+                    # One set of dictionaries a job: a job ends early where the file changed.
+                    key = waiting[0].dictionaries
+                    n = next(
+                        (i for i, c in enumerate(waiting[:size]) if c.dictionaries != key), size
+                    )
+                    crops, waiting = waiting[:n], waiting[n:]
+                    ident = uuid.uuid4().hex
+                    jobs.append((ident, crops))
+                    self._unanswered[ident] = len(crops)
+                    for c in crops:
+                        self._pending[c.ident].job = ident
+                self._outbox = waiting
+                if waiting and free > len(jobs):
+                    self._wake.set()  # cut short at a change of dictionaries: go on
+            # Confirmed together; what comes meanwhile is taken in the next round.
+            await asyncio.gather(*(self._publish(ident, crops) for ident, crops in jobs))
+
+    async def _publish(self, ident: str, crops: list[_Crop]) -> None:
         try:
+            path, digest = crops[0].dictionaries
+            body, headers = encode_job(
+                [(c.ident, c.kind, c.arrays) for c in crops],
+                path,
+                digest,
+                self.settings.resolution_deg,
+            )
             channel, reply = await self._connect()
             message = aio_pika.Message(
                 body,
@@ -292,26 +390,28 @@ class RemoteFeatureService:
                 delivery_mode=aio_pika.DeliveryMode.PERSISTENT,
                 expiration=self.settings.broker_reply_timeout_s,
             )
+            self.job_crops.append(len(crops))
             # Confirmed: the job is in the durable queue when this returns.
             await channel.default_exchange.publish(message, routing_key=self.settings.broker_queue)
         except Unavailable as exc:
-            self._fail(ident, exc)
-        except Exception as exc:  # a broken channel, a refused publish
-            self._fail(ident, Unavailable(f"could not queue the feature job: {exc}"))
+            for c in crops:
+                self._fail(c.ident, exc)
+        except Exception as exc:  # a broken channel, a refused publish, an array it cannot carry
+            for c in crops:
+                self._fail(c.ident, Unavailable(f"could not queue the feature job: {exc}"))
 
     async def _on_reply(self, message: AbstractIncomingMessage) -> None:
-        ident = message.correlation_id or ""
-        with self._lock:
-            p = self._pending.pop(ident, None)
+        p = self._take(message.correlation_id or "")
         if p is None or p.future.done():
             return  # a second reply (the job ran twice), or one given up on
         self._job_s = 0.8 * self._job_s + 0.2 * (time.monotonic() - p.t0)
         headers = dict(message.headers or {})
         status = headers.get("status")
         if status == 200:
-            extract_ms = headers.get("extract_ms")
-            if isinstance(extract_ms, int | float):
-                self.overhead_ms.append(1e3 * (time.monotonic() - p.t0) - float(extract_ms))
+            extract_ms, job_ms = headers.get("extract_ms"), headers.get("job_extract_ms")
+            if isinstance(extract_ms, int | float) and isinstance(job_ms, int | float):
+                self.overhead_ms.append(1e3 * (time.monotonic() - p.t0) - float(job_ms))
+                self.extract_ms.append(float(extract_ms))
             p.future.set_result(np.frombuffer(message.body, dtype="<f4").astype(np.float32))
         elif status == 422:
             p.future.set_exception(InvalidInputError(_text(headers.get("error"))))
@@ -336,6 +436,8 @@ class RemoteFeatureService:
                         f"{self.settings.broker_reply_timeout_s:g} s"
                     ),
                 )
+            if self._outbox:
+                self._wake.set()  # the workers polled may be more than when it waited
             channel = self._channel
             if channel is None or channel.is_closed:
                 # Reconnect in the background too (at most every RECONNECT_EVERY_S), so

@@ -41,7 +41,7 @@ from oscl_core.exceptions import OsclError
 from oscl_core.features.hmp import HMPDictionaries
 from oscl_core.features.pipeline import FeatureExtractor
 
-from .protocol import Job, decode_job
+from .protocol import Crop, decode_job
 
 __all__ = ["DictionaryCache", "own_dictionaries", "serve_jobs"]
 
@@ -122,6 +122,10 @@ class DictionaryCache:
             f"--dictionaries naming a copy of the server's file{where}"
         )
 
+    def has(self, digest: str, resolution_deg: float) -> bool:
+        """Whether the extractor of that set is loaded already."""
+        return (digest, resolution_deg) in self._items
+
     def get(self, path: str, digest: str, resolution_deg: float) -> FeatureExtractor:
         key = (digest, resolution_deg)
         found = self._items.get(key)
@@ -157,28 +161,12 @@ def _warm_up(extractor: FeatureExtractor) -> None:
         extractor.rgbd(rgb, depth, None)
 
 
-def _prepare(
-    cache: DictionaryCache, body: bytes, headers: dict[str, Any]
-) -> tuple[int, Any] | tuple[FeatureExtractor, Job]:
-    """The job and its extractor, or (status, message) if it cannot run here."""
+def _extract(fx: FeatureExtractor, crop: Crop) -> tuple[int, Any]:
     try:
-        job = decode_job(body, headers)
-    except ValueError as exc:
-        return REFUSED, f"a malformed job: {exc}"
-    try:
-        return cache.get(job.dictionaries, job.digest, job.resolution_deg), job
-    except DictionariesUnavailable as exc:
-        return MISMATCH, str(exc)
-    except OsclError as exc:
-        return UNAVAILABLE, str(exc)
-
-
-def _extract(fx: FeatureExtractor, job: Job) -> tuple[int, Any]:
-    try:
-        if job.kind == "rgbd":
-            x = fx.rgbd(job.arrays["rgb"], job.arrays["depth"], job.loc)
+        if crop.kind == "rgbd":
+            x = fx.rgbd(crop.arrays["rgb"], crop.arrays["depth"], crop.loc)
         else:
-            x = fx.lidar(job.arrays["points"])
+            x = fx.lidar(crop.arrays["points"])
     except OsclError as exc:
         return REFUSED, str(exc)
     except MemoryError:
@@ -188,12 +176,41 @@ def _extract(fx: FeatureExtractor, job: Job) -> tuple[int, Any]:
     return OK, np.ascontiguousarray(x, dtype="<f4").tobytes()
 
 
+def _run_job(
+    conn: Connection, cache: DictionaryCache, body: bytes, headers: dict[str, Any]
+) -> None:
+    """One job: ``("loading",)`` and ``("loaded",)`` around the load of a set of
+    dictionaries (that is not the job's time), then ``("job", status, message, loads)``
+    if the job cannot run here, or per crop, as each is done, ``("crop", status, bytes
+    or message, loads, ms)``."""
+    try:
+        job = decode_job(body, headers)
+    except ValueError as exc:
+        conn.send(("job", REFUSED, f"a malformed job: {exc}", cache.loads))
+        return
+    loading = not cache.has(job.digest, job.resolution_deg)
+    if loading:
+        conn.send(("loading",))
+    try:
+        fx = cache.get(job.dictionaries, job.digest, job.resolution_deg)
+    except DictionariesUnavailable as exc:
+        conn.send(("job", MISMATCH, str(exc), cache.loads))
+        return
+    except OsclError as exc:
+        conn.send(("job", UNAVAILABLE, str(exc), cache.loads))
+        return
+    if loading:
+        conn.send(("loaded",))  # the time limit runs from here
+    for crop in job.crops:
+        t0 = time.perf_counter()
+        status, payload = _extract(fx, crop)
+        conn.send(("crop", status, payload, cache.loads, 1e3 * (time.perf_counter() - t0)))
+
+
 def serve_jobs(
     conn: Connection, own: Mapping[str, str] | None = None, store: Path | None = None
 ) -> None:
-    """The process's loop: ``(body, headers)`` in; ``("started",)`` once the dictionaries
-    are loaded (the time limit runs from there), then ``("done", status, bytes or
-    message, dictionary loads so far, milliseconds of extraction)``.
+    """The process's loop: ``(body, headers)`` of a job in, its answers out (``_run_job``).
 
     ``own`` and ``store``: where the worker's own sets are (:class:`DictionaryCache`).
     Ends when the worker closes its end of the pipe (or dies).
@@ -207,12 +224,4 @@ def serve_jobs(
             body, headers = conn.recv()
         except (EOFError, OSError):
             return
-        prepared = _prepare(cache, body, headers)
-        if isinstance(prepared[0], int):
-            conn.send(("done", prepared[0], prepared[1], cache.loads, 0.0))
-            continue
-        fx, job = prepared
-        conn.send(("started",))
-        t0 = time.perf_counter()
-        status, payload = _extract(fx, job)
-        conn.send(("done", status, payload, cache.loads, 1e3 * (time.perf_counter() - t0)))
+        _run_job(conn, cache, body, headers)

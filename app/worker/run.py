@@ -23,6 +23,7 @@ import asyncio
 import logging
 import signal
 import time
+from collections.abc import AsyncIterator
 from multiprocessing import get_context
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
@@ -35,7 +36,7 @@ from aio_pika.abc import AbstractChannel, AbstractIncomingMessage
 from ..services.dictionaries import default_dictionaries_path
 from ..settings import Settings
 from .extract import MISMATCH, REFUSED, own_dictionaries, serve_jobs
-from .protocol import dead_queue, job_queue_arguments
+from .protocol import crop_ids, dead_queue, job_queue_arguments, split_job
 
 __all__ = ["add_worker_arguments", "run_worker", "work"]
 
@@ -104,9 +105,11 @@ class ExtractionProcess:
             proc.join(10)
 
     async def run(
-        self, body: bytes, headers: dict[str, Any], limit_s: float
-    ) -> tuple[int, Any, int, float]:
-        """(status, feature bytes or message, dictionary loads so far, extraction ms).
+        self, body: bytes, headers: dict[str, Any], crops: int, limit_s: float
+    ) -> AsyncIterator[tuple[int, Any, int, float]]:
+        """Per crop of the job, as each is done: (status, feature bytes or message,
+        dictionary loads so far, extraction ms); a job that cannot run here gives the
+        same (status, message) for each crop. The time limit is per crop.
 
         The event loop itself waits on the pipe (no thread in between: each hand-off
         costs a scheduling delay on a busy machine). Raises :class:`Crashed`.
@@ -115,24 +118,37 @@ class ExtractionProcess:
         if conn is None:
             self._stop()
             conn = await asyncio.to_thread(self._start)
+        done = 0
         try:
             conn.send((body, headers))
-            # Loading a new set of dictionaries is not the job's time.
-            if not await _readable(conn, LOAD_TIMEOUT_S):
-                self._stop()
-                raise Crashed(f"loading its dictionaries took over {LOAD_TIMEOUT_S:g} s")
-            reply = conn.recv()
-            if reply[0] == "started":
-                if not await _readable(conn, limit_s):
+            wait = limit_s
+            while done < crops:
+                if not await _readable(conn, wait):
                     self._stop()
-                    raise Crashed(f"ran past the time limit of {limit_s:g} s")
+                    if wait == limit_s:
+                        raise Crashed(f"ran past the time limit of {limit_s:g} s")
+                    raise Crashed(f"loading its dictionaries took over {LOAD_TIMEOUT_S:g} s")
                 reply = conn.recv()
-            _, status, payload, loads, ms = reply
+                if reply[0] in ("loading", "loaded"):  # a new set's load is not the job's time
+                    wait = LOAD_TIMEOUT_S if reply[0] == "loading" else limit_s
+                    continue
+                wait = limit_s
+                if reply[0] == "job":
+                    _, status, message, loads = reply
+                    for _ in range(crops - done):
+                        done += 1
+                        yield int(status), message, int(loads), 0.0
+                    return
+                _, status, payload, loads, ms = reply
+                done += 1
+                yield int(status), payload, int(loads), float(ms)
         except (EOFError, OSError, BrokenPipeError) as exc:
             code = self._proc.exitcode if self._proc is not None else None
             self._stop()
             raise Crashed(f"the extraction process died (exit code {code})") from exc
-        return int(status), payload, int(loads), float(ms)
+        finally:
+            if done < crops:  # left early: the process may still be busy with this job
+                self._stop()
 
     def close(self) -> None:
         self._stop()
@@ -162,25 +178,44 @@ async def _readable(conn: Connection, timeout: float) -> bool:
 
 async def _reply(
     channel: AbstractChannel,
-    job: AbstractIncomingMessage,
+    reply_to: str | None,
+    crop: str,
     status: int,
     payload: Any,
     extract_ms: float = 0.0,
+    job_extract_ms: float = 0.0,
 ) -> None:
-    """Publish the job's reply and wait for the broker's confirmation."""
-    if not job.reply_to:
+    """Publish a crop's reply and wait for the broker's confirmation."""
+    if not reply_to:
         return
     if status == 200:
-        headers: dict[str, Any] = {"status": 200, "extract_ms": round(extract_ms, 3)}
-        msg = aio_pika.Message(payload, headers=headers, correlation_id=job.correlation_id)
+        headers: dict[str, Any] = {
+            "status": 200,
+            "extract_ms": round(extract_ms, 3),
+            "job_extract_ms": round(job_extract_ms, 3),
+        }
+        msg = aio_pika.Message(payload, headers=headers, correlation_id=crop)
     else:
         msg = aio_pika.Message(
-            b"",
-            headers={"status": status, "error": str(payload)},
-            correlation_id=job.correlation_id,
+            b"", headers={"status": status, "error": str(payload)}, correlation_id=crop
         )
     # Not mandatory: a reply queue that is gone means its server gave the post up.
-    await channel.default_exchange.publish(msg, routing_key=job.reply_to, mandatory=False)
+    await channel.default_exchange.publish(msg, routing_key=reply_to, mandatory=False)
+
+
+def _original_expiration(headers: dict[str, Any], default_s: float) -> float:
+    """Seconds a dead-lettered job had to live when it was queued (RabbitMQ moves its
+    ``expiration`` into ``x-death``), else ``default_s``."""
+    deaths = headers.get("x-death")
+    for death in deaths if isinstance(deaths, list) else []:
+        value = death.get("original-expiration") if isinstance(death, dict) else None
+        if isinstance(value, bytes | bytearray):
+            value = value.decode(errors="replace")
+        try:
+            return max(1.0, float(str(value)) / 1e3)
+        except ValueError:
+            continue
+    return default_s
 
 
 async def work(settings: Settings, stop: asyncio.Event) -> None:
@@ -205,37 +240,68 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
         count = headers.get("x-delivery-count")
         delivery = count if isinstance(count, int) else 0
         ident = job.correlation_id
+        try:
+            crops = crop_ids(headers)
+        except ValueError as exc:
+            log.warning("job dropped: nobody to answer", extra={"job": ident, "reason": str(exc)})
+            await job.ack()
+            return
         async with busy:
             log.info(
                 "job started",
-                extra={"job": ident, "kind": headers.get("kind"), "delivery": delivery + 1},
+                extra={"job": ident, "crops": len(crops), "delivery": delivery + 1},
             )
             t0 = time.perf_counter()
+            replies: list[asyncio.Task[None]] = []
+            statuses: list[int] = []
+            job_ms, loads = 0.0, 0
             try:
-                status, payload, loads, ms = await extractor.run(job.body, headers, limit)
+                # Each crop is answered as soon as it is done, while the next is coded.
+                async for status, payload, loads, ms in extractor.run(  # noqa: B007
+                    job.body, headers, len(crops), limit
+                ):
+                    job_ms += ms
+                    crop = crops[len(statuses)]
+                    statuses.append(status)
+                    replies.append(
+                        asyncio.create_task(
+                            _reply(channel, job.reply_to, crop, status, payload, ms, job_ms)
+                        )
+                    )
+                    if status == MISMATCH and len(statuses) == 1:  # once per job
+                        log.warning(
+                            "job refused: this worker has not the server's dictionaries",
+                            extra={
+                                "job": ident,
+                                "digest": headers.get("digest"),
+                                "reason": payload,
+                            },
+                        )
             except Crashed as exc:
+                await asyncio.gather(*replies, return_exceptions=True)
                 log.warning(
                     "job crashed its extraction process; given back to the queue",
-                    extra={"job": ident, "delivery": delivery + 1, "reason": str(exc)},
+                    extra={
+                        "job": ident,
+                        "delivery": delivery + 1,
+                        "crops_answered": len(statuses),
+                        "reason": str(exc),
+                    },
                 )
                 await job.reject(requeue=True)
                 return
-            if status == MISMATCH:
-                log.warning(
-                    "job refused: this worker has not the server's dictionaries",
-                    extra={"job": ident, "digest": headers.get("digest"), "reason": payload},
-                )
-            await _reply(channel, job, status, payload, ms)
+            await asyncio.gather(*replies)  # every reply confirmed, then the ack
             await job.ack()
             done += 1
             log.info(
                 "job done",
                 extra={
                     "job": ident,
-                    "status": status,
+                    "crops": len(crops),
+                    "status": statuses[0] if len(set(statuses)) == 1 else statuses,
                     "delivery": delivery + 1,
                     "ms": round(1e3 * (time.perf_counter() - t0), 1),
-                    "extract_ms": round(ms, 1),
+                    "extract_ms": round(job_ms, 1),
                     "dictionary_loads": loads,
                     "jobs_done": done,
                 },
@@ -244,13 +310,45 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
     async def on_dead(job: AbstractIncomingMessage) -> None:
         headers = dict(job.headers or {})
         reason = str(headers.get("x-first-death-reason", ""))
-        if reason != "expired":  # an expired job's server no longer waits for it
-            message = (
-                "feature extraction of this object crashed a feature worker twice "
-                f"(or ran past the job time limit of {limit:g} s twice); it is not retried"
-            )
-            await _reply(channel, job, REFUSED, message)
-            log.warning("poison job answered with 422", extra={"job": job.correlation_id})
+        if reason == "expired":  # an expired job's server no longer waits for it
+            await job.ack()
+            return
+        try:
+            crops = crop_ids(headers)
+        except ValueError:
+            crops = []
+        if len(crops) > 1:
+            try:
+                parts = split_job(job.body, headers)
+            except ValueError:
+                parts = []
+            if parts:
+                # One poison crop must not fail its neighbours: each crop gets a job (and
+                # its two deliveries) of its own. Confirmed before the dead letter is acked.
+                ttl = _original_expiration(headers, settings.broker_reply_timeout_s)
+                for (body, part_headers), crop in zip(parts, crops, strict=True):
+                    message = aio_pika.Message(
+                        body,
+                        headers=part_headers,
+                        correlation_id=crop,
+                        reply_to=job.reply_to,
+                        delivery_mode=aio_pika.DeliveryMode.PERSISTENT,
+                        expiration=ttl,
+                    )
+                    await channel.default_exchange.publish(message, routing_key=queue_name)
+                log.warning(
+                    "a job that crashed workers twice is split into one job per crop",
+                    extra={"job": job.correlation_id, "crops": len(crops)},
+                )
+                await job.ack()
+                return
+        refusal = (
+            "feature extraction of this object crashed a feature worker twice "
+            f"(or ran past the job time limit of {limit:g} s twice); it is not retried"
+        )
+        for crop in crops:
+            await _reply(channel, job.reply_to, crop, REFUSED, refusal)
+        log.warning("poison job answered with 422", extra={"job": job.correlation_id})
         await job.ack()
 
     connection = await aio_pika.connect_robust(settings.broker_url)

@@ -679,3 +679,178 @@ def test_a_queue_of_that_name_declared_otherwise_is_a_503_naming_it(
             svc.lidar(points).result(WAIT_S)
     finally:
         svc.close()
+
+
+# ------------------------------------------------------- jobs of several crops
+def _send_job(
+    queue: str,
+    crops: list[tuple[str, str, dict[str, np.ndarray]]],
+    dict_path: Path,
+    resolution: float,
+    until: Callable[[dict[str, list[tuple[int, bytes]]]], bool],
+) -> dict[str, list[tuple[int, bytes]]]:
+    """Queue one job of ``crops`` as a server does, and collect its replies (per crop id:
+    (status, body or error) in arrival order) until ``until`` holds or WAIT_S passed."""
+    import aio_pika
+
+    from app.worker.protocol import encode_job, job_queue_arguments
+
+    digest = hashlib.sha256(dict_path.read_bytes()).hexdigest()
+    body, headers = encode_job(crops, str(dict_path), digest, resolution)
+
+    async def run() -> dict[str, list[tuple[int, bytes]]]:
+        got: dict[str, list[tuple[int, bytes]]] = {c[0]: [] for c in crops}
+        connection = await aio_pika.connect(BROKER, timeout=5)
+        try:
+            channel = await connection.channel(publisher_confirms=True)
+            await channel.declare_queue(queue, durable=True, arguments=job_queue_arguments(queue))
+            reply = await channel.declare_queue(exclusive=True, auto_delete=True)
+            changed = asyncio.Event()
+
+            async def on_reply(m: Any) -> None:
+                status = int(m.headers["status"])
+                got[m.correlation_id].append(
+                    (status, m.body if status == 200 else str(m.headers["error"]).encode())
+                )
+                changed.set()
+
+            await reply.consume(on_reply, no_ack=True)
+            await channel.default_exchange.publish(
+                aio_pika.Message(
+                    body,
+                    headers=headers,
+                    correlation_id="job-1",
+                    reply_to=reply.name,
+                    delivery_mode=aio_pika.DeliveryMode.PERSISTENT,
+                    expiration=WAIT_S,
+                ),
+                routing_key=queue,
+            )
+            deadline = time.monotonic() + WAIT_S
+            while not until(got) and time.monotonic() < deadline:
+                changed.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(changed.wait(), 1.0)
+            await asyncio.sleep(0.5)  # a late extra reply would show here
+        finally:
+            await connection.close()
+        return got
+
+    return _run_async(run())
+
+
+def _kitti_crops(n: int) -> list[np.ndarray]:
+    return [points for _, points in _lidar_objects()[:n]]
+
+
+def test_a_job_of_several_crops_with_a_poison_one_fails_that_crop_only(
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """[fine, poison, fine] in one job: the job crashes twice (the time limit), is split
+    into one job per crop, and only the poison crop ends as a 422 (after two crashes
+    of its own); its neighbours get their features, equal to the offline ones."""
+    w = pool(job_time_limit_s="1").start()
+    a, c = _kitti_crops(2)
+    crops = [
+        ("fine-a", "lidar", {"points": a}),
+        ("poison", "lidar", {"points": _sphere(150_000)}),
+        ("fine-c", "lidar", {"points": c}),
+    ]
+    got = _send_job(
+        queue,
+        crops,
+        dictionaries,
+        0.1,
+        until=lambda g: bool(g["poison"] and g["fine-c"]),
+    )
+    assert [s for s, _ in got["poison"]] == [422], got["poison"]
+    assert "crashed a feature worker twice" in got["poison"][0][1].decode()
+    fx = FeatureExtractor(HMPDictionaries.load(dictionaries), resolution_deg=0.1)
+    with threadpool_limits(1):
+        offline = {"fine-a": fx.lidar(a), "fine-c": fx.lidar(c)}
+    for name, x in offline.items():
+        # fine-a was answered on each delivery before the crash, and once more alone.
+        assert got[name], name
+        for status, feature in got[name]:
+            assert status == 200
+            assert np.array_equal(np.frombuffer(feature, "<f4"), x.astype(np.float32)), name
+    assert len(got["fine-c"]) == 1, "fine-c came after the poison crop: only its own job"
+    text = w.text()
+    assert text.count("job crashed its extraction process") == 4, text
+    assert text.count("is split into one job per crop") == 1, text
+    assert text.count("poison job answered with 422") == 1, text
+    assert _queue_depths(queue) == (0, 0)
+
+
+def test_a_worker_killed_mid_way_through_a_job_of_several_crops(
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """SIGKILL during the job's second crop: the job is delivered again to another
+    worker, which answers every crop (the first one again: the server takes one reply
+    per crop, ``test_a_second_reply_resolves_nothing``), and nothing stays queued."""
+    workers = pool()
+    first = workers.start()
+    a, c = _kitti_crops(2)
+    crops = [
+        ("a", "lidar", {"points": a}),
+        ("slow", "lidar", {"points": _sphere(150_000)}),
+        ("c", "lidar", {"points": c}),
+    ]
+    killed: dict[str, Any] = {}
+
+    def kill_then_restart() -> None:
+        first.wait_for("job started")
+        time.sleep(0.3)  # in the slow crop
+        first.kill9()
+        killed["second"] = workers.start()
+
+    t = threading.Thread(target=kill_then_restart)
+    t.start()
+    got = _send_job(queue, crops, dictionaries, 0.2, until=lambda g: all(g.values()))
+    t.join(WAIT_S)
+    assert [s for s, _ in got["slow"]] == [200], got
+    assert [s for s, _ in got["c"]] == [200], got
+    assert {s for s, _ in got["a"]} == {200}
+    assert "job done" not in first.text()
+    second = killed["second"]
+    second.wait_for("job done")
+    assert "delivery=2" in second.text(), second.text()
+    assert "crops=3" in second.text(), second.text()
+    assert _queue_depths(queue) == (0, 0)
+
+
+def test_crops_that_wait_for_a_busy_worker_leave_together_and_come_back_each_its_own(
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """One worker, busy for seconds with a slow crop: the crops posted meanwhile wait in
+    the server and leave in fewer jobs than crops (one job in flight per worker, one
+    more ahead); each gets its own feature, the offline one."""
+    from app.services.remote import AHEAD, RemoteFeatureService
+    from app.settings import Settings
+    from app.worker.protocol import MAX_CROPS
+
+    pool().start()
+    svc = RemoteFeatureService(
+        Settings(broker_url=BROKER, broker_queue=queue, dictionaries=dictionaries)
+    )
+    clouds = [_sphere(150_000), *_kitti_crops(9)]
+    try:
+        futures = [svc.lidar(points) for points in clouds]
+        got = [f.result(WAIT_S) for f in futures]
+        sizes = list(svc.job_crops)
+    finally:
+        svc.close()
+    assert sum(sizes) == len(clouds)
+    assert max(sizes) <= MAX_CROPS
+    # Before the slow crop is answered at most 1 + AHEAD jobs leave; the rest together.
+    assert len(sizes) <= 1 + AHEAD + 1, sizes
+    fx = FeatureExtractor(HMPDictionaries.load(dictionaries))
+    with threadpool_limits(1):
+        for x, points in zip(got, clouds, strict=True):
+            assert np.array_equal(x, fx.lidar(points).astype(np.float32))

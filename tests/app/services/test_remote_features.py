@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import json
 import time
 from concurrent.futures import Future
+from multiprocessing import Pipe
 from pathlib import Path
 from typing import Any
 
@@ -14,16 +16,23 @@ import pytest
 
 from app.api.errors import status_of
 from app.errors import Misconfigured
-from app.services.remote import PostingOrder, RemoteFeatureService, _Pending
+from app.services.remote import PostingOrder, RemoteFeatureService, _Pending, job_sizes
 from app.settings import Settings
 from app.worker.extract import (
     MISMATCH,
     DictionariesUnavailable,
     DictionaryCache,
-    _prepare,
+    _run_job,
     own_dictionaries,
 )
-from app.worker.protocol import decode_job, encode_job, job_queue_arguments
+from app.worker.protocol import (
+    MAX_CROPS,
+    crop_ids,
+    decode_job,
+    encode_job,
+    job_queue_arguments,
+    split_job,
+)
 
 
 def test_a_robots_turns_come_in_the_order_taken_whoever_is_ready_first() -> None:
@@ -80,23 +89,82 @@ def test_a_failed_post_lets_the_next_one_through() -> None:
 def test_jobs_round_trip_and_malformed_ones_are_named() -> None:
     rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
     depth = np.full((2, 3), 800, np.uint16)
-    body, headers = encode_job(
-        "rgbd", {"rgb": rgb, "depth": depth, "loc": np.array([4, 5])}, "/d.npz", "ab", 0.2
-    )
+    points = np.arange(12, dtype=np.float32).reshape(4, 3)
+    crops: list[tuple[str, str, dict[str, np.ndarray]]] = [
+        ("c1", "rgbd", {"rgb": rgb, "depth": depth, "loc": np.array([4, 5])}),
+        ("c2", "lidar", {"points": points}),
+        ("c3", "rgbd", {"rgb": rgb, "depth": depth, "loc": np.array([], np.int64)}),
+    ]
+    body, headers = encode_job(crops, "/d.npz", "ab", 0.2)
+    # The raw bytes of the arrays, nothing else.
+    assert len(body) == 2 * (rgb.nbytes + depth.nbytes) + 16 + points.nbytes
     job = decode_job(body, headers)
-    assert (job.kind, job.dictionaries, job.digest, job.loc) == ("rgbd", "/d.npz", "ab", (4, 5))
-    assert np.array_equal(job.arrays["rgb"], rgb)
-    assert job.arrays["depth"].dtype == np.uint16
-    with pytest.raises(ValueError, match="unknown job kind"):
-        decode_job(body, {**headers, "kind": "sonar"})
-    with pytest.raises(ValueError, match=r"not an \.npz"):
-        decode_job(b"junk", headers)
-    lidar_body, lidar_headers = encode_job("lidar", {"rgb": rgb}, "/d.npz", "ab", 0.2)
-    with pytest.raises(ValueError, match="without points"):
-        decode_job(lidar_body, lidar_headers)
+    assert (job.dictionaries, job.digest, job.resolution_deg) == ("/d.npz", "ab", 0.2)
+    assert [(c.ident, c.kind, c.loc) for c in job.crops] == [
+        ("c1", "rgbd", (4, 5)),
+        ("c2", "lidar", None),
+        ("c3", "rgbd", None),
+    ]
+    assert np.array_equal(job.crops[0].arrays["rgb"], rgb)
+    assert job.crops[0].arrays["depth"].dtype == np.uint16
+    assert np.array_equal(job.crops[1].arrays["points"], points)
+    job.crops[1].arrays["points"][0, 0] = 7  # a copy, writable, not a view of the body
+    assert crop_ids(headers) == ["c1", "c2", "c3"]
+
+    # Split into one job per crop, each the same crop as before.
+    parts = split_job(body, headers)
+    assert [crop_ids(h) for _, h in parts] == [["c1"], ["c2"], ["c3"]]
+    assert sum(len(b) for b, _ in parts) == len(body)
+    [again] = decode_job(*parts[1]).crops
+    assert np.array_equal(again.arrays["points"], points)
+    assert decode_job(*parts[0]).digest == "ab"
+
+    def broken(**change: Any) -> dict[str, Any]:
+        manifest = json.loads(headers["crops"])
+        manifest[1].update(change)
+        return {**headers, "crops": json.dumps(manifest)}
+
+    with pytest.raises(ValueError, match="unknown crop kind 'sonar'"):
+        decode_job(body, broken(kind="sonar"))
+    with pytest.raises(ValueError, match="crop 1: a lidar crop without points"):
+        decode_job(body, broken(arrays=[["rgb", "|u1", [2, 3, 3]]]))
+    with pytest.raises(ValueError, match="has the dtype 'O'"):
+        decode_job(body, broken(arrays=[["points", "O", [4, 3]]]))
+    with pytest.raises(ValueError, match="has the shape"):
+        decode_job(body, broken(arrays=[["points", "<f4", [-4, 3]]]))
+    with pytest.raises(ValueError, match="crop 1: the body ends inside array 'points'"):
+        decode_job(body[:50], headers)
+    with pytest.raises(ValueError, match="4 bytes beyond its arrays"):
+        decode_job(body + b"junk", headers)
+    with pytest.raises(ValueError, match="not JSON"):
+        decode_job(body, {**headers, "crops": "[{"})
+    with pytest.raises(ValueError, match="without its crops header"):
+        crop_ids({})
+    with pytest.raises(ValueError, match="without an id"):
+        crop_ids({"crops": json.dumps([{"kind": "lidar"}])})
+    with pytest.raises(ValueError, match="cannot carry rgb as <c16"):
+        encode_job([("c", "rgbd", {"rgb": np.zeros(2, complex)})], "", "", 0.2)
     # Two deliveries, then the dead-letter queue.
     assert job_queue_arguments("q")["x-delivery-limit"] == 1
     assert job_queue_arguments("q")["x-dead-letter-routing-key"] == "q.dead"
+
+
+def test_waiting_crops_leave_one_a_job_while_jobs_are_free_else_together() -> None:
+    assert job_sizes(0, 3) == []
+    assert job_sizes(1, 3) == [1]  # an idle pool: a crop leaves alone
+    assert job_sizes(2, 3) == [1, 1]
+    assert job_sizes(5, 0) == []  # every worker busy, one job ahead: the crops wait
+    assert job_sizes(7, 1) == [7]
+    assert job_sizes(7, 2) == [4, 3]
+    assert job_sizes(20, 1) == [8]  # at most MAX_CROPS (8) a job; the rest waits
+    assert job_sizes(20, 3) == [7, 7, 6]
+    assert job_sizes(20, 3, most=4) == [4, 4, 4]
+    for n in range(40):
+        for free in range(6):
+            sizes = job_sizes(n, free)
+            assert sum(sizes) == min(n, free * MAX_CROPS)
+            assert len(sizes) == min(n, free)
+            assert not sizes or max(sizes) - min(sizes) <= 1
 
 
 def test_the_dictionary_cache_loads_each_digest_once_and_checks_it(tmp_path: Path) -> None:
@@ -187,13 +255,20 @@ def test_a_worker_finds_the_servers_set_by_digest_wherever_it_keeps_it(tmp_path:
     assert str(tmp_path / "empty" / f"{digest}.npz") in said
     # The same content at the job's path is still found (workers sharing the server's files).
     assert cache.get(str(server_file), digest, 0.2) is not None
-    # A file at the job's path with other bytes is not taken for the server's.
+    # A file at the job's path with other bytes is not taken for the server's: the whole
+    # job (here two crops) is refused with a 500 by the extraction process.
+    points = {"points": np.zeros((3, 3), np.float32)}
     body, headers = encode_job(
-        "lidar", {"points": np.zeros((3, 3), np.float32)}, str(other), digest, 0.2
+        [("a", "lidar", points), ("b", "lidar", points)], str(other), digest, 0.2
     )
-    status, message = _prepare(DictionaryCache(), body, headers)
-    assert status == MISMATCH == 500
+    mine_end, theirs = Pipe()
+    _run_job(theirs, DictionaryCache(), body, headers)
+    assert mine_end.recv() == ("loading",)
+    kind, status, message, loads = mine_end.recv()
+    assert (kind, status, loads) == ("job", MISMATCH, 0)
+    assert MISMATCH == 500
     assert f"{other} on this worker is not the server's dictionaries" in str(message)
+    assert not mine_end.poll()
 
 
 def test_a_workers_500_reaches_the_robot_as_a_500_naming_the_mismatch() -> None:
@@ -233,3 +308,29 @@ def test_health_names_an_unreachable_broker() -> None:
         None,
         None,
     )
+
+
+def test_a_second_reply_resolves_nothing() -> None:
+    """A worker killed after it answered a crop (its job ran again): the crop's first
+    reply is its feature; the second, with other bytes, changes nothing and fails nothing."""
+
+    class Reply:
+        correlation_id = "crop-1"
+
+        def __init__(self, value: float) -> None:
+            self.body = np.full(4, value, "<f4").tobytes()
+            self.headers = {"status": 200, "extract_ms": 2.0, "job_extract_ms": 5.0}
+
+    svc = RemoteFeatureService(Settings(broker_url="amqp://guest:guest@127.0.0.1:9/"))
+    try:
+        fut: Future[Any] = Future()
+        svc._pending["crop-1"] = _Pending(fut, deadline=float("inf"))
+        asyncio.run(svc._on_reply(Reply(1.0)))  # type: ignore[arg-type]
+        asyncio.run(svc._on_reply(Reply(2.0)))  # type: ignore[arg-type]
+        feature = fut.result(timeout=5)
+    finally:
+        svc.close()
+    assert feature.tolist() == [1.0] * 4
+    assert svc._pending == {}
+    assert list(svc.extract_ms) == [2.0]  # one reply counted; its wait less 5 ms of its job
+    assert len(svc.overhead_ms) == 1
