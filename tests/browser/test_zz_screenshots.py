@@ -21,9 +21,11 @@ SHOTS = (
     "clusters",
     "cluster",
     "dashboard",
+    "review",
     "admin",
     "label-tablet",
     "clusters-tablet",
+    "review-tablet",
 )
 
 
@@ -84,6 +86,11 @@ def test_screenshots_of_every_page(server: Server, open_page: Any) -> None:
     page.wait_for_selector("#updated:has-text('Updated')")
     _shoot(page, "dashboard", full_page=True)
 
+    page.goto("/review?stream=gallery")  # the answer above propagated labels to review
+    page.wait_for_selector("#stage[data-object-id][aria-busy='false']")
+    page.wait_for_load_state("networkidle")
+    _shoot(page, "review")
+
     admin = open_page("root").page
     admin.goto("/admin")
     admin.wait_for_load_state("networkidle")
@@ -97,4 +104,8 @@ def test_screenshots_of_every_page(server: Server, open_page: Any) -> None:
     tablet.goto("/clusters")
     tablet.wait_for_load_state("networkidle")
     _shoot(tablet, "clusters-tablet")
+    tablet.goto("/review?stream=gallery")
+    tablet.wait_for_selector("#stage[data-object-id][aria-busy='false']")
+    tablet.wait_for_load_state("networkidle")
+    _shoot(tablet, "review-tablet", full_page=True)
     assert {p.stem for p in SCREENSHOTS.glob("*.png")} >= set(SHOTS)
