@@ -235,13 +235,14 @@ class StreamOwner(Writer):
         if not granted:
             return
         t0 = time.perf_counter()
+        with self._lock:  # renewed from now on: a load may take longer than a lease
+            self.held.update(granted)
         try:
             self._load_streams(set(granted))
         except Exception:
+            self._drop(list(granted))
             self.leases.release(granted)  # let another (or this one, later) try
             raise
-        with self._lock:
-            self.held.update(granted)
         log.info(
             "streams claimed",
             extra={"streams": sorted(granted), "load_s": round(time.perf_counter() - t0, 3)},
@@ -253,6 +254,22 @@ class StreamOwner(Writer):
         for name in names:
             self.sessions.by_name.pop(name, None)
         self.sessions.load(only=ids)
+
+    def _reload_streams(self, ids: set[int]) -> bool:
+        """Rebuild the touched streams that this writer still holds (never another's)."""
+        held = set(self.holding())
+        for name in [n for n, st in self.sessions.by_name.items() if n not in held]:
+            del self.sessions.by_name[name]
+        try:
+            rows = self.repo.streams()
+        except Exception as exc:
+            self._went_stale(exc)
+            return False
+        mine = {int(r["id"]) for r in rows if r["name"] in held}
+        # A stream made by the failed batch is not in the store: it goes.
+        for name in [n for n, st in self.sessions.by_name.items() if st.id in ids]:
+            del self.sessions.by_name[name]
+        return super()._reload_streams(ids & mine)
 
     def _reload(self) -> bool:
         """After a failure: the held streams again from the store (never another's)."""
