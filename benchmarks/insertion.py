@@ -68,7 +68,12 @@ def build(
     common = {"dtype": args.dtype, "capacity": args.n, "backend": backend, "xi": args.xi}
     if args.method in ("exemplar", "active"):
         ex = ExemplarClusterer(omega=args.omega, q=args.q, prune=not args.no_prune, **common)
-        return ActiveLearner(ex, budget=args.budget) if args.method == "active" else ex
+        if args.method == "exemplar":
+            return ex
+        lr = ActiveLearner(ex, budget=args.budget)
+        if args.exact_pass:
+            lr.coarse_min_work = 1 << 62  # never the 16-bit pass: every covered row exactly
+        return lr
     return OnlineStarClustering(theta=args.theta, **common)
 
 
@@ -150,6 +155,11 @@ def main() -> None:
     p.add_argument("--theta", type=float, default=OnlineStarClustering.default_params()["theta"])
     p.add_argument("--xi", type=float, default=EXEMPLAR["xi"])
     p.add_argument("--no-prune", action="store_true", help="disable the exact L1 pruning")
+    p.add_argument(
+        "--exact-pass",
+        action="store_true",
+        help="active: measure every asked object exactly (no 16-bit pass; same results)",
+    )
     p.add_argument(
         "--compare-numpy",
         action="store_true",

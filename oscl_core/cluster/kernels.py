@@ -37,7 +37,15 @@ from numpy.typing import NDArray
 from .._validation import Options, Param, validate_params
 from ..exceptions import DimensionMismatchError
 
-__all__ = ["Cosine", "Gaussian", "InverseCityBlock", "Kernel", "make_kernel"]
+__all__ = [
+    "COARSE_ROUNDING",
+    "Cosine",
+    "Gaussian",
+    "InverseCityBlock",
+    "Kernel",
+    "coarse_l1",
+    "make_kernel",
+]
 
 FloatArray = NDArray[np.floating[Any]]
 IndexArray = NDArray[np.int64]
@@ -119,6 +127,68 @@ def _cos_serial(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cove
 def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in numba.prange(rows.shape[0]):
         out[k] = _cos(x, X[rows[k]])
+
+
+# The 16-bit coarse pass (``coarse_l1``): float32 terms summed in float32 over blocks of
+# _BLOCK, the blocks in float64. Its rounding error is bounded in ``coarse_l1``'s
+# docstring; a block of fixed length lets LLVM vectorise the inner loop.
+_BLOCK = 256
+
+
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _l1_q16(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
+    n = x.shape[0]
+    full = n - n % _BLOCK
+    acc = 0.0
+    for j0 in range(0, full, _BLOCK):
+        part = np.float32(0.0)
+        for j in range(_BLOCK):  # a constant trip count: one vectorised loop
+            part += abs(x[j0 + j] - scale * np.float32(q[j0 + j]))
+        acc += np.float64(part)
+    part = np.float32(0.0)
+    for j in range(full, n):
+        part += abs(x[j] - scale * np.float32(q[j]))
+    return acc + np.float64(part)
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _q16_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(out.shape[0]):
+        out[k] = _l1_q16(x, Q[k], scale[k])
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _q16_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(out.shape[0]):
+        out[k] = _l1_q16(x, Q[k], scale[k])
+
+
+# Relative bound of the coarse pass's rounding, against ‖x‖₁ + ‖r̂‖₁ (see coarse_l1).
+COARSE_ROUNDING = 2e-5
+
+
+def coarse_l1(
+    x: NDArray[np.float32], Q: NDArray[np.int16], scale: NDArray[np.float32], n: int
+) -> NDArray[np.float64]:
+    """L1 distances of float32 ``x`` to the first ``n`` rows ``scale[k] · Q[k]`` (16-bit).
+
+    Computed in float32 (half the memory traffic of a float32 pass, and twice
+    the SIMD width of float64) and therefore not exact: each term
+    ``|x_j − s·q_j|`` is off by at most 2⁻²⁴·(|x_j| + 2.01·|s·q_j|), and a block sum
+    of 256 such terms, in whatever order, by at most 255·2⁻²⁴ of its terms' sum,
+    which is ≤ ‖x‖₁ + ‖r̂‖₁. So the result is within ``COARSE_ROUNDING`` ·
+    (‖x‖₁ + ‖r̂‖₁) of the exact L1 distance to ``r̂`` (2e-5 holds that with a margin
+    of 30 %). :class:`~oscl_core.labelling._coarse.CoarseRows` adds that to its bounds.
+    """
+    if x.dtype != np.float32 or x.ndim != 1 or Q.ndim != 2 or Q.shape[1] != x.shape[0]:
+        raise DimensionMismatchError(
+            f"query of shape {x.shape} ({x.dtype}) does not match 16-bit rows of shape {Q.shape}"
+        )
+    out = np.empty(n, dtype=np.float64)
+    if n:
+        parallel = n > 1 and n * Q.shape[1] >= 2 * _PARALLEL_MIN_WORK  # (half the bytes)
+        (_q16_parallel if parallel else _q16_serial)(Q[:n], scale[:n], x, out)
+    return out
 
 
 _ARANGE_CACHE: list[IndexArray] = [np.arange(0, dtype=np.int64)]
@@ -341,3 +411,7 @@ def warm_up() -> None:
         out = np.empty(2)
         for fn in (_l1_serial, _l1_parallel, _sq_serial, _sq_parallel, _cos_serial, _cos_parallel):
             fn(X, rows, X[0], out)
+    Q = np.zeros((2, 4), dtype=np.int16)
+    scale = np.ones(2, dtype=np.float32)
+    for q8 in (_q16_serial, _q16_parallel):
+        q8(Q, scale, np.zeros(4, dtype=np.float32), np.empty(2))

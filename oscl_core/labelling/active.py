@@ -65,6 +65,7 @@ from ..cluster._graph import StreamGraph
 from ..cluster.exemplar import ExemplarClusterer
 from ..cluster.kernels import InverseCityBlock
 from ..exceptions import StateError
+from ._coarse import CoarseRows
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
 
 __all__ = ["FIRST", "ActiveLearner"]
@@ -97,6 +98,10 @@ class ActiveLearner(Estimator):
         "rate": Param(float, 0.0, 1.0, low_open=True),
     }
     name = "active"
+    # Rows × dims of the pass over the covered objects from which it goes through their
+    # 16-bit copies (``_coarse.py``); the results are the same either way, so this is a
+    # speed setting only (measured: benchmarks/README.md; a large value turns it off).
+    coarse_min_work: ClassVar[int] = 1 << 19
     _components: ClassVar[tuple[str, ...]] = ("clusterer",)
     _fixed: ClassVar[frozenset[str]] = frozenset({"k"})  # the neighbour lists hold k entries
 
@@ -124,6 +129,9 @@ class ActiveLearner(Estimator):
         self._covered: list[int] = []  # asked about or labelled: what novelty is measured to
         self._covered_set: set[int] = set()
         self._covered_a: NDArray[np.int64] | None = None  # array cache of _covered
+        # 16-bit copies of the _covered rows, in the same order (see _coarse.py); built
+        # when the pass over them is long enough to pay for it (coarse_min_work).
+        self._coarse: CoarseRows | None = None
         self._log_theta = math.nan  # novelty threshold (log L1); set by the first distance
         self._log_margin = math.log(0.8)  # uncertainty threshold on log(D₁ / D₂)
         # Per vertex, its k nearest answered vertices (−1: none) and their L1 distances,
@@ -206,12 +214,15 @@ class ActiveLearner(Estimator):
         covered = self._covered_array()
         if covered.size:
             X = self.clusterer.features()
-            d = self._metric.l1(X[v], X, covered)
-            codes = self._code[covered]
-            labelled = codes >= 0
-            if labelled.any():
-                self._nn[v], self._nd[v] = _top_k(covered[labelled], d[labelled], self.k)
-            ask = self._steer(float(d.min()), d[labelled], codes[labelled])
+            if self._coarse_ready(covered.size, X.shape[1]):
+                ask = self._measure_coarse(v, X, covered)
+            else:
+                d = self._metric.l1(X[v], X, covered)
+                codes = self._code[covered]
+                labelled = codes >= 0
+                if labelled.any():
+                    self._nn[v], self._nd[v] = _top_k(covered[labelled], d[labelled], self.k)
+                ask = self._steer(float(d.min()), d[labelled], codes[labelled])
         if ask:
             self._queried[v] = True
             self._cover(v)
@@ -244,9 +255,7 @@ class ActiveLearner(Estimator):
         old = {u: self._label(u) for u in [v, *touched.tolist()]}
         self._set_human(v, None)
         if not self._queried[v]:  # a correction withdrawn: v covers nothing any more
-            self._covered.remove(v)
-            self._covered_set.discard(v)
-            self._covered_a = None
+            self._uncover(v)
         self._rebuild(touched)
         return self._diff(old)
 
@@ -303,11 +312,72 @@ class ActiveLearner(Estimator):
         self._log_margin = min(0.0, self._log_margin + self.rate * step)
         return novel or unsure
 
+    def _coarse_ready(self, rows: int, dim: int) -> bool:
+        """Whether to take the 16-bit pass (building its copies on first use)."""
+        if self.uncertainty > 0 or not math.isfinite(self._log_theta):
+            return False  # the boundary share needs every distance; the first θ, the exact one
+        if rows * dim < self.coarse_min_work or dim < 64:
+            return False
+        if self._coarse is None:
+            X = self.clusterer.features()
+            self._coarse = CoarseRows(dim)
+            for u in self._covered:
+                self._coarse.append(X[u])
+        return True
+
+    def _measure_coarse(
+        self, v: int, X: NDArray[np.floating[Any]], covered: NDArray[np.int64]
+    ) -> bool:
+        """The insertion's measurements, exactly as the full L1 pass would give them,
+        from the 16-bit bounds and an exact pass over the rows they leave open.
+
+        Open rows: for novelty (is the nearest covered row farther than θ?), the rows
+        whose lower bound is below θ, unless one upper bound already settles it; for
+        the k nearest answers, the answered rows whose lower bound is below the k-th
+        smallest upper bound (every other row is provably farther than k of those).
+        Decided thresholds keep a relative margin of 1e-9 so that the log-scale
+        comparison of :meth:`_steer` cannot round the other way.
+        """
+        assert self._coarse is not None
+        assert len(self._coarse) == covered.size
+        lower, upper = self._coarse.bounds(X[v])
+        theta = math.exp(self._log_theta)
+        near, far = theta * (1.0 - 1e-9), theta * (1.0 + 1e-9)
+        need = np.zeros(covered.size, dtype=np.bool_)
+        settled: float | None = None  # a stand-in distance that gives the same decision
+        if float(upper.min()) < near:
+            settled = float(upper.min())  # some row is surely nearer than θ: not novel
+        elif float(lower.min()) > far:
+            settled = float(lower.min())  # every row is surely farther: novel
+        else:
+            need |= lower <= far
+        labelled = np.flatnonzero(self._code[covered] >= 0)
+        if labelled.size > self.k:
+            kth = float(np.partition(upper[labelled], self.k - 1)[self.k - 1])
+            need[labelled[lower[labelled] <= kth]] = True
+        else:
+            need[labelled] = True
+        open_rows = np.flatnonzero(need)
+        d = self._metric.l1(X[v], X, covered[open_rows])
+        if labelled.size:
+            answered = self._code[covered[open_rows]] >= 0
+            self._nn[v], self._nd[v] = _top_k(covered[open_rows][answered], d[answered], self.k)
+        nearest = settled if settled is not None else float(d.min())
+        return self._steer(nearest, np.empty(0), np.empty(0, dtype=np.int64))
+
     def _cover(self, v: int) -> None:
         if v not in self._covered_set:
             self._covered.append(v)
             self._covered_set.add(v)
             self._covered_a = None
+            if self._coarse is not None:
+                self._coarse.append(self.clusterer.features()[v])
+
+    def _uncover(self, v: int) -> None:
+        self._covered.remove(v)
+        self._covered_set.discard(v)
+        self._covered_a = None
+        self._coarse = None  # rebuilt from _covered when next needed (an undo: rare)
 
     def _covered_array(self) -> NDArray[np.int64]:
         if self._covered_a is None:

@@ -1,0 +1,102 @@
+"""The default learner's 16-bit pass: certified bounds, decisions equal to the exact pass's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oscl_core import ActiveLearner, ExemplarClusterer
+from oscl_core.cluster.kernels import InverseCityBlock
+from oscl_core.evaluation.synthetic import make_stream
+from oscl_core.labelling._coarse import CoarseRows
+
+OFF = 1 << 62  # coarse_min_work that no pass reaches
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_bounds_hold_the_exact_distance_and_are_tight(dtype: type) -> None:
+    rng = np.random.default_rng(1)
+    d = 700  # not a multiple of the kernel's block: the tail is summed too
+    rows = rng.normal(size=(50, d)).astype(dtype)
+    rows[3] = 0.0  # an all-zero row
+    rows[4, :] = 1e-3
+    rows[4, 7] = 40.0  # one large entry: a coarse scale, a wide but valid interval
+    coarse = CoarseRows(d)
+    for r in rows:
+        coarse.append(r)
+    exact = InverseCityBlock(xi=0.0)
+    for x in [rng.normal(size=d).astype(dtype), rows[10].copy(), np.zeros(d, dtype=dtype)]:
+        lower, upper = coarse.bounds(x)
+        true = exact.l1(x, rows)
+        assert np.all(lower <= true)
+        assert np.all(true <= upper)
+        typical = np.delete(np.arange(50), [3, 4])
+        assert np.median((upper - lower)[typical] / true[typical].clip(1.0)) < 1e-3
+
+
+def test_rows_of_the_wrong_length_are_refused() -> None:
+    coarse = CoarseRows(4)
+    with pytest.raises(ValueError, match="expected"):
+        coarse.append(np.zeros(5))
+
+
+def _run(coarse_min_work: int, seed: int, n: int = 900, d: int = 256) -> ActiveLearner:
+    """A stream answered at once by a scripted supervisor, with undos and relabels."""
+    X, y = make_stream(n, d, n_classes=6, seed=seed)
+    X = X.astype(np.float32)
+    X[200] = X[150]  # a duplicate of an earlier object: a distance of 0
+    lr = ActiveLearner(ExemplarClusterer(omega=5), budget=0.15, k=3)
+    lr.coarse_min_work = coarse_min_work
+    answered: list[int] = []
+    for i, x in enumerate(X):
+        ins = lr.insert(x)
+        if ins.ask:
+            lr.answer(ins.vertex, f"c{y[i]}")
+            answered.append(ins.vertex)
+        if i % 97 == 96 and answered:
+            lr.forget(answered.pop(0))  # an undo
+        if i % 131 == 130:
+            lr.answer(i, f"c{y[i]}")  # a correction of an object nobody was asked about
+    return lr
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_coarse_pass_gives_exactly_the_exact_passs_learner(seed: int) -> None:
+    exact, coarse = _run(OFF, seed), _run(0, seed)
+    assert coarse._coarse is not None  # the coarse pass was taken
+    assert exact._coarse is None
+    assert exact.n_queries > 50
+    np.testing.assert_array_equal(coarse.queried(), exact.queried())
+    assert coarse.controller_state() == exact.controller_state()
+    assert coarse.labels() == exact.labels()
+    n = len(exact)
+    np.testing.assert_array_equal(coarse._nn[:n], exact._nn[:n])
+    np.testing.assert_array_equal(coarse._nd[:n], exact._nd[:n])
+
+
+def test_the_coarse_copies_follow_an_undo() -> None:
+    lr = _run(0, seed=2, n=400)
+    assert lr._coarse is not None
+    assert len(lr._coarse) == len(lr._covered)
+
+
+def test_near_ties_among_the_answers_are_measured_exactly() -> None:
+    # 60 answers at L1 distances 1, 1 + 1e-6, 1 + 2e-6, … from the origin, closer
+    # together than the 16-bit error (~3e-5): the k nearest must still be exact.
+    rng = np.random.default_rng(3)
+    d = 512
+    u = rng.normal(size=(60, d))
+    u /= np.abs(u).sum(axis=1, keepdims=True)
+    order = rng.permutation(60)
+    rows = (u * (1.0 + 1e-6 * order)[:, None]).astype(np.float32)
+    results = []
+    for work in (OFF, 0):
+        lr = ActiveLearner(ExemplarClusterer(omega=5), budget=0.2, k=3)
+        lr.coarse_min_work = work
+        for i, r in enumerate(rows):
+            lr.insert(r)
+            lr.answer(i, f"c{i % 4}")
+        v = lr.insert(np.zeros(d, dtype=np.float32)).vertex
+        results.append((lr._nn[v].tolist(), lr._nd[v].tolist(), lr.label(v)))
+    assert results[0] == results[1]
+    assert results[0][0] == np.argsort(order)[:3].tolist()
