@@ -35,6 +35,13 @@ Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
 asked so far; an answer is one pass over the answered objects plus one over
 the objects it may reach.
 
+*Restarts.* The neighbour lists are what a restart would otherwise recompute, each
+from every answer (n · answers · d). The learner tells which lists a call moved
+(:meth:`~ActiveLearner.take_moved`: a new vertex's, the ones an answer enters, the
+ones an undo recomputes; a relabel or a rename moves none) so that a store can
+keep them, and :meth:`~ActiveLearner.restore` takes them back, recomputing only
+the rows it is not given.
+
 Example
 -------
 >>> import numpy as np
@@ -75,6 +82,7 @@ __all__ = ["FIRST", "ActiveLearner"]
 _CONFIDENCE_DIGITS = 2
 _XI = 1e-6  # keeps the vote weight of an identical vector finite (as ICB's ξ)
 FIRST = 1e6  # the value of a question while nothing is answered (finite: it goes to JSON)
+COARSE_MIN_WORK = 1 << 19  # see ActiveLearner.coarse_min_work
 
 
 class ActiveLearner(Estimator):
@@ -98,10 +106,6 @@ class ActiveLearner(Estimator):
         "rate": Param(float, 0.0, 1.0, low_open=True),
     }
     name = "active"
-    # Rows × dims of the pass over the covered objects from which it goes through their
-    # 16-bit copies (``_coarse.py``); the results are the same either way, so this is a
-    # speed setting only (measured: benchmarks/README.md; a large value turns it off).
-    coarse_min_work: ClassVar[int] = 1 << 19
     _components: ClassVar[tuple[str, ...]] = ("clusterer",)
     _fixed: ClassVar[frozenset[str]] = frozenset({"k"})  # the neighbour lists hold k entries
 
@@ -121,6 +125,10 @@ class ActiveLearner(Estimator):
         self.budget, self.k = float(budget), int(k)
         self.uncertainty, self.rate = float(uncertainty), float(rate)
         self.clusterer = clusterer
+        # Rows × dims of the pass over the covered objects from which it goes through
+        # their 16-bit copies (``_coarse.py``). The results are the same either way: a
+        # speed setting only (measured: benchmarks/README.md); a huge value turns it off.
+        self.coarse_min_work = COARSE_MIN_WORK
         self._metric = InverseCityBlock(xi=0.0, backend=getattr(clusterer, "backend", "numba"))
         self._human: dict[int, str] = {}
         self._codes: dict[str, int] = {}  # label → small integer, for vectorised votes
@@ -462,6 +470,7 @@ class ActiveLearner(Estimator):
 
     def _admit(self, a: int, rows: NDArray[np.int64], dist: NDArray[np.float64]) -> None:
         """Enter the new answer ``a`` at distances ``dist`` into the lists of ``rows``."""
+        self._note_moved(rows.tolist())
         for u, du in zip(rows.tolist(), dist.tolist(), strict=True):
             row_i, row_d = self._nn[u], self._nd[u]
             # Insert at the place of (du, a) in the (distance, vertex) order.
@@ -474,6 +483,8 @@ class ActiveLearner(Estimator):
 
     def _rebuild(self, rows: Iterable[int]) -> None:
         """Recompute the neighbour lists of ``rows`` from every answer (after an undo)."""
+        rows = list(rows)
+        self._note_moved(rows)
         X = self.clusterer.features()
         answered = np.array(sorted(self._human), dtype=np.int64)
         for u in rows:
@@ -491,6 +502,77 @@ class ActiveLearner(Estimator):
                 out.append(LabelChange(u, old[u], new))
         return tuple(out)
 
+    # -------------------------------------------------------- stored lists
+    # Rows whose lists moved since :meth:`take_moved` last read them (None: none yet),
+    # and how many vertices it has accounted for: rows from there on are new.
+    _moved: set[int] | None = None
+    _seen: int = 0
+
+    def take_moved(self) -> NDArray[np.int64]:
+        """The vertices whose neighbour lists changed since the last call, ascending,
+        and forget them: the rows a store that keeps the lists writes with the change
+        that moved them (:meth:`restore` reads them back instead of recomputing).
+
+        A new vertex's list is new; an answer moves the lists it enters, an undo the
+        ones it recomputes; a relabel or a rename moves none (no answer came or went,
+        only votes changed). Tracked as they happen, not found by comparing: a diff of
+        every list would be an O(n · k) pass per call.
+        """
+        n = len(self.clusterer)
+        moved = self._moved if self._moved is not None else set()
+        moved.update(range(self._seen, n))
+        self._moved, self._seen = None, n
+        return np.array(sorted(moved), dtype=np.int64)
+
+    def neighbour_lists(
+        self, vertices: Iterable[int]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The k nearest answers of ``vertices`` (vertex ids, nearest first by (distance,
+        vertex), −1 where fewer than k are answered) and their L1 distances (float64,
+        inf for −1); two copies of shape (len(vertices), k)."""
+        rows = np.fromiter((self.clusterer.check_vertex(v) for v in vertices), dtype=np.int64)
+        return self._nn[rows], self._nd[rows]
+
+    def _note_moved(self, rows: Iterable[int]) -> None:
+        if self._moved is None:
+            self._moved = set()
+        self._moved.update(rows)
+
+    def _adopt(
+        self, neighbours: tuple[NDArray[Any], NDArray[Any], NDArray[Any]], n: int
+    ) -> NDArray[np.int64]:
+        """Take the given lists of the rows marked known; return the rows to recompute.
+
+        A row is taken only if it can be the current list: min(k, answers) answered
+        vertices, then (−1, inf) padding, ascending by (distance, vertex) with finite
+        non-negative distances. That is O(n · k); checking the distances themselves
+        would be the O(n · answers · d) work the lists are kept to avoid, so a list
+        that passes is trusted (the store writes it with the answers it follows).
+        """
+        idx = np.asarray(neighbours[0], dtype=np.int64)
+        dist = np.asarray(neighbours[1], dtype=np.float64)
+        known = np.asarray(neighbours[2], dtype=np.bool_)
+        k = self.k
+        if idx.shape != (n, k) or dist.shape != (n, k) or known.shape != (n,):
+            raise StateError(
+                f"neighbour lists of shape {idx.shape}, {dist.shape}, {known.shape} "
+                f"for {n} vertices and k = {k}"
+            )
+        filled = idx >= 0
+        m = min(k, len(self._human))
+        ok = known & (filled == (np.arange(k) < m)).all(axis=1)
+        safe = np.where(filled & (idx < n), idx, 0)
+        answered = self._code[:n] >= 0
+        ok &= (~filled | ((idx < n) & answered[safe])).all(axis=1)
+        good_d = np.where(filled, np.isfinite(dist) & (dist >= 0), dist == np.inf)
+        ok &= good_d.all(axis=1)
+        d0, d1, i0, i1 = dist[:, :-1], dist[:, 1:], idx[:, :-1], idx[:, 1:]
+        ascending = ~filled[:, 1:] | (d0 < d1) | ((d0 == d1) & (i0 < i1))
+        ok &= ascending.all(axis=1)
+        self._nn[:n][ok] = idx[ok]
+        self._nd[:n][ok] = dist[ok]
+        return np.flatnonzero(~ok).astype(np.int64)
+
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, NDArray[Any]]:
         """Everything as plain arrays: the clusterer's, the answers, the controller."""
@@ -502,6 +584,9 @@ class ActiveLearner(Estimator):
         state["learner.human_label"] = np.array([self._human[int(v)] for v in verts], dtype=str)
         state["learner.queried"] = self.queried()
         state["learner.controller"] = np.array(self.controller_state())
+        n = len(self.clusterer)
+        state["learner.neighbour_vertex"] = self._nn[:n].copy()
+        state["learner.neighbour_distance"] = self._nd[:n].copy()
         return state
 
     def controller_state(self) -> str:
@@ -511,7 +596,8 @@ class ActiveLearner(Estimator):
 
     @classmethod
     def from_state(cls, state: Mapping[str, Any]) -> ActiveLearner:
-        """Rebuild from :meth:`get_state`; the neighbour lists are recomputed exactly."""
+        """Rebuild from :meth:`get_state`; the neighbour lists are read back (a state
+        saved without them has them recomputed exactly)."""
         sub = {k[len("clusterer.") :]: v for k, v in state.items() if k.startswith("clusterer.")}
         try:
             params = json.loads(str(state["learner.params"]))
@@ -525,7 +611,13 @@ class ActiveLearner(Estimator):
             raise StateError("human label arrays differ in length")
         human = dict(zip(verts.tolist(), labs.tolist(), strict=True))
         clusterer = ExemplarClusterer.from_state(sub)
-        return cls.restore(clusterer, human, queried, controller, **params)
+        neighbours = None
+        if "learner.neighbour_vertex" in state and "learner.neighbour_distance" in state:
+            nn = np.asarray(state["learner.neighbour_vertex"], dtype=np.int64)
+            neighbours = (nn, state["learner.neighbour_distance"], np.ones(len(nn), np.bool_))
+        lr = cls.restore(clusterer, human, queried, controller, neighbours=neighbours, **params)
+        lr._moved = None  # (nothing here keeps lists: what was recomputed is not due)
+        return lr
 
     @classmethod
     def restore(
@@ -534,10 +626,21 @@ class ActiveLearner(Estimator):
         human: Mapping[int, str],
         queried: NDArray[np.bool_],
         controller: str | None,
+        *,
+        neighbours: tuple[NDArray[Any], NDArray[Any], NDArray[Any]] | None = None,
         **params: Any,
     ) -> ActiveLearner:
         """A learner over a restored clusterer from what a store keeps: the human labels,
-        which vertices were asked about, and :meth:`controller_state` (None: start afresh).
+        which vertices were asked about, :meth:`controller_state` (None: start afresh),
+        and the neighbour lists ``(vertices, distances, known)`` as
+        :meth:`neighbour_lists` gives them, shapes (n, k), (n, k), (n,).
+
+        Only the rows not ``known`` (and any that cannot be current, see
+        :meth:`_adopt`) are recomputed, each from every answer: a restart costs
+        O(n · k) reads instead of O(n · answers · d). Those rows are then due
+        (:meth:`take_moved`), so that a store missing them — one written before it kept
+        lists — has them from its next change on. ``neighbours`` None: the caller keeps
+        no lists; every list is recomputed and none is due.
         """
         lr = cls(clusterer, **params)
         n = len(clusterer)
@@ -555,7 +658,12 @@ class ActiveLearner(Estimator):
             c = json.loads(controller)
             lr._log_theta = math.nan if c["log_theta"] is None else float(c["log_theta"])
             lr._log_margin = float(c["log_margin"])
-        lr._rebuild(range(n))
+        if neighbours is None:
+            lr._rebuild(range(n))
+            lr._moved = None
+        else:
+            lr._rebuild(lr._adopt(neighbours, n).tolist())
+        lr._seen = n
         return lr
 
 

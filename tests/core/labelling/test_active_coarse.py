@@ -17,7 +17,7 @@ OFF = 1 << 62  # coarse_min_work that no pass reaches
 def test_the_bounds_hold_the_exact_distance_and_are_tight(dtype: type) -> None:
     rng = np.random.default_rng(1)
     d = 700  # not a multiple of the kernel's block: the tail is summed too
-    rows = rng.normal(size=(50, d)).astype(dtype)
+    rows: np.ndarray = rng.normal(size=(50, d)).astype(dtype)
     rows[3] = 0.0  # an all-zero row
     rows[4, :] = 1e-3
     rows[4, 7] = 40.0  # one large entry: a coarse scale, a wide but valid interval
