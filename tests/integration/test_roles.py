@@ -191,12 +191,32 @@ def _check_exactly_once(backend: Backend, robots: Robots) -> None:
         assert n == distinct == top + 1, (sid, n, distinct, top)
 
 
+def _answer_all(leaser: httpx.Client, answerer: httpx.Client) -> list[tuple[int, str]]:
+    """Lease through one replica, answer through the other, until no query is left."""
+    done: list[tuple[int, str]] = []
+    for _ in range(1000):
+        r = leaser.post("/api/v1/queries/next")
+        if r.status_code == 204:
+            return done
+        assert r.status_code == 200, r.text
+        q = r.json()
+        center = answerer.get(f"{OBJECTS}/{q['object_id']}").json()
+        a = answerer.post(
+            f"/api/v1/queries/{q['id']}/answer", json={"label": center["ground_truth"]}
+        )
+        assert a.status_code == 200, a.text
+        assert a.json()["query"]["status"] == "answered"
+        done.append((int(q["id"]), str(center["stream"])))
+    raise AssertionError("the queue never emptied")
+
+
 @pytest.fixture
 def roles(live: Live) -> tuple[list[LiveServer], list[LiveServer], str]:
     w1, w2 = _writer(live, "w1"), _writer(live, "w2")
     a1 = _api(live, "a1")
     a2 = _api(live, "a2")
     key = w1.add_key("robots")
+    w1.add_user("sup")
     _start_all(w1, w2, a1, a2)
     return [w1, w2], [a1, a2], key
 
@@ -221,6 +241,18 @@ def test_two_api_and_two_writers_store_every_acknowledged_object_once(
         r = sup.get("/api/v1/stats")
         assert r.status_code == 200, r.text
         assert r.json()["objects"] == 240
+    # A supervisor on one replica leases the best query of any stream (forwarded to
+    # that stream's owner) and answers each through the other replica; every answer
+    # is stored once and propagated.
+    answered = _answer_all(apis[0].supervisor("sup"), apis[1].supervisor("sup"))
+    assert len(answered) >= len(STREAMS)  # at least one cluster per stream
+    assert len({q for q, _ in answered}) == len(answered)
+    rows = _sql(backend, "SELECT query_id, count(*) FROM answers GROUP BY query_id")
+    assert {int(q): int(n) for q, n in rows} == {q: 1 for q, _ in answered}
+    [(pending,)] = _sql(backend, "SELECT count(*) FROM queries WHERE status = 'pending'")
+    assert pending == 0
+    [(unlabelled,)] = _sql(backend, "SELECT count(*) FROM objects WHERE label IS NULL")
+    assert unlabelled == 0
     # A request that spans streams is refused whole behind an api process.
     r = (
         apis[0]
