@@ -47,10 +47,18 @@ def _writer(
         def _fence(self, conn: Any, values: dict[str, Any]) -> None:
             pass
 
+    from sqlalchemy import insert, text
+
+    from app.db.tables import events_t
+
+    def drawn_ahead(conn: Any, ws: r.WriteSet) -> None:
+        conn.execute(insert(events_t), ws.events)
+        if variant == "notify":
+            payload = json.dumps({"last": ws.events[-1]["id"], "streams": []})
+            conn.execute(text("SELECT pg_notify(:c, :p)"), {"c": r.EVENTS_CHANNEL, "p": payload})
+
     if variant != "ordered":
-        r._number_events = lambda conn, ws: None
-    if variant == "ahead":
-        r._notify_events = lambda conn, ws: None
+        r._insert_events_ordered = drawn_ahead
     engine = make_engine(url)
     repo = Unfenced(engine)
     held: list[int] = []

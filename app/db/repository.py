@@ -154,39 +154,69 @@ def _bulk_update(conn: Connection, table: Table, rows: Mapping[int, Mapping[str,
         conn.execute(stmt, params)
 
 
-def _number_events(conn: Connection, ws: WriteSet) -> None:
-    """Give the batch's events their final ids inside its transaction (PostgreSQL).
+# The events of a group commit on PostgreSQL, in one statement (one round trip under
+# the lock): the lock (the InitPlan of a one-time filter, so taken before the first
+# nextval), fresh ids, numbered in increasing order, the rows inserted in the order the
+# writer staged them, and one NOTIFY (an uncorrelated subquery: evaluated once).
+_EVENTS_SQL = text(
+    f"""
+WITH fresh AS MATERIALIZED (
+    SELECT nextval('{_SEQUENCES["events"]}') AS id FROM generate_series(1, :n)
+    WHERE (SELECT pg_advisory_xact_lock(:k)) IS NOT NULL
+), numbered AS (
+    SELECT id, row_number() OVER (ORDER BY id) AS ord FROM fresh
+), stored AS (
+    INSERT INTO events (id, stream_id, type, data, created_at)
+    SELECT n.id, r.stream_id, r.type, r.data, r.created_at
+    FROM numbered n JOIN unnest(
+        CAST(:stream_ids AS bigint[]), CAST(:types AS text[]), CAST(:datas AS text[]),
+        CAST(:times AS timestamptz[])
+    ) WITH ORDINALITY AS r(stream_id, type, data, created_at, ord) ON r.ord = n.ord
+    RETURNING id
+)
+SELECT n.id, (
+    SELECT pg_notify(:c, json_build_object(
+        'last', (SELECT max(id) FROM numbered), 'streams', CAST(:streams AS json))::text)
+) IS NULL AS notified
+FROM numbered n ORDER BY n.ord
+"""
+)
+
+
+def _insert_events_ordered(conn: Connection, ws: WriteSet) -> None:
+    """Insert the batch's events under their final ids, and notify them (PostgreSQL).
 
     The ids the writer staged them with (placeholders, :mod:`app.db.ids`) are replaced
-    by fresh sequence values taken under :data:`EVENTS_LOCK_KEY`, which is held until the
-    commit: a later commit, of any writer, waits for the lock and so draws larger ids
-    only after this one is visible. The pushed copies get the same ids.
+    by fresh sequence values taken under :data:`EVENTS_LOCK_KEY`, which is held until
+    the commit: a later commit, of any writer, waits for the lock and so draws larger
+    ids only after this one is visible. The pushed copies get the same ids. The
+    NOTIFY on :data:`EVENTS_CHANNEL` names the last id and the streams. Keep this the
+    last statement of a group commit: whatever follows it runs under the lock.
     """
-    # One round trip: the lock is the InitPlan of a one-time filter, which PostgreSQL
-    # evaluates before it produces the first row, so before the first nextval.
-    fresh = conn.execute(
-        text(
-            f"SELECT nextval('{_SEQUENCES['events']}') FROM generate_series(1, :n)"
-            " WHERE (SELECT pg_advisory_xact_lock(:k)) IS NOT NULL"
-        ),
-        {"n": len(ws.events), "k": EVENTS_LOCK_KEY},
-    ).scalars()
-    renumbered = {
-        row["id"]: new for row, new in zip(ws.events, sorted(int(i) for i in fresh), strict=True)
-    }
-    for row in ws.events:
+    rows = ws.events
+    streams = sorted({str(e["stream"]) for e in ws.pushed if e.get("stream") is not None})
+    named: list[str] | None = streams if sum(len(n) + 4 for n in streams) < _PAYLOAD_MAX else None
+    fresh = [
+        int(i)
+        for i in conn.execute(
+            _EVENTS_SQL,
+            {
+                "n": len(rows),
+                "k": EVENTS_LOCK_KEY,
+                "c": EVENTS_CHANNEL,
+                "streams": json.dumps(named),
+                "stream_ids": [r["stream_id"] for r in rows],
+                "types": [r["type"] for r in rows],
+                "datas": [r["data"] for r in rows],
+                "times": [r["created_at"] for r in rows],
+            },
+        ).scalars()
+    ]
+    renumbered = {row["id"]: new for row, new in zip(rows, fresh, strict=True)}
+    for row in rows:
         row["id"] = renumbered[row["id"]]
     for event in ws.pushed:
         event["id"] = renumbered.get(event["id"], event["id"])
-
-
-def _notify_events(conn: Connection, ws: WriteSet) -> None:
-    """One NOTIFY for the batch: its last event id and the streams it touched."""
-    streams = sorted({str(e["stream"]) for e in ws.pushed if e.get("stream") is not None})
-    payload = json.dumps({"last": max(row["id"] for row in ws.events), "streams": streams})
-    if len(payload) > _PAYLOAD_MAX:
-        payload = json.dumps({"last": max(row["id"] for row in ws.events), "streams": None})
-    conn.execute(text("SELECT pg_notify(:c, :p)"), {"c": EVENTS_CHANNEL, "p": payload})
 
 
 def _upsert_neighbours(conn: Connection, rows: list[dict[str, Any]]) -> None:
@@ -285,12 +315,10 @@ class Repository:
                 _bulk_update(conn, queries_t, ws.query_updates)
             if ws.answers:
                 conn.execute(insert(answers_t), ws.answers)
-            if ws.events:
-                if self.has_sequences:
-                    _number_events(conn, ws)
+            if ws.events and self.has_sequences:
+                _insert_events_ordered(conn, ws)  # (last: it holds the events' lock)
+            elif ws.events:
                 conn.execute(insert(events_t), ws.events)
-                if self.has_sequences:
-                    _notify_events(conn, ws)
 
     @property
     def has_sequences(self) -> bool:

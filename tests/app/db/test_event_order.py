@@ -1,7 +1,7 @@
 """Event ids increase in commit order across writers (PostgreSQL), so ``?after=`` skips nothing.
 
 Two writers stage their events with ids drawn ahead from the events sequence in
-blocks; without the numbering inside the commit (``app.db.repository._number_events``,
+blocks; without the numbering inside the commit (``app.db.repository._insert_events_ordered``,
 under an advisory lock held until the commit) the one that commits second can store
 smaller ids than the first, and a reader that follows ``?after=<last id>`` never sees
 them. (The writer's own ``StoreIds`` draws none ahead: it hands out placeholders.) The cases
