@@ -41,18 +41,19 @@ from blocks would interleave (A holds 1-256, B 257-512; B commits 257, a reader
 replays ``after=257``, then A commits 3, which is never replayed). So event ids are
 not drawn ahead: :class:`StoreIds` hands the writer placeholders (negative, unique
 in the process) and :meth:`~app.db.repository.Repository.write` numbers the batch's
-events inside its transaction, just before it inserts them: it takes
-``pg_advisory_xact_lock`` on one key for the event log, then ``nextval`` of
-``events_id_seq`` for each event, and holds the lock until the transaction ends.
+events inside its transaction, as it inserts them (one statement, the last of the
+commit): it takes ``pg_advisory_xact_lock`` on one key for the event log, then
+``nextval`` of ``events_id_seq`` for each event, and holds the lock until the
+transaction ends.
 PostgreSQL makes a commit visible before it releases the transaction's locks, so the
 next commit (of any writer) draws its ids only once every smaller id is visible: ids
 become visible in id order, and a reader that has seen id *n* will never see a
 smaller one appear (the relay, :mod:`app.services.relay`, relies on it too). A
 takeover changes nothing: the new owner draws from the same sequence, under the
-same lock. The cost is that the tails of commits that write events (the insert of
-the events, the NOTIFY and the COMMIT's flush) run one at a time across writers; the
-NOTIFY sent in the same transaction already serializes commits that way in
-PostgreSQL (its queue lock is held to the end of the commit). A rewind at a load
+same lock. The cost is that the tails of commits that write events (that statement
+and the COMMIT's flush) run one at a time across writers; ``benchmarks/event_order.py``
+measures it against ids drawn ahead (with and without the NOTIFY, which PostgreSQL
+also serializes at commit). A rewind at a load
 sets ``events_id_seq`` to ``max(id) + 1`` as for the other tables (one fenced owner
 only).
 """
