@@ -45,7 +45,7 @@ const ui = {
   recentEmpty: $("#recent-empty"),
 };
 
-const S = { item: null, busy: false, labels: [], noticeTimer: null, loadSeq: 0, done: new Set() };
+const S = { item: null, busy: false, labels: [], noticeTimer: null, loadSeq: 0, done: new Set(), passed: new Set() };
 
 const WHY = {
   uncertain: "shown as the least sure label of the queue",
@@ -186,7 +186,7 @@ async function load() {
   const seq = ++S.loadSeq;
   ui.stage.setAttribute("aria-busy", "true");
   try {
-    const got = await api.get("/api/v1/review/next", { stream });
+    const got = await api.get("/api/v1/review/next", { stream, skip: [...S.passed].slice(-100) });
     if (seq !== S.loadSeq) return;
     renderLabels(got.labels);
     if (got.item) show(got.item, got.waiting);
@@ -257,6 +257,9 @@ async function verdict(kind, label = null) {
   } catch (err) {
     S.busy = false;
     if (err instanceof ApiError && (err.status === 409 || err.status === 404)) {
+      // (Refused for good, e.g. its center's query is leased to another supervisor: this
+      // page passes over it, or the queue would show it again.)
+      S.passed.add(o.id);
       showNotice(`${describe(err)}. Showing the next label.`);
       say("");
       await load();

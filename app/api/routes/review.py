@@ -37,7 +37,7 @@ from ...services.labelset import LabelSet, fold
 from ...web.pictures import points_in
 from ..bodies import json_body, request_body
 from ..cards import similarity
-from ..deps import PathId, Services, ServiceState, StreamFilter, Supervisor
+from ..deps import INT64_MAX, PathId, Services, ServiceState, StreamFilter, Supervisor
 from ..public import cloud_url, label_set_public, object_public, object_views, picture_url
 from ..schemas import STREAM_PATTERN, CenterCard
 from ..schemas.review import (
@@ -133,11 +133,19 @@ def next_review(
         Literal["uncertain", "sampled"] | None,
         Query(description="force the kind of pick (else the queue's rule)"),
     ] = None,
+    skip: Annotated[
+        list[int] | None,
+        Query(description="object ids to pass over (a page's refused ones), at most 100"),
+    ] = None,
 ) -> ReviewNext:
     """The label of ``stream`` the caller should look at next (``item`` null: none left)."""
     reads = _reads(svc)
     stream_id, labels = _stream(reads, stream)
-    found = reads.next_item(stream_id, who.id, pick)
+    if skip is not None and len(skip) > 100:
+        raise InvalidInputError(f"skip names {len(skip)} objects; at most 100")
+    # (An id beyond 64 bits names no object; the driver could not even bind it.)
+    passed = [i for i in skip or () if -INT64_MAX - 1 <= i <= INT64_MAX]
+    found = reads.next_item(stream_id, who.id, pick, passed)
     return ReviewNext(
         stream=stream,
         item=None if found is None else _item(svc, found[0], found[1]),

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Engine, Select, Table, and_, case, exists, func, select
@@ -75,8 +76,9 @@ class ReviewReads:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
-    def _queue(self, stream_id: int, user_id: int) -> Select[Any]:
-        """The stream's reviewable objects (id, mass), most uncertain first."""
+    def _queue(self, stream_id: int, user_id: int, skip: Sequence[int] = ()) -> Select[Any]:
+        """The stream's reviewable objects (id, mass), most uncertain first, but those of
+        ``skip``."""
         o, r = objects_t, reviews_t
         mass = (
             select(o.c.center_id, func.count().label("mass"))
@@ -98,6 +100,7 @@ class ReviewReads:
                 o.c.label_source.in_(MACHINE),
                 o.c.label.is_not(None),
                 ~skipped,
+                o.c.id.not_in(list(skip)),
             )
             .order_by(func.coalesce(o.c.label_confidence, -1.0), mass.c.mass.desc(), o.c.id)
         )
@@ -124,11 +127,12 @@ class ReviewReads:
             )
 
     def next_item(
-        self, stream_id: int, user_id: int, pick: str | None = None
+        self, stream_id: int, user_id: int, pick: str | None = None, skip: Sequence[int] = ()
     ) -> tuple[int, str, int, int] | None:
         """``(object id, reason, mass, queue length)`` of what ``user_id`` reviews next
-        (``pick``: force ``uncertain`` or ``sampled``); None when the queue is empty."""
-        queue = self._queue(stream_id, user_id)
+        (``pick``: force ``uncertain`` or ``sampled``; ``skip``: object ids to pass over);
+        None when the queue is empty."""
+        queue = self._queue(stream_id, user_id, skip)
         done = self.verdicts_by(stream_id, user_id)
         reason = pick or ("sampled" if done % SAMPLE_EVERY == SAMPLE_EVERY - 1 else "uncertain")
         with self.engine.connect() as conn:

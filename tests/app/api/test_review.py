@@ -4,6 +4,7 @@ bad input, who may call it; and the read side's order on rows of every confidenc
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,7 @@ from app.clock import utcnow
 from app.db.engine import make_engine, migrate
 from app.db.reads.review import SAMPLE_EVERY, ReviewReads, rate
 from app.db.tables import objects_t, streams_t
-from tests.app.conftest import PASSWORD, Service
+from tests.app.conftest import PASSWORD, Service, ServiceFactory
 
 
 def _labelled(svc: Service, robot: dict[str, str], sup: dict[str, str]) -> dict[str, list[int]]:
@@ -389,3 +390,51 @@ def test_the_review_page_picks_the_stream_with_most_to_review(
     assert 'data-stream="quiet"' in r.text
     assert '<option value="">' not in r.text  # no "All streams": a review never mixes them
     assert svc.client.get("/review", follow_redirects=False).status_code == 303
+
+
+def test_an_active_stream_shows_its_least_sure_prediction_first(
+    make_service: ServiceFactory,
+) -> None:
+    import numpy as np
+
+    svc = make_service(learner="active")
+    robot, sup = svc.robot(), svc.user("s")
+    rng = np.random.default_rng(0)
+    ids = [
+        svc.post(robot, [float(x) for x in np.array(_vec(n)) + rng.normal(0, 1.5, 4)])["id"]
+        for n in "AAAAABBBCCDDEE"
+    ]
+    queries = svc.queries(sup)
+    svc.answer(sup, queries[0]["id"], "mug")
+    svc.answer(sup, queries[1]["id"], "cup")
+    objects = [svc.obj(sup, i) for i in ids]
+    machine = [o for o in objects if o["label_source"] in ("propagated", "predicted")]
+    assert machine
+    assert all(o["label_confidence"] is not None for o in machine)
+    mass = Counter(o["cluster"] for o in objects)
+    want = min(machine, key=lambda o: (o["label_confidence"], -mass[o["cluster"]], o["id"]))
+    item = _next(svc, sup)["item"]
+    assert item["object"]["id"] == want["id"]
+    assert item["object"]["label_confidence"] == want["label_confidence"]
+    out = _verdict(svc, sup, item, "agree")
+    assert out["shown_source"] == want["label_source"]
+    assert out["shown_confidence"] == want["label_confidence"]
+    got = svc.obj(sup, want["id"])
+    assert (got["label"], got["label_source"]) == (want["label"], "human")
+    s = _stats(svc, sup)
+    assert s["by_source"][want["label_source"]]["agreed"] == 1
+
+
+def test_next_passes_over_the_objects_a_page_names(
+    svc: Service, robot: dict[str, str], sup: dict[str, str]
+) -> None:
+    _labelled(svc, robot, sup)
+    head = _next(svc, sup)["item"]["object"]["id"]
+    got = svc.get(sup, "/api/v1/review/next", stream="default", skip=[head, 2**70])
+    assert got["item"]["object"]["id"] != head
+    assert got["waiting"] == 4
+    r = svc.client.get(
+        "/api/v1/review/next", params={"stream": "default", "skip": list(range(101))}, headers=sup
+    )
+    assert r.status_code == 422
+    assert "at most 100" in r.text
