@@ -6,6 +6,13 @@ column each change lands in. The writer stages every change of a batch into one
 :class:`~app.db.repository.WriteSet`, which :meth:`Repository.write` commits in
 one transaction. Rows the store numbers in commit order (the answer log, events)
 get their ids here, from ``alloc``.
+
+The default learner's neighbour lists (:class:`~oscl_core.session.changes.NeighboursMoved`)
+go to ``object_neighbours`` as raw little-endian int64 / float64 bytes: exact (a
+distance read back is the very float64 the learner computed, which a decimal or a
+REAL column of another driver need not keep) and k · 16 bytes a row. Each goes into
+the transaction of the step that moved it, so that a stored list is never older
+than the stored answers it was computed from.
 """
 
 from __future__ import annotations
@@ -13,6 +20,8 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterable
 from typing import Any
+
+import numpy as np
 
 from oscl_core.cluster.events import Role
 from oscl_core.session import changes as ch
@@ -93,6 +102,13 @@ def stage(ws: WriteSet, changes: Iterable[ch.Change], alloc: Callable[[str], int
                 if c.dissolved:
                     ws.update_object(c.object_id, role=int(Role.SATELLITE))
                 ws.update_object(c.object_id, center_id=c.center_id, stored_delta=c.stored_delta)
+            case ch.NeighboursMoved():
+                # One row per object and commit: a list moved twice is written once.
+                ws.neighbours[c.object_id] = {
+                    "object_id": c.object_id,
+                    "answer_ids": np.asarray(c.answer_ids, dtype="<i8").tobytes(),
+                    "distances": np.asarray(c.distances, dtype="<f8").tobytes(),
+                }
             case ch.ObjectQueried():
                 ws.update_object(c.object_id, queried=True)
             case ch.ObjectLabelled():

@@ -1,9 +1,11 @@
 """A stream's session from the store: its row, graph, queries and pre-annotations.
 
 The store keeps a stream row by row (:meth:`Repository.load_graph`,
-:meth:`~Repository.load_queries`, :meth:`~Repository.preannotations`);
+:meth:`~Repository.load_queries`, :meth:`~Repository.preannotations`, and for the
+default learner :meth:`~Repository.load_neighbours`, each object's k nearest answers);
 :func:`~oscl_core.session.restore_session` builds the session from those arrays
-without re-running an insertion.
+without re-running an insertion, and without recomputing a neighbour list the store
+holds.
 """
 
 from __future__ import annotations
@@ -11,7 +13,14 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from oscl_core.session import IdSource, StoredQuery, StreamSession, restore_session
+from oscl_core.session import (
+    IdSource,
+    StoredNeighbours,
+    StoredQuery,
+    StreamSession,
+    restore_session,
+    split_params,
+)
 
 from ..clock import aware
 from ..db.repository import Repository
@@ -39,6 +48,10 @@ def restore_stream(repo: Repository, row: dict[str, Any], alloc: IdSource) -> St
         )
     sid = row["id"]
     graph = repo.load_graph(sid, row["dim"], params.get("dtype", FEATURE_DTYPE))
+    neighbours = None
+    _, active = split_params(params)
+    if active is not None and "k" in active:  # the default learner's lists are stored
+        neighbours = StoredNeighbours(*repo.load_neighbours(sid, int(active["k"])))
     queries = [
         StoredQuery(
             id=int(q["id"]),
@@ -65,4 +78,5 @@ def restore_stream(repo: Repository, row: dict[str, Any], alloc: IdSource) -> St
         controller=row.get("learner_state"),
         labels=labels,
         archived=archived,
+        neighbours=neighbours,
     )

@@ -20,7 +20,7 @@ from .errors import SessionConflict, UnknownItemError
 from .labels import PlainLabels
 from .params import learner_from_params, split_params, stored_params
 from .queue import Query, Suggested, Suggestion, check_lease, held_by_other
-from .restore import StoredGraph, StoredQuery, restore_learner, restore_session
+from .restore import StoredGraph, StoredNeighbours, StoredQuery, restore_learner, restore_session
 from .session import StreamSession
 from .state import IdSource, Step
 
@@ -33,6 +33,7 @@ __all__ = [
     "SessionConflict",
     "Step",
     "StoredGraph",
+    "StoredNeighbours",
     "StoredQuery",
     "StreamSession",
     "Suggested",

@@ -31,6 +31,7 @@ __all__ = [
     "LabelSetChanged",
     "LabelVocabulary",
     "LeaseChanged",
+    "NeighboursMoved",
     "ObjectInserted",
     "ObjectLabelled",
     "ObjectMoved",
@@ -168,6 +169,24 @@ class ObjectLabelled:
     keep_by: bool = False
 
 
+@dataclass(frozen=True)
+class NeighboursMoved:
+    """The default learner's list of an object's k nearest answers changed.
+
+    An answer entered it, an undo recomputed it, or the object is new. A store keeps
+    the lists so that a restart reads them (O(n·k)) instead of recomputing each from
+    every answer (O(n · answers · d),
+    :meth:`~oscl_core.labelling.active.ActiveLearner.restore`); it must write each
+    with the step that moved it, or a restart would read a list that is out of date.
+    A relabel or a rename moves no list: no answer came or went.
+    """
+
+    stream_id: int
+    object_id: int
+    answer_ids: tuple[int, ...]  # object ids, nearest first; −1 where fewer than k answers
+    distances: tuple[float, ...]  # their L1 distances, float64 as computed (inf: none)
+
+
 # ------------------------------------------------------------------ queries
 @dataclass(frozen=True)
 class QueryOpened:
@@ -289,6 +308,7 @@ Change = (
     | ObjectMoved
     | ObjectQueried
     | ObjectLabelled
+    | NeighboursMoved
     | QueryOpened
     | QueryWithdrawn
     | QueryAnswered

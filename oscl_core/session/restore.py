@@ -6,6 +6,13 @@ lease. :func:`restore_learner` rebuilds the learner from those arrays without
 re-running a single insertion (the graph comes back exactly: the same partition,
 the same stored dissimilarities, the same labels), and :func:`restore_session`
 the whole session around it.
+
+The default learner's k-nearest-answer lists are stored too (:class:`StoredNeighbours`,
+written with every step that moves one, :class:`~oscl_core.session.changes.NeighboursMoved`):
+recomputing them costs n · answers · d (an hour at the paper's scale), reading them
+n · k. A row the store lacks (a stream stored before it kept lists) or holds in a form
+that cannot be current is recomputed exactly, that row alone, and is due to be written
+with the next step.
 """
 
 from __future__ import annotations
@@ -31,7 +38,13 @@ from .queue import Query, Status, Suggestion
 from .session import StreamSession
 from .state import IdSource
 
-__all__ = ["StoredGraph", "StoredQuery", "restore_learner", "restore_session"]
+__all__ = [
+    "StoredGraph",
+    "StoredNeighbours",
+    "StoredQuery",
+    "restore_learner",
+    "restore_session",
+]
 
 
 class StoredGraph(Protocol):
@@ -73,6 +86,40 @@ class StoredQuery:
     lease_expires: datetime | None = None
 
 
+@dataclass(frozen=True)
+class StoredNeighbours:
+    """A stream's stored neighbour lists, in vertex order, as object ids.
+
+    ``answer_ids[v]`` are the object ids of the k answers nearest to vertex ``v``
+    (−1 where there are fewer), ``distances[v]`` their L1 distances (float64, bit for
+    bit as the learner computed them), ``known[v]`` whether the store holds a list for
+    ``v`` at all (False: recompute it).
+    """
+
+    answer_ids: NDArray[np.int64]  # (n, k)
+    distances: NDArray[np.float64]  # (n, k)
+    known: NDArray[np.bool_]  # (n,)
+
+    def as_vertices(
+        self, oids: NDArray[np.int64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]]:
+        """The lists with vertices for object ids (``oids``: vertex → object id); a row
+        naming an object that is not the stream's is unknown."""
+        idx = np.asarray(self.answer_ids, dtype=np.int64)
+        dist = np.asarray(self.distances, dtype=np.float64)
+        known = np.asarray(self.known, dtype=np.bool_).copy()
+        n = oids.shape[0]
+        if idx.ndim != 2 or idx.shape[0] != n or dist.shape != idx.shape or known.shape != (n,):
+            raise StateError(f"neighbour lists of shape {idx.shape}, the stream has {n} objects")
+        if n == 0:
+            return idx.copy(), dist, known
+        order = np.argsort(oids, kind="stable")
+        pos = np.searchsorted(oids[order], idx).clip(0, n - 1)
+        found = oids[order][pos] == idx  # (−1 never is: object ids are positive)
+        known &= (found | (idx == -1)).all(axis=1)
+        return np.where(found, order[pos], -1).astype(np.int64), dist, known
+
+
 def restore_learner(
     params: Mapping[str, Any],
     *,
@@ -82,11 +129,15 @@ def restore_learner(
     queried: NDArray[np.bool_],
     human: Mapping[int, str],
     controller: str | None = None,
+    neighbours: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]] | None = None,
 ) -> Learner | ActiveLearner:
     """A learner from per-vertex arrays: ``center[v]`` is the center vertex of ``v``,
     ``stored[v]`` its stored δ, ``queried[v]`` whether it was asked about, ``human``
     ``vertex → label``; ``params`` as :func:`~oscl_core.session.stored_params` gives
-    them, ``controller`` the default learner's thresholds (None: start afresh).
+    them, ``controller`` the default learner's thresholds (None: start afresh),
+    ``neighbours`` its stored lists ``(vertices, distances, known rows)`` (None: the
+    caller keeps none, every list is recomputed; see
+    :meth:`~oscl_core.labelling.active.ActiveLearner.restore`).
 
     Raises :class:`~oscl_core.exceptions.StateError` if the arrays disagree.
     """
@@ -102,7 +153,9 @@ def restore_learner(
     }
     if active is not None:
         clusterer = ExemplarClusterer.from_state(state)
-        return ActiveLearner.restore(clusterer, human, queried, controller, **active)
+        return ActiveLearner.restore(
+            clusterer, human, queried, controller, neighbours=neighbours, **active
+        )
     verts = sorted(human)
     return Learner.from_state(
         {
@@ -126,9 +179,11 @@ def restore_session(
     controller: str | None = None,
     labels: LabelVocabulary | None = None,
     archived: bool = False,
+    neighbours: StoredNeighbours | None = None,
 ) -> StreamSession:
     """A stream's session as stored (``graph`` None: a stream set up empty, with these
-    settings); ``given`` maps object ids to imported pre-annotations."""
+    settings); ``given`` maps object ids to imported pre-annotations, ``neighbours``
+    holds the default learner's stored lists (None: the store keeps none)."""
     if graph is None:
         learner = learner_from_params(params)
         return StreamSession(stream_id, name, learner, ids, labels, archived)
@@ -139,6 +194,7 @@ def restore_session(
     except KeyError as exc:
         raise StateError(f"a center is not an object of stream {name!r}: {exc}") from None
     human = {vertex[oid]: label for oid, label in graph.human.items()}
+    lists = None if neighbours is None else neighbours.as_vertices(graph.ids)
     learner = restore_learner(
         params,
         X=graph.X,
@@ -147,6 +203,7 @@ def restore_session(
         queried=graph.queried,
         human=human,
         controller=controller,
+        neighbours=lists,
     )
     st = StreamSession(stream_id, name, learner, ids, labels, archived)
     st.ids = [int(oid) for oid in oids]

@@ -118,6 +118,7 @@ class StreamSession(Leasing, Views):
         self._changed_labels(out, [c for c in ins.changes if c.vertex != v], "insert", None, now)
         if self.active is not None:
             out.append(ch.ControllerChanged(self.id, self.active.controller_state()))
+            self._lists_moved(out)
         if v == 0:  # a stream created empty learns its dimension from its first object
             out.append(ch.DimensionFixed(self.id, int(x.shape[0])))
         public = self.public_object(v, kind, source_ref, now, query_id)
@@ -211,6 +212,23 @@ class StreamSession(Leasing, Views):
         self._event(out, "query.created", self.public_query(q), now)
         return q
 
+    # ----------------------------------------------------- neighbour lists
+    def _lists_moved(self, out: list[Change]) -> None:
+        """The default learner's neighbour lists that the learner call just made moved,
+        as object ids: each step carries its own, so that a store writes every list in
+        the transaction of the change that moved it (a restart then reads them)."""
+        lr = self.active
+        if lr is None:
+            return
+        moved = lr.take_moved()
+        if moved.size == 0:
+            return
+        idx, dist = lr.neighbour_lists(moved)
+        ids = self.ids
+        for v, row_i, row_d in zip(moved.tolist(), idx.tolist(), dist.tolist(), strict=True):
+            answers = tuple(ids[a] if a >= 0 else -1 for a in row_i)
+            out.append(ch.NeighboursMoved(self.id, ids[v], answers, tuple(row_d)))
+
     # --------------------------------------------------------- suggestions
     def _suggest_from(self, out: list[Change], center: int, label: str) -> None:
         """A newly answered center may be the best guess for other pending queries."""
@@ -301,6 +319,7 @@ class StreamSession(Leasing, Views):
         """Answer a pending query: label its center, propagate, close the query."""
         label = self._in_set(out, label)
         changes = self.learner.answer(q.center, label)
+        self._lists_moved(out)
         q.status = "answered"
         q.free()
         self.open_query.pop(q.center, None)
@@ -336,6 +355,7 @@ class StreamSession(Leasing, Views):
             changes = lr.answer(v, label)
             if v in self.answered_query:
                 out.append(ch.AnswerChanged(self.id, self.answered_query[v], label))
+        self._lists_moved(out)
         action = "undo" if label is None else "relabel"
         answered = self.answered_query.get(v)
         out.append(ch.AnswerLogged(self.id, object_id, answered, user_id, action, label, now))
@@ -413,6 +433,7 @@ class StreamSession(Leasing, Views):
         changes = self.learner.rename(mapping)
         self.labels = labels
         out: list[Change] = [ch.LabelSetChanged(self.id, labels)]
+        self._lists_moved(out)  # (none: a rename moves no answer)
         # What else holds label names: the queries' answers and guesses, pre-annotations.
         for v, lab in self.given.items():
             self.given[v] = mapping.get(lab, lab)

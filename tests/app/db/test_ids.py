@@ -14,10 +14,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from alembic import command
+from alembic.config import Config
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import OperationalError
 
-from app.db.engine import migrate
+from app.db.engine import MIGRATIONS, migrate
 from app.db.ids import TABLES
 from app.db.repository import Repository, WriteSet
 from app.errors import Unavailable
@@ -181,12 +183,16 @@ def test_the_migration_starts_each_sequence_after_the_stored_ids(open_pg: Any) -
     assert before["objects"] == 6
     assert before["events"] > 6
     assert before["queries"] >= 1
-    # A store of revision 0005, with rows: its sequences were never advanced.
+    # A store of revision 0005, with rows: its sequences were never advanced. (Down to
+    # 0005 for real: the tables of later revisions go, and come back with the upgrade.)
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
     with repo.engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.downgrade(cfg, "0005")
         for t in TABLES:
             conn.execute(text(f"SELECT setval('{t}_id_seq', 1, false)"))
-        conn.execute(text("UPDATE alembic_version SET version_num = '0005'"))
-    migrate(repo.engine)  # to 0006
+    migrate(repo.engine)  # through 0006
     for t in TABLES:
         assert repo.reserve_ids(t, 1) == [before[t] + 1]
     w2, repo2 = open_pg()
