@@ -6,7 +6,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from .conftest import Server, clustered, shot
+import pytest
+
+from .conftest import DESKTOP, Server, clustered, shot
+from .test_label_card import KITTI, LIT_PIXELS, _kitti_crop
 
 TABLET = {"width": 768, "height": 1024}
 
@@ -146,3 +149,32 @@ def test_review_with_nothing_to_review(server: Server, open_page: Any) -> None:
     page.wait_for_selector("#empty:not([hidden])")
     assert page.get_by_role("button", name="Agree").is_disabled()
     assert "–" in page.inner_text("#rate-overall")
+
+
+def test_review_shows_a_kitti_crop_in_the_3d_viewer(server: Server, open_page: Any) -> None:
+    """A car tracked over six KITTI frames: the answered center propagates to the other
+    frames, and the review card draws the one under review with the label page's viewer."""
+    if not (KITTI / "index.csv").exists():
+        pytest.skip(f"the KITTI crops are not here ({KITTI}); see ../shared/data/README.md")
+    stream = "review-kitti"
+    server.post(stream, [_kitti_crop(f"000000000{i}_00_Car.bin") for i in range(6)])
+    with server.user("alice") as api:
+        for q in api.get("/api/v1/queries", params={"stream": stream}).json()["data"]:
+            api.post(f"/api/v1/queries/{q['id']}/answer", json={"label": "Car"}).raise_for_status()
+        item = api.get("/api/v1/review/next", params={"stream": stream}).json()["item"]
+    assert item is not None, "a frame carries a propagated label"
+    for size in (DESKTOP, TABLET):
+        page = open_page("alice", viewport=size).page
+        page.goto(f"/review?stream={stream}")
+        oid, label = _shown(page)
+        assert (oid, label) == (item["object"]["id"], "Car")
+        page.wait_for_selector("#views .viewer[data-state=drawn]", timeout=30_000)
+        assert page.get_attribute(".viewer", "data-points") == str(item["object"]["points"])
+        lit, _ = page.evaluate(LIT_PIXELS)
+        assert lit >= 100, f"only {lit} pixels drawn"
+        assert page.locator("#views img").count() == 3  # top, side, front
+        _no_sideways_scroll(page)
+        agree = page.locator("#agree-btn").bounding_box()
+        assert agree is not None
+        assert agree["y"] + agree["height"] <= size["height"], ("agree out of reach", size, agree)
+        shot(page, f"review-kitti-{size['width']}x{size['height']}")
