@@ -5,8 +5,8 @@ command's kind, JSON body and raw blob, from :mod:`app.services.inbox`) and send
 ``NOTIFY oscl_inbox`` with the stream's name in the same transaction. The stream's
 owner (``--role writer``, :mod:`app.services.owner`) reads its streams' undone rows
 in id order (:meth:`Inbox.pending`), applies them, and in the transaction of its group
-commit locks them (:meth:`Inbox.lock`), marks each done with its outcome
-(:meth:`Inbox.finish`) and sends ``NOTIFY oscl_done`` with their ids. The api process
+commit marks each done with its outcome (:meth:`Inbox.finish`, which locks them) and
+sends ``NOTIFY oscl_done`` with their ids. The api process
 answers its caller from the row (:meth:`Inbox.outcome`) once it is done, and deletes it.
 
 Rows are taken by stream lease, not by ``SKIP LOCKED``: one stream's rows must be
@@ -147,36 +147,34 @@ class Inbox:
         return [InboxRow(int(r[0]), str(r[1]), str(r[2]), json.loads(r[3]), r[4]) for r in rows]
 
     @staticmethod
-    def lock(conn: Connection, ids: Sequence[int]) -> set[int]:
-        """In a group commit: lock these rows; those still undone (waits for a commit
-        that holds one; one it finished or cancelled is missing from the answer)."""
-        if not ids:
-            return set()
-        rows = conn.execute(
-            text(
-                "SELECT id FROM inbox WHERE id = ANY(CAST(:ids AS bigint[])) "
-                "AND done_at IS NULL ORDER BY id FOR UPDATE"
-            ),
-            {"ids": list(ids)},
-        ).scalars()
-        return {int(i) for i in rows}
-
-    @staticmethod
-    def finish(conn: Connection, outcomes: Sequence[tuple[int, bool, str]], marker: str) -> None:
-        """In the group commit: mark the rows done with their outcomes, and say so."""
+    def finish(
+        conn: Connection, outcomes: Sequence[tuple[int, bool, str]], marker: str
+    ) -> set[int]:
+        """In the group commit: mark the rows done with their outcomes and say so; the ids
+        it marked. The update locks each row (waiting for a commit that holds one) and
+        leaves out one that is done or gone meanwhile (cancelled by its caller)."""
         if not outcomes:
-            return
-        conn.execute(
+            return set()
+        done = conn.execute(
             text(
-                "UPDATE inbox SET done_at = clock_timestamp(), ok = :ok, result = :result, "
-                "batch = :batch WHERE id = :id"
+                "UPDATE inbox SET done_at = clock_timestamp(), ok = v.ok, result = v.result, "
+                "batch = :batch FROM unnest(CAST(:ids AS bigint[]), CAST(:oks AS boolean[]), "
+                "CAST(:results AS text[])) AS v(id, ok, result) "
+                "WHERE inbox.id = v.id AND inbox.done_at IS NULL RETURNING inbox.id"
             ),
-            [{"id": i, "ok": ok, "result": result, "batch": marker} for i, ok, result in outcomes],
-        )
-        payload = ",".join(str(i) for i, _, _ in outcomes)
+            {
+                "ids": [i for i, _, _ in outcomes],
+                "oks": [ok for _, ok, _ in outcomes],
+                "results": [r for _, _, r in outcomes],
+                "batch": marker,
+            },
+        ).scalars()
+        marked = {int(i) for i in done}
+        payload = ",".join(str(i) for i in sorted(marked))
         if len(payload) > _NOTIFY_MAX:
             payload = ""  # the waiters read their rows
         conn.execute(text("SELECT pg_notify(:c, :p)"), {"c": DONE_CHANNEL, "p": payload})
+        return marked
 
 
 class Listener:

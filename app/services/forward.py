@@ -65,6 +65,7 @@ class Forwarder(c.Commands):
         self.health = owner.health if owner is not None else StoreHealth("forwarded writes", log)
         self.fenced: Unavailable | None = None
         self._pool: ThreadPoolExecutor | None = None
+        self._janitor = ThreadPoolExecutor(1, thread_name_prefix="oscl-inbox-janitor")
         self._waiters: dict[int, threading.Event] = {}
         self._lock = threading.Lock()
         self._listener = Listener(engine.url.render_as_string(False), DONE_CHANNEL, self._done)
@@ -73,12 +74,14 @@ class Forwarder(c.Commands):
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
         self._pool = ThreadPoolExecutor(THREADS, thread_name_prefix="oscl-forward")
+        self._janitor = ThreadPoolExecutor(1, thread_name_prefix="oscl-inbox-janitor")
         self._listener.start()
 
     def stop(self) -> None:
         pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+            self._janitor.shutdown(wait=True)
         self._listener.stop()
 
     @property
@@ -132,7 +135,7 @@ class Forwarder(c.Commands):
             while True:
                 out = self.inbox.outcome(row_id)
                 if out is not None:
-                    self.inbox.forget(row_id)
+                    self._janitor.submit(self._forget, row_id)  # off the caller's path
                     self.health.succeeded()
                     if out.ok:
                         return decode_result(out.result)
@@ -156,6 +159,12 @@ class Forwarder(c.Commands):
         finally:
             with self._lock:
                 self._waiters.pop(row_id, None)
+
+    def _forget(self, row_id: int) -> None:
+        try:
+            self.inbox.forget(row_id)
+        except Exception:  # a done row left behind is only space
+            log.debug("deleting inbox row %d failed", row_id, exc_info=True)
 
     def _done(self, payload: str | None) -> None:
         with self._lock:

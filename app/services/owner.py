@@ -63,6 +63,7 @@ __all__ = ["LeasedRepository", "StreamOwner"]
 log = logging.getLogger("oscl.writer")
 POLL_S = 0.25  # the writer thread looks at the inbox at least this often
 RETRY_S = 1.0  # after a failed commit, before its rows are tried again
+SCAN_S = 1.0  # the inbox is scanned for streams nobody holds at least this often
 
 
 class LeasedRepository(Repository):
@@ -105,8 +106,12 @@ class StreamOwner(Writer):
         self._halt = threading.Event()
         self._heartbeat: threading.Thread | None = None
         self._listener = Listener(
-            repo.engine.url.render_as_string(False), INBOX_CHANNEL, lambda _: self._wake.set()
+            repo.engine.url.render_as_string(False), INBOX_CHANNEL, self._notified
         )
+        # Streams named by NOTIFY oscl_inbox that this writer does not hold; the inbox is
+        # also scanned for unowned streams every SCAN_S (a NOTIFY may be missed).
+        self._named: set[str] = set()
+        self._scanned = 0.0
         if isinstance(repo, LeasedRepository):
             repo.fence_hook = self._fence_in
         self._rows: list[InboxRow] = []  # the batch being committed (writer thread)
@@ -157,6 +162,14 @@ class StreamOwner(Writer):
     def holding(self) -> dict[str, int]:
         with self._lock:
             return dict(self.held)
+
+    def _notified(self, stream: str | None) -> None:
+        if stream is None:  # (re)connected: look at everything
+            self._scanned = 0.0
+        elif stream not in self.held:
+            with self._lock:
+                self._named.add(stream)
+        self._wake.set()
 
     # ------------------------------------------------------------ heartbeat
     def _beat(self) -> None:
@@ -227,8 +240,13 @@ class StreamOwner(Writer):
         """Claim the streams with undone rows and the lapsed ones; load what was granted."""
         with self._lock:
             expired, self._expired = self._expired, set()
+            named, self._named = self._named, set()
             mine = set(self.held)
-        wanted = (set(self.inbox.pending_streams()) | expired) - mine
+        wanted = named | expired
+        if time.monotonic() - self._scanned >= SCAN_S:
+            wanted |= set(self.inbox.pending_streams())
+            self._scanned = time.monotonic()
+        wanted -= mine
         if not wanted:
             return
         granted = self.leases.claim(wanted)
@@ -368,11 +386,10 @@ class StreamOwner(Writer):
         if lost:
             raise StreamsLost(lost, self.owner)
         self.leases.fence(conn, {n: held[n] for n in names}, marker)
-        ids = [r.id for r in self._rows]
-        undone = Inbox.lock(conn, ids)
-        if len(undone) != len(ids):  # (the lease is ours: only a caller's cancel)
-            raise _RowsGone(sorted(set(ids) - undone))
-        Inbox.finish(conn, self._outcomes, marker)
+        ids = {r.id for r in self._rows}
+        marked = Inbox.finish(conn, self._outcomes, marker)
+        if marked != ids:  # (the lease is ours: only a caller's cancel)
+            raise _RowsGone(sorted(ids - marked))
 
 
 class _RowsGone(Exception):

@@ -25,7 +25,7 @@ from app.services.owner import LeasedRepository, StreamOwner
 from app.settings import Settings
 from tests.support.postgres import PG_SERVER_URL, postgres_database, require_postgres
 
-LEASE = 1.0
+LEASE = 2.5  # above the longest stall of a loaded machine (a kernel load holds the GIL)
 
 
 @pytest.fixture
@@ -194,7 +194,10 @@ def test_an_api_with_a_running_writer_answers_with_the_owners_result(
             fwd.set_label(999, "car", None).result(30)
         done = fwd.set_label(rec["id"], "car", None).result(30)
         assert done["changed"] >= 1
-        assert _q(engine, "SELECT count(*) FROM inbox") == [(0,)]  # answered rows go
+        deadline = time.monotonic() + 10
+        while _q(engine, "SELECT count(*) FROM inbox") != [(0,)]:  # answered rows go
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
     finally:
         fwd.stop()
         owner.stop()
