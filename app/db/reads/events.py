@@ -1,4 +1,11 @@
-"""Reads of the event log: the events after an id, as they are pushed."""
+"""Reads of the event log: the events after an id, as they are pushed.
+
+A cursor is the last id seen, for every stream at once: ids become visible in id order,
+on PostgreSQL across writers too (each commit numbers its events under one lock,
+:mod:`app.db.ids`), so the events after a cursor never include one committed before it
+that was not visible yet. The WebSocket replay (``?after=``) and the relay of each process
+(:mod:`app.services.relay`) read through :meth:`EventReads.events_after`.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +22,7 @@ __all__ = ["EventReads"]
 
 
 class EventReads:
-    """The logged events (ids only grow: a cursor is the last id seen)."""
+    """The logged events (ids only grow, in commit order: a cursor is the last id seen)."""
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
