@@ -209,7 +209,7 @@ class Settings(BaseSettings):
                 f"role {self.role!r} needs PostgreSQL (OSCL_DATABASE_URL); "
                 "an SQLite store is served by one process, role all"
             )
-        if self.heartbeat_s >= self.stream_lease_s:
+        if self.role == "writer" and self.heartbeat_s >= self.stream_lease_s:
             raise ValueError("heartbeat_s must be shorter than stream_lease_s")
         return self
 
