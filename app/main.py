@@ -5,6 +5,12 @@ writer's repository, the store's reads and the accounts, the auth service, the p
 hub, the feature service, the picture cache and the timelines: ``app.state.oscl``,
 :class:`~app.api.deps.ServiceState`), loads every stream's graph (no insertion is
 re-run) and starts the single writer. Shutdown lets the writer finish what was queued.
+
+That is role ``all``. The writer and api roles (PostgreSQL, ``settings.role``) build
+the same state without loading any graph: ``ServiceState.writer`` is a
+:class:`~app.services.forward.Forwarder` that sends each write through the store's inbox
+to its stream's owner, and a writer process also runs a
+:class:`~app.services.owner.StreamOwner`, which claims streams by lease and applies them.
 """
 
 from __future__ import annotations
