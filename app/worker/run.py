@@ -1,12 +1,14 @@
 """``oscl worker``: takes feature jobs from RabbitMQ, answers each job's server.
 
-One worker takes one job at a time (prefetch 1) and acknowledges it only after its
-reply is confirmed by the broker (acks late): a worker killed mid-job, or before the
-acknowledgement, leaves the job to be delivered again, to it or another worker. The
-crop is coded in a child process (:mod:`app.worker.extract`) under the job time
-limit; a child that dies or runs past it is replaced and the job given back to the
-queue, which delivers it once more and then dead-letters it (:mod:`app.worker.protocol`):
-every worker also reads the dead letters and answers each with a 422 for its object.
+One worker takes one job (one or more crops) at a time (prefetch 1), answers each crop
+as soon as it is coded, and acknowledges the job only after every reply is confirmed by
+the broker (acks late): a worker killed mid-job, or before the acknowledgement, leaves
+the job to be delivered again, to it or another worker. The crops are coded in a child
+process (:mod:`app.worker.extract`) under the time limit, per crop; a child that dies or
+runs past it is replaced and the job given back to the queue, which delivers it once
+more and then dead-letters it (:mod:`app.worker.protocol`): every worker also reads the
+dead letters, queues a job of several crops again as one job per crop, and answers a
+job of one crop with a 422 for its object.
 
 A job names the server's dictionaries by their SHA-256; the worker serves it with a set
 of that content wherever it finds one (its own ``--dictionaries`` or default set, its
