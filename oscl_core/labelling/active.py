@@ -82,7 +82,12 @@ __all__ = ["FIRST", "ActiveLearner"]
 _CONFIDENCE_DIGITS = 2
 _XI = 1e-6  # keeps the vote weight of an identical vector finite (as ICB's ξ)
 FIRST = 1e6  # the value of a question while nothing is answered (finite: it goes to JSON)
-COARSE_MIN_WORK = 1 << 19  # see ActiveLearner.coarse_min_work
+# Rows × dims from which the pass over the covered objects goes through their 16-bit
+# copies. Measured on one core of the 2-core machine, quiet (benchmarks/README.md): at
+# d = 42,000 the copies cut the pass by 25 % at 200 rows (8.4 M values), 40 % at 1,000
+# and 43 % at 3,000, and gain nothing at 60 rows; at d = 2,000 the exact pass, mostly
+# in cache, was as fast or faster up to 5,000 rows (10 M).
+COARSE_MIN_WORK = 1 << 23
 
 
 class ActiveLearner(Estimator):
