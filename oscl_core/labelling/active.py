@@ -32,8 +32,10 @@ u whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a
 only if d(a, p) − D₁ < D_k), and every label that changes is returned.
 
 Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
-asked so far; an answer is one pass over the answered objects plus one over
-the objects it may reach.
+asked so far (over their 16-bit copies once that pass is long, ``_coarse.py``:
+the same decisions, half the bytes); an answer is one pass over the answered
+objects plus one over the objects it may reach, which in high dimensions is most
+of the stream (``benchmarks/README.md``: the open cost at the paper's scale).
 
 *Restarts.* The neighbour lists are what a restart would otherwise recompute, each
 from every answer (n · answers · d). The learner tells which lists a call moved
