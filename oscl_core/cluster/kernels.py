@@ -45,6 +45,7 @@ __all__ = [
     "Kernel",
     "coarse_l1",
     "make_kernel",
+    "quantise_row",
 ]
 
 FloatArray = NDArray[np.floating[Any]]
@@ -129,14 +130,14 @@ def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no co
         out[k] = _cos(x, X[rows[k]])
 
 
-# The 16-bit coarse pass (``coarse_l1``): float32 terms summed in float32 over blocks of
-# _BLOCK, the blocks in float64. Its rounding error is bounded in ``coarse_l1``'s
-# docstring; a block of fixed length lets LLVM vectorise the inner loop.
+# The coarse pass over 16- or 8-bit rows (``coarse_l1``): float32 terms summed in
+# float32 over blocks of _BLOCK, the blocks in float64. Its rounding error is bounded
+# in ``coarse_l1``'s docstring; a block of fixed length lets LLVM vectorise the inner loop.
 _BLOCK = 256
 
 
 @numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
-def _l1_q16(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
+def _l1_coarse(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
     n = x.shape[0]
     full = n - n % _BLOCK
     acc = 0.0
@@ -152,15 +153,15 @@ def _l1_q16(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
 
 
 @numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
-def _q16_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+def _coarse_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in range(out.shape[0]):
-        out[k] = _l1_q16(x, Q[k], scale[k])
+        out[k] = _l1_coarse(x, Q[k], scale[k])
 
 
 @numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
-def _q16_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+def _coarse_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
     for k in numba.prange(out.shape[0]):
-        out[k] = _l1_q16(x, Q[k], scale[k])
+        out[k] = _l1_coarse(x, Q[k], scale[k])
 
 
 # Relative bound of the coarse pass's rounding, against ‖x‖₁ + ‖r̂‖₁ (see coarse_l1).
@@ -168,12 +169,15 @@ COARSE_ROUNDING = 2e-5
 
 
 def coarse_l1(
-    x: NDArray[np.float32], Q: NDArray[np.int16], scale: NDArray[np.float32], n: int
+    x: NDArray[np.float32],
+    Q: NDArray[np.int16] | NDArray[np.int8],
+    scale: NDArray[np.float32],
+    n: int,
 ) -> NDArray[np.float64]:
-    """L1 distances of float32 ``x`` to the first ``n`` rows ``scale[k] · Q[k]`` (16-bit).
+    """L1 distances of float32 ``x`` to the first ``n`` rows ``scale[k] · Q[k]`` (int16
+    or int8: a half or a quarter of the memory traffic of a float32 pass).
 
-    Computed in float32 (half the memory traffic of a float32 pass, and twice
-    the SIMD width of float64) and therefore not exact: each term
+    Computed in float32 (twice the SIMD width of float64) and therefore not exact: each term
     ``|x_j − s·q_j|`` is off by at most 2⁻²⁴·(|x_j| + 2.01·|s·q_j|), and a block sum
     of 256 such terms, in whatever order, by at most 255·2⁻²⁴ of its terms' sum,
     which is ≤ ‖x‖₁ + ‖r̂‖₁. So the result is within ``COARSE_ROUNDING`` ·
@@ -182,13 +186,50 @@ def coarse_l1(
     """
     if x.dtype != np.float32 or x.ndim != 1 or Q.ndim != 2 or Q.shape[1] != x.shape[0]:
         raise DimensionMismatchError(
-            f"query of shape {x.shape} ({x.dtype}) does not match 16-bit rows of shape {Q.shape}"
+            f"query of shape {x.shape} ({x.dtype}) does not match coarse rows of shape {Q.shape}"
         )
+    if Q.dtype not in (np.int16, np.int8):
+        raise DimensionMismatchError(f"coarse rows of {Q.dtype}, expected int16 or int8")
     out = np.empty(n, dtype=np.float64)
     if n:
-        parallel = n > 1 and n * Q.shape[1] >= 2 * _PARALLEL_MIN_WORK  # (half the bytes)
-        (_q16_parallel if parallel else _q16_serial)(Q[:n], scale[:n], x, out)
+        # (the same threshold in bytes read as the float32 kernels')
+        parallel = n > 1 and n * Q.shape[1] * Q.itemsize >= 4 * _PARALLEL_MIN_WORK
+        (_coarse_parallel if parallel else _coarse_serial)(Q[:n], scale[:n], x, out)
     return out
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _quantise(row: Any, top: int, out: Any) -> tuple[float, float, float]:  # pragma: no cover
+    peak = 0.0
+    for j in range(row.shape[0]):
+        peak = max(peak, abs(np.float64(row[j])))
+    scale = np.float32(peak / top) if 0.0 < peak < np.inf else np.float32(1.0)
+    s = np.float64(scale)
+    inv = 1.0 / s  # (any integer q will do: the error below is of the q written)
+    err = 0.0
+    norm = 0.0
+    for j in range(row.shape[0]):
+        r = np.float64(row[j])
+        q = min(max(np.rint(r * inv), -top), top)
+        out[j] = q
+        approx = s * q  # exact in float64 (a 24-bit scale times a 16-bit integer)
+        err += abs(r - approx)
+        norm += abs(approx)
+    return np.float64(scale), err, norm
+
+
+def quantise_row(
+    row: FloatArray, out: NDArray[np.int16] | NDArray[np.int8]
+) -> tuple[np.float32, float, float]:
+    """Write ``row`` rounded to ``scale · out`` into ``out`` (int16 or int8, the scale
+    ``max|row| / max|q|`` in float32); returns the scale, ``‖row − scale · out‖₁`` and
+    ``‖scale · out‖₁``, both summed in float64 (in any order: a relative 1e-12 at most,
+    inside the slack of :class:`~oscl_core.labelling._coarse.CoarseRows`)."""
+    top = 32767 if out.dtype == np.int16 else 127
+    if out.dtype not in (np.int16, np.int8) or out.shape != row.shape or row.ndim != 1:
+        raise DimensionMismatchError(f"a row of shape {row.shape} into {out.dtype} {out.shape}")
+    scale, err, norm = _quantise(row, top, out)
+    return np.float32(scale), float(err), float(norm)
 
 
 _ARANGE_CACHE: list[IndexArray] = [np.arange(0, dtype=np.int64)]
@@ -411,7 +452,9 @@ def warm_up() -> None:
         out = np.empty(2)
         for fn in (_l1_serial, _l1_parallel, _sq_serial, _sq_parallel, _cos_serial, _cos_parallel):
             fn(X, rows, X[0], out)
-    Q = np.zeros((2, 4), dtype=np.int16)
     scale = np.ones(2, dtype=np.float32)
-    for q8 in (_q16_serial, _q16_parallel):
-        q8(Q, scale, np.zeros(4, dtype=np.float32), np.empty(2))
+    for qt in (np.int16, np.int8):
+        for dt in (np.float32, np.float64):
+            _quantise(np.zeros(4, dtype=dt), 127, np.zeros(4, dtype=qt))
+        for coarse in (_coarse_serial, _coarse_parallel):
+            coarse(np.zeros((2, 4), dtype=qt), scale, np.zeros(4, dtype=np.float32), np.empty(2))

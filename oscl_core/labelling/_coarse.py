@@ -1,4 +1,4 @@
-"""16-bit copies of a growing set of rows, with exact bounds on L1 distances to them.
+"""16- or 8-bit copies of a growing set of rows, with exact bounds on L1 distances to them.
 
 The default learner measures every new object against all the objects asked about
 so far (one L1 pass per insertion). In the dimensions of HMP features that pass is
@@ -8,13 +8,15 @@ the rows' own centers) was measured to rule out too few rows in these dimensions
 (``benchmarks/README.md``).
 
 :class:`CoarseRows` keeps each row ``r`` as ``r̂ = s·q`` (``q`` int16, one float32
-scale ``s = max|r| / 32767`` per row) together with ``e = ‖r − r̂‖₁``, computed once in
+scale ``s = max|r| / 32767`` per row; or int8 and ``max|r| / 127``) together with
+``e = ‖r − r̂‖₁``, computed once in
 float64. For any query ``x`` the triangle inequality gives
 
     ‖x − r̂‖₁ − e ≤ ‖x − r‖₁ ≤ ‖x − r̂‖₁ + e,
 
 and :func:`~oscl_core.cluster.kernels.coarse_l1` computes ‖x − r̂‖₁ reading two
-bytes per element instead of four, with its own rounding bounded. :meth:`CoarseRows.bounds` returns
+bytes per element (or one) instead of four, with its own rounding bounded.
+:meth:`CoarseRows.bounds` returns
 the interval; a caller measures exactly only the rows whose interval leaves a
 decision open (the learner: the rows that may be nearer than θ, and the candidates
 for its k nearest answers), so every decision equals the full exact pass's.
@@ -26,6 +28,11 @@ such vectors concentrate, a third of the rows stayed open (measured on the
 51-class synthetic stream of ``benchmarks/insertion.py``): the pass got only 20 %
 cheaper. With 16 bits it is ±0.003 % and 2 % of the rows stay open.
 
+The answer's pass is the other way round: it asks whether a new answer beats each
+object's k-th nearest answer, and on the same stream the median object is 25 %
+farther from a new answer than from its own k-th, so the 8-bit interval leaves ~5 %
+of the rows open; reading one byte per element is what pays there.
+
 No library does this: FAISS's scalar quantiser and scikit-learn's neighbours give
 approximate or exact *results*, not certified bounds that let the caller keep its
 own exact arithmetic.
@@ -36,11 +43,12 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from ..cluster.kernels import COARSE_ROUNDING, coarse_l1
+from ..cluster._store import RowStore
+from ..cluster.kernels import COARSE_ROUNDING, coarse_l1, quantise_row
 
 __all__ = ["CoarseRows"]
 
-_TOP = 32767  # the largest |q|: int16
+_BITS = (16, 8)
 
 # Added to the relative rounding slack: the float64 sums of e and of the exact L1
 # pass (≤ d · 2⁻⁵³ of their terms' sum) are far below it, but a bound must hold.
@@ -48,17 +56,23 @@ _SLACK = COARSE_ROUNDING + 1e-9
 
 
 class CoarseRows:
-    """Rows ``append``-ed one at a time, kept as 16-bit copies with their L1 error.
+    """Rows ``append``-ed one at a time, kept as 16- or 8-bit copies with their L1 error.
 
     Parameters
     ----------
     dim : the length of every row.
+    bits : 16 (int16 copies) or 8 (int8).
     """
 
-    def __init__(self, dim: int) -> None:
-        self.dim = int(dim)
+    def __init__(self, dim: int, bits: int = 16) -> None:
+        if bits not in _BITS:
+            raise ValueError(f"bits must be 16 or 8, got {bits}")
+        self.dim, self.bits = int(dim), bits
         self._n = 0
-        self._q = np.zeros((0, self.dim), dtype=np.int16)
+        # The copies grow without copying (a reserved mapping, as the features'): a
+        # copy of every row of a paper-scale stream is 1.8 GB at 8 bits.
+        self._q = RowStore(self.dim, np.dtype(np.int16 if bits == 16 else np.int8))
+        self._row = np.zeros(self.dim, dtype=self._q.dtype)  # a blank row to append
         self._scale = np.zeros(0, dtype=np.float32)
         self._err = np.zeros(0, dtype=np.float64)  # ‖r − r̂‖₁
         self._norm = np.zeros(0, dtype=np.float64)  # ‖r̂‖₁, for the rounding slack
@@ -68,27 +82,21 @@ class CoarseRows:
 
     @property
     def nbytes(self) -> int:
-        return int(self._q.nbytes + self._scale.nbytes + self._err.nbytes + self._norm.nbytes)
+        return int(self._q.nbytes + (4 + 8 + 8) * self._n)  # + scale, error, norm
 
     def append(self, row: NDArray[np.floating]) -> None:
-        """Keep a 16-bit copy of ``row`` (float32 or float64, length ``dim``)."""
-        r = np.asarray(row, dtype=np.float64)
+        """Keep a coarse copy of ``row`` (float32 or float64, length ``dim``)."""
+        r = np.asarray(row)
         if r.shape != (self.dim,):
             raise ValueError(f"a row of shape {r.shape}, expected ({self.dim},)")
-        if self._n == self._q.shape[0]:
+        if r.dtype not in (np.float32, np.float64):
+            r = r.astype(np.float64)
+        if self._n == self._scale.shape[0]:
             self._grow(max(64, 2 * self._n))
-        top = float(np.abs(r).max()) if r.size else 0.0
-        scale = np.float32(top / _TOP) if top > 0 and np.isfinite(top) else np.float32(1.0)
-        q = np.clip(np.rint(r / np.float64(scale)), -_TOP, _TOP).astype(np.int16)
-        approx = np.float64(scale) * q  # exact in float64 (24-bit × 16-bit mantissas)
         i = self._n
-        self._q[i], self._scale[i] = q, scale
-        self._err[i] = float(np.abs(r - approx).sum())
-        self._norm[i] = float(np.abs(approx).sum())
+        self._q.append(self._row)  # the next row, written in place below
+        self._scale[i], self._err[i], self._norm[i] = quantise_row(r, self._q.row(i))
         self._n += 1
-
-    def clear(self) -> None:
-        self._n = 0
 
     def bounds(self, x: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(lower, upper)`` with ``lower[i] ≤ ‖x − row_i‖₁ ≤ upper[i]`` for every row.
@@ -99,15 +107,12 @@ class CoarseRows:
         x64 = np.asarray(x, dtype=np.float64)
         xv = np.ascontiguousarray(x64, dtype=np.float32)
         x32 = xv.astype(np.float64)
-        approx = coarse_l1(xv, self._q, self._scale, self._n)
+        approx = coarse_l1(xv, self._q.view(), self._scale, self._n)
         slack = _SLACK * (float(np.abs(x32).sum()) + self._norm[: self._n])
         width = self._err[: self._n] + slack + float(np.abs(x64 - x32).sum())
         return approx - width, approx + width
 
     def _grow(self, size: int) -> None:
-        q = np.zeros((size, self.dim), dtype=np.int16)
-        q[: self._n] = self._q[: self._n]
-        self._q = q
         for name in ("_scale", "_err", "_norm"):
             old = getattr(self, name)
             new = np.zeros(size, dtype=old.dtype)

@@ -26,16 +26,19 @@ then starved the search for a new kind of object (a whole class missed).
 object (L1); the label's ``confidence`` is that label's share of the votes of
 the ``k`` nearest answers, weighted by 1/(ξ + d)² (1 when they all agree, lower
 as nearby answers disagree); the source is ``predicted``. When an answer
-arrives, exactly the objects whose k nearest answers it enters are updated
-(found with the triangle inequality, without a pass over the stream: an object
-u whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a
-only if d(a, p) − D₁ < D_k), and every label that changes is returned.
+arrives, exactly the objects whose k nearest answers it enters are updated, and
+every label that changes is returned.
 
 Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
 asked so far (over their 16-bit copies once that pass is long, ``_coarse.py``:
-the same decisions, half the bytes); an answer is one pass over the answered
-objects plus one over the objects it may reach, which in high dimensions is most
-of the stream (``benchmarks/README.md``: the open cost at the paper's scale).
+the same decisions, half the bytes). An answer has to find the objects it
+enters. In few dimensions the triangle inequality rules most out (an object u
+whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a only
+if d(a, p) − D₁ < D_k) and the rest are measured exactly. In the dimensions of
+HMP features it rules out a tenth, so once the stream is long the answer reads
+8-bit copies of every object instead (a quarter of the bytes, and a quarter of
+the raw features' memory), whose certified lower bounds leave ~1–2 % of the
+objects to measure exactly: the same lists, labels and changes.
 
 *Restarts.* The neighbour lists are what a restart would otherwise recompute, each
 from every answer (n · answers · d). The learner tells which lists a call moved
@@ -75,6 +78,7 @@ from ..cluster.exemplar import ExemplarClusterer
 from ..cluster.kernels import InverseCityBlock
 from ..exceptions import StateError
 from ._coarse import CoarseRows
+from ._neighbours import NeighbourLists, top_k
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
 
 __all__ = ["FIRST", "ActiveLearner"]
@@ -132,9 +136,10 @@ class ActiveLearner(Estimator):
         self.budget, self.k = float(budget), int(k)
         self.uncertainty, self.rate = float(uncertainty), float(rate)
         self.clusterer = clusterer
-        # Rows × dims of the pass over the covered objects from which it goes through
-        # their 16-bit copies (``_coarse.py``). The results are the same either way: a
-        # speed setting only (measured: benchmarks/README.md); a huge value turns it off.
+        # Rows × dims of a pass from which it goes through coarse copies (``_coarse.py``):
+        # an insertion's over the covered objects (16-bit), an answer's over all (8-bit).
+        # The results are the same either way: a speed setting only (measured:
+        # benchmarks/README.md); a huge value turns both off.
         self.coarse_min_work = COARSE_MIN_WORK
         self._metric = InverseCityBlock(xi=0.0, backend=getattr(clusterer, "backend", "numba"))
         self._human: dict[int, str] = {}
@@ -147,12 +152,11 @@ class ActiveLearner(Estimator):
         # 16-bit copies of the _covered rows, in the same order (see _coarse.py); built
         # when the pass over them is long enough to pay for it (coarse_min_work).
         self._coarse: CoarseRows | None = None
+        # 8-bit copies of every row, for the answer's pass (built when it is long enough).
+        self._every: CoarseRows | None = None
         self._log_theta = math.nan  # novelty threshold (log L1); set by the first distance
         self._log_margin = math.log(0.8)  # uncertainty threshold on log(D₁ / D₂)
-        # Per vertex, its k nearest answered vertices (−1: none) and their L1 distances,
-        # ascending by (distance, vertex).
-        self._nn = np.full((0, self.k), -1, dtype=np.int64)
-        self._nd = np.full((0, self.k), np.inf, dtype=np.float64)
+        self._lists = NeighbourLists(self.k)  # per vertex, its k nearest answers
 
     # ----------------------------------------------------------- parameters
     # get_params / set_params / clone: Estimator. A new budget steers from the current
@@ -197,7 +201,7 @@ class ActiveLearner(Estimator):
         if answered.size == 0:
             return PENDING
         d = self._metric.l1(xv, self.clusterer.features(), answered)
-        return self._vote(*_top_k(answered, d, self.k))
+        return self._vote(*top_k(answered, d, self.k))
 
     def value(self, vertex: int) -> float:
         """What an answer about ``vertex`` is worth, for the order of the queue: its
@@ -214,7 +218,7 @@ class ActiveLearner(Estimator):
         v = self.clusterer.check_vertex(vertex)
         if v in self._human:
             return 0.0
-        d1, theta = float(self._nd[v, 0]), self.threshold
+        d1, theta = float(self._lists.dist[v, 0]), self.threshold
         if not (math.isfinite(d1) and theta > 0):  # (NaN θ: too early to have a scale)
             return FIRST
         return min(d1 / theta, FIRST)
@@ -225,6 +229,8 @@ class ActiveLearner(Estimator):
         event = self.clusterer.insert(x)  # validates before it mutates
         v = event.vertex
         self._grow(v + 1)
+        if self._every is not None:
+            self._every.append(self.clusterer.features()[v])
         ask = True  # nothing asked yet: everything is novel
         covered = self._covered_array()
         if covered.size:
@@ -236,7 +242,7 @@ class ActiveLearner(Estimator):
                 codes = self._code[covered]
                 labelled = codes >= 0
                 if labelled.any():
-                    self._nn[v], self._nd[v] = _top_k(covered[labelled], d[labelled], self.k)
+                    self._lists.put(v, *top_k(covered[labelled], d[labelled], self.k))
                 ask = self._steer(float(d.min()), d[labelled], codes[labelled])
         if ask:
             self._queried[v] = True
@@ -251,14 +257,17 @@ class ActiveLearner(Estimator):
         if self._human.get(v) == value:
             return ()
         if v in self._human:  # a relabel: the neighbour lists stay, their votes change
-            touched = np.flatnonzero((self._nn == v).any(axis=1))
+            touched = self._lists.holding(np.array([v]), len(self.clusterer))
             old = {u: self._label(u) for u in [v, *touched.tolist()]}
             self._set_human(v, value)
             return self._diff(old)
-        entering, dist = self._entering(v, self._reach(v))
+        if self._every_ready():
+            entering, dist = self._entering_coarse(v)
+        else:
+            entering, dist = self._entering(v, self._reach(v))
         old = {u: self._label(u) for u in [v, *entering.tolist()]}
         self._set_human(v, value)
-        self._admit(v, entering, dist)
+        self._lists.admit(v, entering, dist)
         return self._diff(old)
 
     def forget(self, vertex: int) -> tuple[LabelChange, ...]:
@@ -266,7 +275,7 @@ class ActiveLearner(Estimator):
         v = self.clusterer.check_vertex(vertex)
         if v not in self._human:
             return ()
-        touched = np.flatnonzero((self._nn == v).any(axis=1))
+        touched = self._lists.holding(np.array([v]), len(self.clusterer))
         old = {u: self._label(u) for u in [v, *touched.tolist()]}
         self._set_human(v, None)
         if not self._queried[v]:  # a correction withdrawn: v covers nothing any more
@@ -286,8 +295,7 @@ class ActiveLearner(Estimator):
         moved = np.array(sorted(v for v, lab in self._human.items() if lab in new), dtype=np.int64)
         if moved.size == 0:
             return ()
-        n = len(self.clusterer)
-        touched = np.flatnonzero(np.isin(self._nn[:n], moved).any(axis=1))
+        touched = self._lists.holding(moved, len(self.clusterer))
         old = {u: self._label(u) for u in {*moved.tolist(), *touched.tolist()}}
         for v in moved.tolist():
             self._set_human(v, new[self._human[v]])
@@ -376,7 +384,7 @@ class ActiveLearner(Estimator):
         d = self._metric.l1(X[v], X, covered[open_rows])
         if labelled.size:
             answered = self._code[covered[open_rows]] >= 0
-            self._nn[v], self._nd[v] = _top_k(covered[open_rows][answered], d[answered], self.k)
+            self._lists.put(v, *top_k(covered[open_rows][answered], d[answered], self.k))
         nearest = settled if settled is not None else float(d.min())
         return self._steer(nearest, np.empty(0), np.empty(0, dtype=np.int64))
 
@@ -413,7 +421,7 @@ class ActiveLearner(Estimator):
         value = self._human.get(v)
         if value is not None:
             return Label(value, "human", 1.0)
-        return self._vote(self._nn[v], self._nd[v])
+        return self._vote(self._lists.idx[v], self._lists.dist[v])
 
     def _vote(self, idx: NDArray[np.int64], dist: NDArray[np.float64]) -> Label:
         """The nearest answer's label; confidence: its share of the k nearest answers'
@@ -433,16 +441,15 @@ class ActiveLearner(Estimator):
 
     # ---------------------------------------------------------- neighbours
     def _grow(self, n: int) -> None:
-        if self._nn.shape[0] >= n:
+        self._lists.grow(n)
+        m = self._code.shape[0]
+        if m >= n:
             return
-        size = max(n, 2 * self._nn.shape[0], 64)
-        m = self._nn.shape[0]
-        nn = np.full((size, self.k), -1, dtype=np.int64)
-        nd = np.full((size, self.k), np.inf, dtype=np.float64)
+        size = max(n, 2 * m, 64)
         code = np.full(size, -1, dtype=np.int64)
         queried = np.zeros(size, dtype=np.bool_)
-        nn[:m], nd[:m], code[:m], queried[:m] = self._nn, self._nd, self._code, self._queried
-        self._nn, self._nd, self._code, self._queried = nn, nd, code, queried
+        code[:m], queried[:m] = self._code, self._queried
+        self._code, self._queried = code, queried
 
     def _reach(self, a: int) -> NDArray[np.int64]:
         """Vertices whose k nearest answers a new answer ``a`` may enter (a superset).
@@ -451,7 +458,7 @@ class ActiveLearner(Estimator):
         (triangle inequality), so ``a`` can enter only if d(a, p) − D₁ < D_k.
         """
         n = len(self.clusterer)
-        nn, nd = self._nn[:n], self._nd[:n]
+        nn, nd = self._lists.idx[:n], self._lists.dist[:n]
         reach = nd[:, -1] == np.inf  # fewer than k answers: always reachable
         others = np.array([u for u in self._human if u != a], dtype=np.int64)
         if others.size:
@@ -471,35 +478,46 @@ class ActiveLearner(Estimator):
             return reach, np.empty(0)
         X = self.clusterer.features()
         d = self._metric.l1(X[a], X, reach)
-        last_i, last_d = self._nn[reach, -1], self._nd[reach, -1]
+        last_i, last_d = self._lists.idx[reach, -1], self._lists.dist[reach, -1]
         beats = (last_i < 0) | (d < last_d) | ((d == last_d) & (a < last_i))
         return reach[beats], d[beats]
 
-    def _admit(self, a: int, rows: NDArray[np.int64], dist: NDArray[np.float64]) -> None:
-        """Enter the new answer ``a`` at distances ``dist`` into the lists of ``rows``."""
-        self._note_moved(rows.tolist())
-        for u, du in zip(rows.tolist(), dist.tolist(), strict=True):
-            row_i, row_d = self._nn[u], self._nd[u]
-            # Insert at the place of (du, a) in the (distance, vertex) order.
-            pos = 0
-            while pos < self.k and row_i[pos] >= 0 and (row_d[pos], row_i[pos]) < (du, a):
-                pos += 1
-            row_i[pos + 1 :] = row_i[pos:-1].copy()
-            row_d[pos + 1 :] = row_d[pos:-1].copy()
-            row_i[pos], row_d[pos] = a, du
+    def _every_ready(self) -> bool:
+        """Whether the answer's pass goes through 8-bit copies of every row (building
+        them on first use: one pass over the stream, after a restart too)."""
+        X = self.clusterer.features()
+        n, dim = X.shape
+        if n * dim < self.coarse_min_work or dim < 64:
+            return False
+        if self._every is None:
+            self._every = CoarseRows(dim, bits=8)
+            for u in range(n):
+                self._every.append(X[u])
+        return True
+
+    def _entering_coarse(self, a: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """:meth:`_entering` of every vertex, exactly, from one pass over the 8-bit copies:
+        ``a`` can enter a list only where the lower bound of its distance is at most the
+        list's k-th (inf while it holds fewer), and only those rows are measured.
+
+        It reads a quarter of the bytes of the exact pass, without :meth:`_reach`'s pass
+        over the answers (which in high dimensions rules out only a tenth of the stream).
+        """
+        assert self._every is not None
+        X = self.clusterer.features()
+        n = X.shape[0]
+        lower, _ = self._every.bounds(X[a])
+        return self._entering(a, np.flatnonzero(lower <= self._lists.dist[:n, -1]).astype(np.int64))
 
     def _rebuild(self, rows: Iterable[int]) -> None:
         """Recompute the neighbour lists of ``rows`` from every answer (after an undo)."""
         rows = list(rows)
-        self._note_moved(rows)
+        self._lists.note_moved(rows)
         X = self.clusterer.features()
         answered = np.array(sorted(self._human), dtype=np.int64)
         for u in rows:
-            if answered.size == 0:
-                self._nn[u], self._nd[u] = -1, np.inf
-                continue
-            d = self._metric.l1(X[u], X, answered)
-            self._nn[u], self._nd[u] = _top_k(answered, d, self.k)
+            d = self._metric.l1(X[u], X, answered) if answered.size else np.empty(0)
+            self._lists.put(u, *top_k(answered, d, self.k))
 
     def _diff(self, old: Mapping[int, Label]) -> tuple[LabelChange, ...]:
         out = []
@@ -510,11 +528,6 @@ class ActiveLearner(Estimator):
         return tuple(out)
 
     # -------------------------------------------------------- stored lists
-    # Rows whose lists moved since :meth:`take_moved` last read them (None: none yet),
-    # and how many vertices it has accounted for: rows from there on are new.
-    _moved: set[int] | None = None
-    _seen: int = 0
-
     def take_moved(self) -> NDArray[np.int64]:
         """The vertices whose neighbour lists changed since the last call, ascending,
         and forget them: the rows a store that keeps the lists writes with the change
@@ -525,11 +538,7 @@ class ActiveLearner(Estimator):
         only votes changed). Tracked as they happen, not found by comparing: a diff of
         every list would be an O(n · k) pass per call.
         """
-        n = len(self.clusterer)
-        moved = self._moved if self._moved is not None else set()
-        moved.update(range(self._seen, n))
-        self._moved, self._seen = None, n
-        return np.array(sorted(moved), dtype=np.int64)
+        return self._lists.take_moved(len(self.clusterer))
 
     def neighbour_lists(
         self, vertices: Iterable[int]
@@ -538,47 +547,7 @@ class ActiveLearner(Estimator):
         vertex), −1 where fewer than k are answered) and their L1 distances (float64,
         inf for −1); two copies of shape (len(vertices), k)."""
         rows = np.fromiter((self.clusterer.check_vertex(v) for v in vertices), dtype=np.int64)
-        return self._nn[rows], self._nd[rows]
-
-    def _note_moved(self, rows: Iterable[int]) -> None:
-        if self._moved is None:
-            self._moved = set()
-        self._moved.update(rows)
-
-    def _adopt(
-        self, neighbours: tuple[NDArray[Any], NDArray[Any], NDArray[Any]], n: int
-    ) -> NDArray[np.int64]:
-        """Take the given lists of the rows marked known; return the rows to recompute.
-
-        A row is taken only if it can be the current list: min(k, answers) answered
-        vertices, then (−1, inf) padding, ascending by (distance, vertex) with finite
-        non-negative distances. That is O(n · k); checking the distances themselves
-        would be the O(n · answers · d) work the lists are kept to avoid, so a list
-        that passes is trusted (the store writes it with the answers it follows).
-        """
-        idx = np.asarray(neighbours[0], dtype=np.int64)
-        dist = np.asarray(neighbours[1], dtype=np.float64)
-        known = np.asarray(neighbours[2], dtype=np.bool_)
-        k = self.k
-        if idx.shape != (n, k) or dist.shape != (n, k) or known.shape != (n,):
-            raise StateError(
-                f"neighbour lists of shape {idx.shape}, {dist.shape}, {known.shape} "
-                f"for {n} vertices and k = {k}"
-            )
-        filled = idx >= 0
-        m = min(k, len(self._human))
-        ok = known & (filled == (np.arange(k) < m)).all(axis=1)
-        safe = np.where(filled & (idx < n), idx, 0)
-        answered = self._code[:n] >= 0
-        ok &= (~filled | ((idx < n) & answered[safe])).all(axis=1)
-        good_d = np.where(filled, np.isfinite(dist) & (dist >= 0), dist == np.inf)
-        ok &= good_d.all(axis=1)
-        d0, d1, i0, i1 = dist[:, :-1], dist[:, 1:], idx[:, :-1], idx[:, 1:]
-        ascending = ~filled[:, 1:] | (d0 < d1) | ((d0 == d1) & (i0 < i1))
-        ok &= ascending.all(axis=1)
-        self._nn[:n][ok] = idx[ok]
-        self._nd[:n][ok] = dist[ok]
-        return np.flatnonzero(~ok).astype(np.int64)
+        return self._lists.idx[rows], self._lists.dist[rows]
 
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, NDArray[Any]]:
@@ -592,8 +561,8 @@ class ActiveLearner(Estimator):
         state["learner.queried"] = self.queried()
         state["learner.controller"] = np.array(self.controller_state())
         n = len(self.clusterer)
-        state["learner.neighbour_vertex"] = self._nn[:n].copy()
-        state["learner.neighbour_distance"] = self._nd[:n].copy()
+        state["learner.neighbour_vertex"] = self._lists.idx[:n].copy()
+        state["learner.neighbour_distance"] = self._lists.dist[:n].copy()
         return state
 
     def controller_state(self) -> str:
@@ -623,7 +592,7 @@ class ActiveLearner(Estimator):
             nn = np.asarray(state["learner.neighbour_vertex"], dtype=np.int64)
             neighbours = (nn, state["learner.neighbour_distance"], np.ones(len(nn), np.bool_))
         lr = cls.restore(clusterer, human, queried, controller, neighbours=neighbours, **params)
-        lr._moved = None  # (nothing here keeps lists: what was recomputed is not due)
+        lr._lists.settle(len(clusterer))  # (nothing here keeps lists: none is due)
         return lr
 
     @classmethod
@@ -643,7 +612,8 @@ class ActiveLearner(Estimator):
         :meth:`neighbour_lists` gives them, shapes (n, k), (n, k), (n,).
 
         Only the rows not ``known`` (and any that cannot be current, see
-        :meth:`_adopt`) are recomputed, each from every answer: a restart costs
+        :meth:`NeighbourLists.adopt <oscl_core.labelling._neighbours.NeighbourLists.adopt>`)
+        are recomputed, each from every answer: a restart costs
         O(n · k) reads instead of O(n · answers · d). Those rows are then due
         (:meth:`take_moved`), so that a store missing them — one written before it kept
         lists — has them from its next change on. ``neighbours`` None: the caller keeps
@@ -667,19 +637,8 @@ class ActiveLearner(Estimator):
             lr._log_margin = float(c["log_margin"])
         if neighbours is None:
             lr._rebuild(range(n))
-            lr._moved = None
+            lr._lists.settle(n)
         else:
-            lr._rebuild(lr._adopt(neighbours, n).tolist())
-        lr._seen = n
+            lr._rebuild(lr._lists.adopt(neighbours, n, lr._code[:n] >= 0).tolist())
+            lr._lists.settle(n, keep_noted=True)  # the recomputed rows are due
         return lr
-
-
-def _top_k(
-    rows: NDArray[np.int64], d: NDArray[np.float64], k: int
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """The k nearest of ``rows`` by (distance, vertex), padded with (−1, inf)."""
-    order = np.lexsort((rows, d))[:k]
-    idx = np.full(k, -1, dtype=np.int64)
-    dist = np.full(k, np.inf, dtype=np.float64)
-    idx[: order.size], dist[: order.size] = rows[order], d[order]
-    return idx, dist

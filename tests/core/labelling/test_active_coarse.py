@@ -1,4 +1,5 @@
-"""The default learner's 16-bit pass: certified bounds, decisions equal to the exact pass's."""
+"""The default learner's coarse passes (16-bit over the asked objects at an insertion,
+8-bit over every object at an answer): certified bounds, results equal to the exact pass's."""
 
 from __future__ import annotations
 
@@ -13,15 +14,18 @@ from oscl_core.labelling._coarse import CoarseRows
 OFF = 1 << 62  # coarse_min_work that no pass reaches
 
 
+@pytest.mark.parametrize(("bits", "width"), [(16, 1e-3), (8, 0.03)])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_the_bounds_hold_the_exact_distance_and_are_tight(dtype: type) -> None:
+def test_the_bounds_hold_the_exact_distance_and_are_tight(
+    dtype: type, bits: int, width: float
+) -> None:
     rng = np.random.default_rng(1)
     d = 700  # not a multiple of the kernel's block: the tail is summed too
     rows: np.ndarray = rng.normal(size=(50, d)).astype(dtype)
     rows[3] = 0.0  # an all-zero row
     rows[4, :] = 1e-3
     rows[4, 7] = 40.0  # one large entry: a coarse scale, a wide but valid interval
-    coarse = CoarseRows(d)
+    coarse = CoarseRows(d, bits=bits)
     for r in rows:
         coarse.append(r)
     exact = InverseCityBlock(xi=0.0)
@@ -31,13 +35,15 @@ def test_the_bounds_hold_the_exact_distance_and_are_tight(dtype: type) -> None:
         assert np.all(lower <= true)
         assert np.all(true <= upper)
         typical = np.delete(np.arange(50), [3, 4])
-        assert np.median((upper - lower)[typical] / true[typical].clip(1.0)) < 1e-3
+        assert np.median((upper - lower)[typical] / true[typical].clip(1.0)) < width
 
 
 def test_rows_of_the_wrong_length_are_refused() -> None:
     coarse = CoarseRows(4)
     with pytest.raises(ValueError, match="expected"):
         coarse.append(np.zeros(5))
+    with pytest.raises(ValueError, match="16 or 8"):
+        CoarseRows(4, bits=4)
 
 
 def _run(coarse_min_work: int, seed: int, n: int = 900, d: int = 256) -> ActiveLearner:
@@ -63,15 +69,18 @@ def _run(coarse_min_work: int, seed: int, n: int = 900, d: int = 256) -> ActiveL
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_coarse_pass_gives_exactly_the_exact_passs_learner(seed: int) -> None:
     exact, coarse = _run(OFF, seed), _run(0, seed)
-    assert coarse._coarse is not None  # the coarse pass was taken
+    assert coarse._coarse is not None  # the coarse passes were taken
+    assert coarse._every is not None
+    assert len(coarse._every) == len(coarse)
     assert exact._coarse is None
+    assert exact._every is None
     assert exact.n_queries > 50
     np.testing.assert_array_equal(coarse.queried(), exact.queried())
     assert coarse.controller_state() == exact.controller_state()
     assert coarse.labels() == exact.labels()
     n = len(exact)
-    np.testing.assert_array_equal(coarse._nn[:n], exact._nn[:n])
-    np.testing.assert_array_equal(coarse._nd[:n], exact._nd[:n])
+    np.testing.assert_array_equal(coarse._lists.idx[:n], exact._lists.idx[:n])
+    np.testing.assert_array_equal(coarse._lists.dist[:n], exact._lists.dist[:n])
 
 
 def test_the_coarse_copies_follow_an_undo() -> None:
@@ -97,6 +106,33 @@ def test_near_ties_among_the_answers_are_measured_exactly() -> None:
             lr.insert(r)
             lr.answer(i, f"c{i % 4}")
         v = lr.insert(np.zeros(d, dtype=np.float32)).vertex
-        results.append((lr._nn[v].tolist(), lr._nd[v].tolist(), lr.label(v)))
+        results.append((lr._lists.idx[v].tolist(), lr._lists.dist[v].tolist(), lr.label(v)))
     assert results[0] == results[1]
     assert results[0][0] == np.argsort(order)[:3].tolist()
+
+
+def test_an_answer_near_the_lists_kth_distance_is_measured_exactly() -> None:
+    # Ten copies of one object, then 40 answers at L1 distances 1, 1 + 1e-6, … from it:
+    # each new answer is within the 8-bit error of the copies' k-th nearest answer, and
+    # whether it enters their lists (ties broken by vertex) must be decided exactly.
+    rng = np.random.default_rng(4)
+    d = 512
+    p = (1e-3 * rng.normal(size=d)).astype(np.float32)
+    u = rng.normal(size=(40, d))
+    u /= np.abs(u).sum(axis=1, keepdims=True)
+    order = rng.permutation(40)
+    answers = (p + u * (1.0 + 1e-6 * order)[:, None]).astype(np.float32)
+    results = []
+    for work in (OFF, 0):
+        lr = ActiveLearner(ExemplarClusterer(omega=5), budget=0.2, k=3)
+        lr.coarse_min_work = work
+        for _ in range(10):
+            lr.insert(p)
+        for a in answers:
+            v = lr.insert(a).vertex
+            lr.answer(v, f"c{v % 3}")
+        results.append((lr._lists.idx[:10].tolist(), lr._lists.dist[:10].tolist(), lr.labels()))
+    assert results[0] == results[1]
+    assert lr._every is not None
+    nearest = 10 + np.argsort(order, kind="stable")[:3]
+    assert results[0][0][0] == nearest.tolist()  # the three nearest answers, exactly
