@@ -4,6 +4,30 @@
 # password is read from your shell's $PW and piped in (-T: no terminal):
 #   printf '%s\n' "$PW" | docker compose exec -T app oscl users add alice --role admin --password-stdin
 #   docker compose exec app oscl keys add robot-1
+# What the `api` and `writer` services of the roles profile share (below). Every
+# replica needs the same database URL and nothing else in common: sessions, bearer tokens,
+# CSRF and API keys are stored as digests in PostgreSQL, not signed with a per-process
+# secret, so a sign-in on one api replica is good on the other.
+x-oscl-role: &oscl-role
+  build: .
+  command: ["oscl", "serve", "--host", "0.0.0.0", "--port", "8000"]
+  depends_on:
+    db:
+      condition: service_healthy
+  environment: &oscl-role-env
+    OSCL_DATABASE_URL: postgresql+psycopg://oscl:${OSCL_DB_PASSWORD:?set OSCL_DB_PASSWORD}@db:5432/oscl
+    OSCL_LOG_FORMAT: json
+  healthcheck:
+    test: ["CMD", "python", "-c", "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
+    interval: 5s
+    timeout: 5s
+    retries: 3
+    # The first start migrates the store and loads the kernels: tens of seconds.
+    start_period: 120s
+  # SIGTERM: a writer finishes the batch in hand and lets its leases go, so the other
+  # writer takes its streams at once (app/services/owner.py waits up to 30 s for that).
+  stop_grace_period: 40s
+  restart: unless-stopped
 services:
   db:
     image: postgres:16
@@ -67,6 +91,73 @@ services:
     restart: unless-stopped
     deploy:
       replicas: 2
+  # The roles profile (README "Roles (PostgreSQL)"): the service split into stateless
+  # `api` replicas behind the `lb` and `writer` processes that own the streams, all on
+  # the same PostgreSQL, in place of the one `app` process:
+  #   OSCL_DB_PASSWORD=... docker compose --profile roles up --build -d lb
+  # Name `lb` (it brings `api`, `writer` and `db` along): a bare `--profile roles up`
+  # would start `app` too, a `--role all` process, which never runs beside writers (the
+  # store's advisory lock turns one of them away). Stop `app` first if it is running.
+  # Its own profile rather than `scaled`, since `scaled` adds the worker pool to `app`;
+  # the two combine: add `--profile scaled`, OSCL_BROKER_PASSWORD and OSCL_BROKER_URL
+  # as above and name `worker` beside `lb`, and the api replicas send features to it.
+  # More replicas: `--scale api=3 --scale writer=3`.
+  lb:
+    image: nginx:1.28  # `resolve` in deploy/nginx.conf needs 1.27.3 or later
+    profiles: ["roles"]
+    depends_on:
+      api:
+        condition: service_healthy
+    volumes:
+      - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
+    networks: [front]
+    # The same host port as `app`, which is not running in this profile.
+    ports:
+      - "127.0.0.1:8000:8000"
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:8000/healthz"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+    restart: unless-stopped
+  api:
+    <<: *oscl-role
+    profiles: ["roles"]
+    depends_on:
+      db:
+        condition: service_healthy
+      writer:
+        condition: service_started
+    environment:
+      <<: *oscl-role-env
+      OSCL_ROLE: api
+      # Only the lb reaches the api replicas (no published port), over `front`; the
+      # client address and scheme it forwards are believed from that network only.
+      OSCL_TRUSTED_PROXIES: ${OSCL_FRONT_SUBNET:-172.30.80.0/24}
+      OSCL_FORWARD_TIMEOUT_S: ${OSCL_FORWARD_TIMEOUT_S:-10}
+      OSCL_BROKER_URL: ${OSCL_BROKER_URL:-}
+    networks: [default, front]
+    deploy:
+      replicas: 2
+  writer:
+    <<: *oscl-role
+    profiles: ["roles"]
+    environment:
+      <<: *oscl-role-env
+      OSCL_ROLE: writer
+      OSCL_STREAM_LEASE_S: ${OSCL_STREAM_LEASE_S:-5}
+      OSCL_HEARTBEAT_S: ${OSCL_HEARTBEAT_S:-1}
+    # No published port: a writer's HTTP is its /healthz, for the healthcheck.
+    deploy:
+      replicas: 2
+networks:
+  # The lb and the api replicas only (the writers and the database stay on `default`).
+  # A fixed subnet so that OSCL_TRUSTED_PROXIES can name it; pick another with
+  # OSCL_FRONT_SUBNET if this one is taken on your host.
+  front:
+    ipam:
+      config:
+        - subnet: ${OSCL_FRONT_SUBNET:-172.30.80.0/24}
 volumes:
   pgdata:
   appdata:
