@@ -95,6 +95,9 @@ class Object(Base):
     # δ = 1/s to its center as the clusterer stored it (NULL for a center).
     stored_delta: Mapped[float | None] = mapped_column(Float(precision=53))
     queried: Mapped[bool] = mapped_column(Boolean, default=False)
+    # The default learner: the object asked about that was nearest when this one came,
+    # whose question this one adds weight to (NULL: asked itself, the first, or exemplar).
+    represented_by: Mapped[int | None] = mapped_column(Id)
     label: Mapped[str | None] = mapped_column(String(200))
     label_source: Mapped[str] = mapped_column(String(16))  # human|propagated|predicted|pending
     # How sure the learner is of ``label`` (0–1); NULL where it was written without one.

@@ -137,6 +137,7 @@ class GraphRows:
     queried: NDArray[np.bool_]
     X: RowStore  # adopted by ``from_state`` without a copy
     human: dict[int, str]  # object id → label
+    represented_by: NDArray[np.int64]  # object id of the asked object it stands with, −1
 
 
 def _bulk_update(conn: Connection, table: Table, rows: Mapping[int, Mapping[str, Any]]) -> None:
@@ -393,6 +394,7 @@ class Repository:
                     o.c.queried,
                     o.c.label_source,
                     o.c.label,
+                    o.c.represented_by,
                 )
                 .where(o.c.stream_id == stream_id)
                 .order_by(o.c.vertex)
@@ -415,6 +417,7 @@ class Repository:
             queried=np.array([bool(r[3]) for r in rows], dtype=np.bool_),
             X=X,
             human={int(r[0]): str(r[5]) for r in rows if r[4] == "human"},
+            represented_by=np.array([-1 if r[6] is None else r[6] for r in rows], dtype=np.int64),
         )
 
     def load_neighbours(

@@ -82,6 +82,7 @@ def stage(ws: WriteSet, changes: Iterable[ch.Change], alloc: Callable[[str], int
                         "center_id": c.center_id,
                         "stored_delta": c.stored_delta,
                         "queried": c.queried,
+                        "represented_by": c.represented_by,
                         "label": c.label.value,
                         "label_source": c.label.source,
                         "label_confidence": c.label.confidence,

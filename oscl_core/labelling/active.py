@@ -146,6 +146,11 @@ class ActiveLearner(Estimator):
         self._codes: dict[str, int] = {}  # label → small integer, for vectorised votes
         self._code = np.full(0, -1, dtype=np.int64)  # per vertex: its human label's code, −1
         self._queried = np.zeros(0, dtype=np.bool_)  # per vertex: asked about at insertion
+        # Per vertex, the covered vertex nearest to it when it was inserted (−1: it was
+        # asked about itself, or came before anything was); and per covered vertex how
+        # many it so stands for: the weight of its question in the queue (value()).
+        self._rep = np.full(0, -1, dtype=np.int64)
+        self._mass = np.zeros(0, dtype=np.int64)
         self._covered: list[int] = []  # asked about or labelled: what novelty is measured to
         self._covered_set: set[int] = set()
         self._covered_a: NDArray[np.int64] | None = None  # array cache of _covered
@@ -204,24 +209,36 @@ class ActiveLearner(Estimator):
         return self._vote(*top_k(answered, d, self.k))
 
     def value(self, vertex: int) -> float:
-        """What an answer about ``vertex`` is worth, for the order of the queue: its
-        distance to the nearest answer in units of the novelty threshold θ (farthest
-        first), 0 once it is answered, and :data:`FIRST` while nothing is answered yet.
+        """What an answer about ``vertex`` is worth, for the order of the queue:
+        √(1 + m) times its distance to the nearest answer in units of the novelty
+        threshold θ (:data:`FIRST` in place of the distance while nothing is answered),
+        and 0 once it is answered. ``m`` is how many later objects had ``vertex`` as
+        their nearest asked object when they came (:meth:`represented_by`): how much of
+        the stream its answer stands for.
 
-        A supervisor who falls behind then covers the stream as widely as possible
-        first. Weighting by the mass of the vertex's cluster, or by the doubt of its
-        label, measured worse when the queue is answered long after the stream (after
-        10 % of the queue: 0.51 instead of 0.81 on the synthetic stream of
-        ``benchmarks/label_efficiency.py``, 0.66 instead of 0.86 on a shuffled KITTI):
-        the big clusters are mostly of one big kind.
+        A supervisor who falls behind then covers the stream widely and its dense parts
+        first. Measured with nobody answering during the stream and the queue answered
+        afterwards (``benchmarks/label_efficiency.py``, anytime, accuracy after 10 % of
+        the queue): the distance alone gave 0.855, 0.839, 0.864, 0.927, 0.834, 0.883 on
+        KITTI in file order and 5 shuffles, √(1 + m) times it 0.869, 0.860, 0.874,
+        0.928, 0.892, 0.860; on the synthetic stream 0.813, 0.771, 0.797 against 0.847,
+        0.847, 0.846. Weighting by m itself, or by the size of the vertex's cluster,
+        measured worse (the big clusters are mostly of one big kind).
         """
         v = self.clusterer.check_vertex(vertex)
         if v in self._human:
             return 0.0
+        weight = math.sqrt(1.0 + float(self._mass[v]))
         d1, theta = float(self._lists.dist[v, 0]), self.threshold
         if not (math.isfinite(d1) and theta > 0):  # (NaN θ: too early to have a scale)
-            return FIRST
-        return min(d1 / theta, FIRST)
+            return FIRST * weight
+        return min(d1 / theta, FIRST) * weight
+
+    def represented_by(self, vertex: int) -> int:
+        """The asked-about (or labelled) vertex nearest to ``vertex`` when it was
+        inserted, whose question it adds weight to (:meth:`value`); −1 if ``vertex``
+        was asked about itself, or came first."""
+        return int(self._rep[self.clusterer.check_vertex(vertex)])
 
     # --------------------------------------------------------------- mutate
     def insert(self, x: Any) -> Insertion:
@@ -243,10 +260,14 @@ class ActiveLearner(Estimator):
                 labelled = codes >= 0
                 if labelled.any():
                     self._lists.put(v, *top_k(covered[labelled], d[labelled], self.k))
+                self._rep[v] = _nearest(covered, d)
                 ask = self._steer(float(d.min()), d[labelled], codes[labelled])
         if ask:
+            self._rep[v] = -1  # it stands for itself
             self._queried[v] = True
             self._cover(v)
+        elif self._rep[v] >= 0:
+            self._mass[self._rep[v]] += 1
         event = dataclasses.replace(event, queries=(v,) if ask else ())
         return Insertion(event, self._label(v), ())
 
@@ -354,8 +375,9 @@ class ActiveLearner(Estimator):
         """The insertion's measurements, exactly as the full L1 pass would give them,
         from the 16-bit bounds and an exact pass over the rows they leave open.
 
-        Open rows: for novelty (is the nearest covered row farther than θ?), the rows
-        whose lower bound is below θ, unless one upper bound already settles it; for
+        Open rows: for the nearest covered row, those whose lower bound is at most the
+        smallest upper bound; for novelty (is the nearest covered row farther than θ?),
+        the rows whose lower bound is below θ, unless one upper bound settles it; for
         the k nearest answers, the answered rows whose lower bound is below the k-th
         smallest upper bound (every other row is provably farther than k of those).
         Decided thresholds keep a relative margin of 1e-9 so that the log-scale
@@ -366,7 +388,9 @@ class ActiveLearner(Estimator):
         lower, upper = self._coarse.bounds(X[v])
         theta = math.exp(self._log_theta)
         near, far = theta * (1.0 - 1e-9), theta * (1.0 + 1e-9)
-        need = np.zeros(covered.size, dtype=np.bool_)
+        # The nearest covered row (what v stands with in the queue) is among those whose
+        # lower bound is at most the smallest upper bound.
+        need = lower <= float(upper.min())
         settled: float | None = None  # a stand-in distance that gives the same decision
         if float(upper.min()) < near:
             settled = float(upper.min())  # some row is surely nearer than θ: not novel
@@ -385,6 +409,7 @@ class ActiveLearner(Estimator):
         if labelled.size:
             answered = self._code[covered[open_rows]] >= 0
             self._lists.put(v, *top_k(covered[open_rows][answered], d[answered], self.k))
+        self._rep[v] = _nearest(covered[open_rows], d)
         nearest = settled if settled is not None else float(d.min())
         return self._steer(nearest, np.empty(0), np.empty(0, dtype=np.int64))
 
@@ -448,8 +473,10 @@ class ActiveLearner(Estimator):
         size = max(n, 2 * m, 64)
         code = np.full(size, -1, dtype=np.int64)
         queried = np.zeros(size, dtype=np.bool_)
-        code[:m], queried[:m] = self._code, self._queried
-        self._code, self._queried = code, queried
+        rep = np.full(size, -1, dtype=np.int64)
+        mass = np.zeros(size, dtype=np.int64)
+        code[:m], queried[:m], rep[:m], mass[:m] = self._code, self._queried, self._rep, self._mass
+        self._code, self._queried, self._rep, self._mass = code, queried, rep, mass
 
     def _reach(self, a: int) -> NDArray[np.int64]:
         """Vertices whose k nearest answers a new answer ``a`` may enter (a superset).
@@ -563,6 +590,7 @@ class ActiveLearner(Estimator):
         n = len(self.clusterer)
         state["learner.neighbour_vertex"] = self._lists.idx[:n].copy()
         state["learner.neighbour_distance"] = self._lists.dist[:n].copy()
+        state["learner.represented_by"] = self._rep[:n].copy()
         return state
 
     def controller_state(self) -> str:
@@ -591,7 +619,16 @@ class ActiveLearner(Estimator):
         if "learner.neighbour_vertex" in state and "learner.neighbour_distance" in state:
             nn = np.asarray(state["learner.neighbour_vertex"], dtype=np.int64)
             neighbours = (nn, state["learner.neighbour_distance"], np.ones(len(nn), np.bool_))
-        lr = cls.restore(clusterer, human, queried, controller, neighbours=neighbours, **params)
+        rep = state.get("learner.represented_by")
+        lr = cls.restore(
+            clusterer,
+            human,
+            queried,
+            controller,
+            neighbours=neighbours,
+            represented_by=None if rep is None else np.asarray(rep, dtype=np.int64),
+            **params,
+        )
         lr._lists.settle(len(clusterer))  # (nothing here keeps lists: none is due)
         return lr
 
@@ -604,6 +641,7 @@ class ActiveLearner(Estimator):
         controller: str | None,
         *,
         neighbours: tuple[NDArray[Any], NDArray[Any], NDArray[Any]] | None = None,
+        represented_by: NDArray[np.int64] | None = None,
         **params: Any,
     ) -> ActiveLearner:
         """A learner over a restored clusterer from what a store keeps: the human labels,
@@ -617,7 +655,9 @@ class ActiveLearner(Estimator):
         O(n · k) reads instead of O(n · answers · d). Those rows are then due
         (:meth:`take_moved`), so that a store missing them — one written before it kept
         lists — has them from its next change on. ``neighbours`` None: the caller keeps
-        no lists; every list is recomputed and none is due.
+        no lists; every list is recomputed and none is due. ``represented_by`` as
+        :meth:`represented_by` gives it per vertex (None: unknown, every question
+        weighs as if it stood for itself alone).
         """
         lr = cls(clusterer, **params)
         n = len(clusterer)
@@ -627,6 +667,12 @@ class ActiveLearner(Estimator):
             raise StateError("a human label refers to a vertex out of range")
         lr._grow(n)
         lr._queried[:n] = queried
+        if represented_by is not None:
+            rep = np.asarray(represented_by, dtype=np.int64)
+            if rep.shape != (n,) or (rep >= n).any() or (rep < -1).any():
+                raise StateError(f"represented_by of shape {rep.shape} for {n} vertices")
+            lr._rep[:n] = rep
+            lr._mass[:n] = np.bincount(rep[rep >= 0], minlength=n)
         for v in np.flatnonzero(queried).tolist():
             lr._cover(v)
         for v in sorted(human):
@@ -642,3 +688,8 @@ class ActiveLearner(Estimator):
             lr._rebuild(lr._lists.adopt(neighbours, n, lr._code[:n] >= 0).tolist())
             lr._lists.settle(n, keep_noted=True)  # the recomputed rows are due
         return lr
+
+
+def _nearest(rows: NDArray[np.int64], d: NDArray[np.float64]) -> int:
+    """The row at the smallest distance, the smallest vertex among equals."""
+    return int(rows[d == d.min()].min())

@@ -138,6 +138,8 @@ class ObjectInserted:
     vector: NDArray[np.floating[Any]]
     dtype: str
     media: Sequence[tuple[str, str, bytes]] = field(default=())  # (name, content type, bytes)
+    # The default learner's: the object id of the asked object it stands with (None: none).
+    represented_by: int | None = None
 
 
 @dataclass(frozen=True)

@@ -68,6 +68,11 @@ class StoredGraph(Protocol):
     @property
     def human(self) -> Mapping[int, str]: ...  # object id → human label
 
+    @property
+    def represented_by(self) -> NDArray[np.int64]: ...  # object id of the asked one it
+
+    # stands with (the default learner's queue weight), −1: none or not known
+
 
 @dataclass(frozen=True)
 class StoredQuery:
@@ -130,6 +135,7 @@ def restore_learner(
     human: Mapping[int, str],
     controller: str | None = None,
     neighbours: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.bool_]] | None = None,
+    represented_by: NDArray[np.int64] | None = None,
 ) -> Learner | ActiveLearner:
     """A learner from per-vertex arrays: ``center[v]`` is the center vertex of ``v``,
     ``stored[v]`` its stored δ, ``queried[v]`` whether it was asked about, ``human``
@@ -137,7 +143,8 @@ def restore_learner(
     them, ``controller`` the default learner's thresholds (None: start afresh),
     ``neighbours`` its stored lists ``(vertices, distances, known rows)`` (None: the
     caller keeps none, every list is recomputed; see
-    :meth:`~oscl_core.labelling.active.ActiveLearner.restore`).
+    :meth:`~oscl_core.labelling.active.ActiveLearner.restore`), ``represented_by`` the
+    vertex each one stands with in the queue (−1: none).
 
     Raises :class:`~oscl_core.exceptions.StateError` if the arrays disagree.
     """
@@ -154,7 +161,13 @@ def restore_learner(
     if active is not None:
         clusterer = ExemplarClusterer.from_state(state)
         return ActiveLearner.restore(
-            clusterer, human, queried, controller, neighbours=neighbours, **active
+            clusterer,
+            human,
+            queried,
+            controller,
+            neighbours=neighbours,
+            represented_by=represented_by,
+            **active,
         )
     verts = sorted(human)
     return Learner.from_state(
@@ -195,6 +208,8 @@ def restore_session(
         raise StateError(f"a center is not an object of stream {name!r}: {exc}") from None
     human = {vertex[oid]: label for oid, label in graph.human.items()}
     lists = None if neighbours is None else neighbours.as_vertices(graph.ids)
+    # (an id the stream does not hold, which no writer stores, counts as unknown)
+    rep = np.array([vertex.get(int(o), -1) for o in graph.represented_by.tolist()], np.int64)
     learner = restore_learner(
         params,
         X=graph.X,
@@ -204,6 +219,7 @@ def restore_session(
         human=human,
         controller=controller,
         neighbours=lists,
+        represented_by=rep,
     )
     st = StreamSession(stream_id, name, learner, ids, labels, archived)
     st.ids = [int(oid) for oid in oids]

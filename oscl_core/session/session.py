@@ -105,6 +105,7 @@ class StreamSession(Leasing, Views):
                 x,
                 x.dtype.name,
                 media,
+                self._represented_by(v),
             )
         )
         self._graph_changes(out, ev, now)
@@ -211,6 +212,12 @@ class StreamSession(Leasing, Views):
         )
         self._event(out, "query.created", self.public_query(q), now)
         return q
+
+    def _represented_by(self, v: int) -> int | None:
+        """The object id of the asked object ``v`` stands with in the default learner's
+        queue (its weight, :meth:`~oscl_core.labelling.active.ActiveLearner.value`)."""
+        u = -1 if self.active is None else self.active.represented_by(v)
+        return None if u < 0 else self.ids[u]
 
     # ----------------------------------------------------- neighbour lists
     def _lists_moved(self, out: list[Change]) -> None:

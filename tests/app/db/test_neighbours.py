@@ -95,6 +95,17 @@ def _memory(w: Writer) -> dict[int, tuple[list[int], list[str]]]:
     }
 
 
+def _queue(w: Writer) -> list[tuple[int, int, float]]:
+    """Each object's asked object in the queue (object ids) and its question's value."""
+    st = _session(w)
+    assert st.active is not None
+    lr = st.active
+    return [
+        (st.ids[v], -1 if lr.represented_by(v) < 0 else st.ids[lr.represented_by(v)], lr.value(v))
+        for v in range(len(st.ids))
+    ]
+
+
 def _stored(repo: Repository) -> dict[int, tuple[list[int], list[str]]]:
     with repo.engine.connect() as conn:
         rows = conn.execute(
@@ -144,6 +155,8 @@ def test_every_list_is_stored_bit_for_bit_and_a_reload_recomputes_none(
     back, _ = open_writer(tmp_path / "a.db", start=False)
     assert _snap(back) == _snap(w)
     assert _memory(back) == _memory(w)
+    assert _queue(back) == _queue(w)  # the queue's weights come back from the objects
+    assert any(rep >= 0 for _, rep, _ in _queue(w))
     st = _session(back)
     assert st.active is not None
     assert st.active.take_moved().size == 0  # every list was read, none recomputed
@@ -198,6 +211,7 @@ def test_on_postgresql_the_lists_are_upserted_and_read_back(tmp_path: Path) -> N
         w.stop()
         back, _ = open_(url, start=False)
         assert _memory(back) == _memory(w)
+        assert _queue(back) == _queue(w)
         st = _session(back)
         assert st.active is not None
         assert st.active.take_moved().size == 0

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from collections import Counter
+
 import numpy as np
 import pytest
 
@@ -159,20 +162,40 @@ def test_the_controller_survives_a_restart() -> None:
         assert (a.queries, a.label) == (b.queries, b.label)
 
 
-def test_value_is_the_distance_to_the_nearest_answer_farthest_first() -> None:
+def test_value_is_the_distance_to_the_nearest_answer_times_what_it_stands_for() -> None:
     lr = _learner(budget=0.5, k=3)
     for x in _line(0.0, 0.01, 0.02, 0.03, 9.0, 9.01):
         lr.insert(x)
-    assert [lr.value(v) for v in range(6)] == [FIRST] * 6  # nothing answered yet
+    stands = Counter(lr.represented_by(v) for v in range(6))
+    weight = [math.sqrt(1 + stands[v]) for v in range(6)]
+    assert weight != [1.0] * 6  # some question stands for later objects
+    assert [lr.value(v) for v in range(6)] == [FIRST * w for w in weight]  # none answered
     lr.answer(0, "near")
     theta = lr.threshold
     for v in range(1, 6):
         x = float(lr.clusterer.features()[v, 0])
-        assert lr.value(v) == pytest.approx(min(x / theta, FIRST))
-    assert lr.value(5) > lr.value(4) > lr.value(1)
+        assert lr.value(v) == pytest.approx(min(x / theta, FIRST) * weight[v])
     assert lr.value(0) == 0.0  # answered
     lr.answer(4, "far")
-    assert lr.value(5) == pytest.approx(0.01 / theta)
+    assert lr.value(5) == pytest.approx(0.01 / theta * weight[5])
+
+
+def test_each_object_stands_with_the_nearest_object_asked_before_it() -> None:
+    X, _ = make_stream(400, 8, n_classes=4, seed=5)
+    lr = _learner(budget=0.2, k=3)
+    covered: list[int] = []
+    for v, x in enumerate(X):
+        asked = lr.insert(x).ask
+        if asked or not covered:
+            assert lr.represented_by(v) == -1
+        else:
+            d = np.abs(X[covered] - x).sum(axis=1)
+            nearest = min(u for u, du in zip(covered, d, strict=True) if du == d.min())
+            assert lr.represented_by(v) == nearest
+        if asked:
+            covered.append(v)
+    back = ActiveLearner.from_state(lr.get_state())
+    assert [back.value(v) for v in range(400)] == [lr.value(v) for v in range(400)]
 
 
 @pytest.mark.parametrize(

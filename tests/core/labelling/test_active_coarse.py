@@ -81,6 +81,9 @@ def test_the_coarse_pass_gives_exactly_the_exact_passs_learner(seed: int) -> Non
     n = len(exact)
     np.testing.assert_array_equal(coarse._lists.idx[:n], exact._lists.idx[:n])
     np.testing.assert_array_equal(coarse._lists.dist[:n], exact._lists.dist[:n])
+    stands = [(coarse.represented_by(v), exact.represented_by(v)) for v in range(n)]
+    assert all(a == b for a, b in stands)
+    assert [coarse.value(v) for v in range(n)] == [exact.value(v) for v in range(n)]
 
 
 def test_the_coarse_copies_follow_an_undo() -> None:

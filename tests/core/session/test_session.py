@@ -231,6 +231,15 @@ def _stored(st: StreamSession) -> tuple[Any, list[StoredQuery], dict[int, str]]:
             "queried": st.learner.queried(),
             "X": np.array(cl.features()),
             "human": {st.ids[v]: lab for v, lab in st.learner.human_labels().items()},
+            "represented_by": np.array(
+                [
+                    -1 if (u := st.active.represented_by(v)) < 0 else st.ids[u]
+                    for v in range(len(cl))
+                ]
+                if st.active is not None
+                else [-1] * len(cl),
+                dtype=np.int64,
+            ),
         },
     )()
     queries = []
