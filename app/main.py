@@ -21,7 +21,7 @@ import threading
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
@@ -50,6 +50,11 @@ from .web import STATIC, pages, signin
 from .web.headers import SecurityHeaders
 from .web.pictures import Pictures
 from .web.timeline import Timelines
+
+if TYPE_CHECKING:
+    from sqlalchemy.engine import Engine
+
+    from .services.forward import Forwarder
 
 __all__ = ["create_app"]
 
@@ -124,42 +129,21 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         if checkpointer is not None:
             checkpointer.start()
         repo = Repository(engine, epoch=owner.claim(engine))
-        accounts = Accounts(engine)
-        auth_service = AuthService(accounts, settings)
-        if settings.dev:
-            log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
-            auth_service.ensure_dev()
         hub = Hub(asyncio.get_running_loop(), settings.ws_queue)
         writer = Writer(repo, settings, publish=hub.publish_threadsafe)
         writer.load()
         writer.start()
-        # Off the start-up path: the first robot body would otherwise wait for it.
-        threading.Thread(target=warm_up, name="oscl-warm-up", daemon=True).start()
         log.info(
             "graph loaded",
             extra={"streams": len(writer.stream_names()), "load_s": round(writer.loaded_s, 3)},
         )
-        features: FeatureService | RemoteFeatureService = (
-            RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
-        )
-        app.state.oscl = ServiceState(
-            settings=settings,
-            repo=repo,
-            reads=Reads.of(engine),
-            accounts=accounts,
-            auth=auth_service,
-            writer=writer,
-            features=features,
-            hub=hub,
-            pictures=Pictures(),
-            timelines=Timelines(),
-            checkpointer=checkpointer,
-        )
+        state = _state(settings, engine, repo, writer, hub, checkpointer)
+        app.state.oscl = state
         try:
             yield
         finally:
             writer.stop()
-            features.close()
+            state.features.close()
             if checkpointer is not None:
                 checkpointer.stop()
             engine.dispose()
@@ -178,11 +162,6 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         with migration_lock(settings.url):
             migrate(engine)
         repo = LeasedRepository(engine)
-        accounts = Accounts(engine)
-        auth_service = AuthService(accounts, settings)
-        if settings.dev:
-            log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
-            auth_service.ensure_dev()
         hub = Hub(asyncio.get_running_loop(), settings.ws_queue)
         # The hub of every process of a fleet is fed from the store's event log, in id
         # order, whoever committed the events (app.services.relay); a writer's own events
@@ -196,23 +175,9 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             stream_owner.start()
         forwarder = Forwarder(engine, settings, owner=stream_owner)
         forwarder.start()
-        threading.Thread(target=warm_up, name="oscl-warm-up", daemon=True).start()
         log.info("serving", extra={"role": settings.role})
-        features: FeatureService | RemoteFeatureService = (
-            RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
-        )
-        app.state.oscl = ServiceState(
-            settings=settings,
-            repo=repo,
-            reads=Reads.of(engine),
-            accounts=accounts,
-            auth=auth_service,
-            writer=forwarder,
-            features=features,
-            hub=hub,
-            pictures=Pictures(),
-            timelines=Timelines(),
-        )
+        state = _state(settings, engine, repo, forwarder, hub)
+        app.state.oscl = state
         try:
             yield
         finally:
@@ -220,7 +185,7 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
             if stream_owner is not None:
                 stream_owner.stop()
             relay.stop()
-            features.close()
+            state.features.close()
             engine.dispose()
 
     app = FastAPI(
@@ -251,6 +216,41 @@ def create_app(settings: Settings | None = None, ownership: Ownership | None = N
         # own handling off, which would trust 127.0.0.1 by default).
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.proxies)
     return app
+
+
+def _state(
+    settings: Settings,
+    engine: Engine,
+    repo: Repository,
+    writer: Writer | Forwarder,
+    hub: Hub,
+    checkpointer: Checkpointer | None = None,
+) -> ServiceState:
+    """What every role serves from: accounts (the dev account in --dev), features (local
+    or the worker pool), reads; and the kernels compiled off the start-up path, where
+    the first robot body would otherwise wait for them."""
+    accounts = Accounts(engine)
+    auth_service = AuthService(accounts, settings)
+    if settings.dev:
+        log.warning("development mode: account dev/dev and robot key oscl-dev-key exist")
+        auth_service.ensure_dev()
+    threading.Thread(target=warm_up, name="oscl-warm-up", daemon=True).start()
+    features: FeatureService | RemoteFeatureService = (
+        RemoteFeatureService(settings) if settings.broker_url else FeatureService(settings)
+    )
+    return ServiceState(
+        settings=settings,
+        repo=repo,
+        reads=Reads.of(engine),
+        accounts=accounts,
+        auth=auth_service,
+        writer=writer,
+        features=features,
+        hub=hub,
+        pictures=Pictures(),
+        timelines=Timelines(),
+        checkpointer=checkpointer,
+    )
 
 
 def _idle_in_transaction_timeout(engine: Any, seconds: float) -> None:
