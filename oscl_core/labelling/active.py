@@ -219,10 +219,10 @@ class ActiveLearner(Estimator):
         A supervisor who falls behind then covers the stream widely and its dense parts
         first. Measured with nobody answering during the stream and the queue answered
         afterwards (``benchmarks/label_efficiency.py``, anytime, accuracy after 10 % of
-        the queue): the distance alone gave 0.855, 0.839, 0.864, 0.927, 0.834, 0.883 on
-        KITTI in file order and 5 shuffles, √(1 + m) times it 0.869, 0.860, 0.874,
-        0.928, 0.892, 0.860; on the synthetic stream 0.813, 0.771, 0.797 against 0.847,
-        0.847, 0.846. Weighting by m itself, or by the size of the vertex's cluster,
+        the queue): the distance alone gave 0.865, 0.802, 0.804, 0.818, 0.787, 0.820 on
+        KITTI in file order and 5 shuffles, √(1 + m) times it 0.844, 0.848, 0.858,
+        0.860, 0.927, 0.883; 0.792 and 0.761 against 0.852 and 0.956 on the synthetic
+        and conformance streams. Weighting by m itself, or by the size of the vertex's cluster,
         measured worse (the big clusters are mostly of one big kind).
         """
         v = self.clusterer.check_vertex(vertex)
