@@ -14,54 +14,26 @@ at the same time: no query is handed to both or answered twice.
 from __future__ import annotations
 
 import threading
-import time
 from typing import TYPE_CHECKING, Any
 
-import httpx
 import pytest
 
+from tests.integration._fleet import sql, start_all
 from tests.support.api import OBJECTS, clustered
 
 if TYPE_CHECKING:
-    from .conftest import Backend, Live, LiveServer
+    from .conftest import Backend, Live
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["postgres"], indirect=True)]
 
 STREAMS = ["s0", "s1"]
 PER_STREAM = 40
 WAIT_S = 120.0
-START_S = 300.0  # processes importing at once on a shared 2-core machine
-
-
-def _start_all(*servers: LiveServer) -> None:
-    """Start the processes at once, then wait until each answers ``/healthz``."""
-    for s in servers:
-        s.start(wait=False)
-    deadline = time.monotonic() + START_S
-    for s in servers:
-        while True:
-            assert s.proc is not None
-            assert s.proc.poll() is None, f"{s.data_dir.name} exited:\n{s.log_text()}"
-            try:
-                if httpx.get(f"{s.url}/healthz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, f"{s.data_dir.name} never healthy:\n{s.log_text()}"
-            time.sleep(0.2)
-
-
-def _sql(backend: Backend, query: str) -> list[tuple[Any, ...]]:
-    import psycopg
-
-    url = backend.env["OSCL_DATABASE_URL"].replace("postgresql+psycopg://", "postgresql://")
-    with psycopg.connect(url) as conn:
-        return list(conn.execute(query).fetchall())
 
 
 def _stored_events(backend: Backend) -> list[tuple[int, str | None, str]]:
     """(id, stream, type) of every logged event, in id order."""
-    rows = _sql(
+    rows = sql(
         backend,
         "SELECT e.id, s.name, e.type FROM events e LEFT JOIN streams s ON s.id = e.stream_id "
         "ORDER BY e.id",
@@ -80,7 +52,7 @@ def test_clients_on_every_process_see_every_event_gap_free(backend: Backend, liv
     key = w1.add_key("robots")
     w1.add_user("ann")
     w1.add_user("bob")
-    _start_all(w1, w2, api)
+    start_all(w1, w2, api)
 
     with (
         api.events(key, after=0) as on_api,
@@ -151,15 +123,15 @@ def test_clients_on_every_process_see_every_event_gap_free(backend: Backend, liv
         t.join(WAIT_S * 2)
     assert problems == []
     assert set(answered["ann"]) & set(answered["bob"]) == set()
-    done = _sql(backend, "SELECT id FROM queries WHERE status = 'answered' ORDER BY id")
+    done = sql(backend, "SELECT id FROM queries WHERE status = 'answered' ORDER BY id")
     assert sorted(answered["ann"] + answered["bob"]) == [int(r[0]) for r in done]
-    rows = _sql(
+    rows = sql(
         backend,
         "SELECT query_id, count(*) FROM answers WHERE action = 'answer' GROUP BY query_id "
         "HAVING count(*) > 1",
     )
     assert rows == []
-    pending = _sql(backend, "SELECT count(*) FROM queries WHERE status = 'pending'")
+    pending = sql(backend, "SELECT count(*) FROM queries WHERE status = 'pending'")
     assert pending == [(0,)]
     # The log replays whole from the api process, the supervisors' events included.
     replay, newest = api.replay(key, after=0)

@@ -17,11 +17,12 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import httpx
 import pytest
 
+from tests.integration._fleet import sql, start_all
 from tests.support.api import OBJECTS, clustered
 
 if TYPE_CHECKING:
@@ -32,7 +33,6 @@ pytestmark = [pytest.mark.slow, pytest.mark.parametrize("backend", ["postgres"],
 STREAMS = [f"s{i}" for i in range(6)]
 LEASE_S = "2"
 HEARTBEAT_S = "0.5"
-START_S = 300.0  # four processes importing at once on a shared 2-core machine
 
 
 def _writer(live: Live, name: str) -> LiveServer:
@@ -43,43 +43,16 @@ def _api(live: Live, name: str, timeout_s: str = "20") -> LiveServer:
     return live.server(name, role="api", forward_timeout_s=timeout_s)
 
 
-def _start_all(*servers: LiveServer) -> None:
-    """Start the processes at once (they migrate one by one), then wait for each: on a
-    loaded machine one start takes tens of seconds."""
-    for s in servers:
-        s.start(wait=False)
-    deadline = time.monotonic() + START_S
-    for s in servers:
-        while True:
-            assert s.proc is not None
-            assert s.proc.poll() is None, f"{s.data_dir.name} exited:\n{s.log_text()}"
-            try:
-                if httpx.get(f"{s.url}/healthz", timeout=2.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, f"{s.data_dir.name} never healthy:\n{s.log_text()}"
-            time.sleep(0.2)
-
-
-def _sql(backend: Backend, query: str) -> list[tuple[Any, ...]]:
-    import psycopg
-
-    url = backend.env["OSCL_DATABASE_URL"].replace("postgresql+psycopg://", "postgresql://")
-    with psycopg.connect(url) as conn:
-        return list(conn.execute(query).fetchall())
-
-
 def _stored(backend: Backend) -> dict[str, list[int]]:
     """source_ref → the ids of the stored objects that carry it."""
     out: dict[str, list[int]] = {}
-    for ref, oid in _sql(backend, "SELECT source_ref, id FROM objects ORDER BY id"):
+    for ref, oid in sql(backend, "SELECT source_ref, id FROM objects ORDER BY id"):
         out.setdefault(ref, []).append(int(oid))
     return out
 
 
 def _owners(backend: Backend) -> dict[str, tuple[str, int]]:
-    rows = _sql(
+    rows = sql(
         backend,
         "SELECT stream, owner, epoch FROM stream_leases WHERE expires > clock_timestamp()",
     )
@@ -182,7 +155,7 @@ def _check_exactly_once(backend: Backend, robots: Robots) -> None:
         assert retry_after is not None, ref
         assert int(retry_after) >= 1, ref
     # Each stream's graph is one sequence of vertices (two owners would repeat some).
-    rows = _sql(
+    rows = sql(
         backend,
         "SELECT stream_id, count(*), count(DISTINCT vertex), max(vertex) FROM objects "
         "GROUP BY stream_id",
@@ -217,7 +190,7 @@ def roles(live: Live) -> tuple[list[LiveServer], list[LiveServer], str]:
     a2 = _api(live, "a2")
     key = w1.add_key("robots")
     w1.add_user("sup")
-    _start_all(w1, w2, a1, a2)
+    start_all(w1, w2, a1, a2)
     return [w1, w2], [a1, a2], key
 
 
@@ -247,11 +220,11 @@ def test_two_api_and_two_writers_store_every_acknowledged_object_once(
     answered = _answer_all(apis[0].supervisor("sup"), apis[1].supervisor("sup"))
     assert len(answered) >= len(STREAMS)  # at least one cluster per stream
     assert len({q for q, _ in answered}) == len(answered)
-    rows = _sql(backend, "SELECT query_id, count(*) FROM answers GROUP BY query_id")
+    rows = sql(backend, "SELECT query_id, count(*) FROM answers GROUP BY query_id")
     assert {int(q): int(n) for q, n in rows} == {q: 1 for q, _ in answered}
-    [(pending,)] = _sql(backend, "SELECT count(*) FROM queries WHERE status = 'pending'")
+    [(pending,)] = sql(backend, "SELECT count(*) FROM queries WHERE status = 'pending'")
     assert pending == 0
-    [(unlabelled,)] = _sql(backend, "SELECT count(*) FROM objects WHERE label IS NULL")
+    [(unlabelled,)] = sql(backend, "SELECT count(*) FROM objects WHERE label IS NULL")
     assert unlabelled == 0
     # A request that spans streams is refused whole behind an api process.
     r = (
@@ -278,7 +251,7 @@ def test_a_writer_killed_mid_burst_loses_nothing_acknowledged_and_its_streams_mo
     # One api with a short bound: writes during the takeover may get 503 + Retry-After.
     a1, a2 = _api(live, "a1", timeout_s="1.5"), _api(live, "a2")
     key = w1.add_key("robots")
-    _start_all(w1, w2, a1, a2)
+    start_all(w1, w2, a1, a2)
     robots = Robots([a1, a2], key, STREAMS)
     robots.start(4)
     robots.wait_for(80)
@@ -321,13 +294,13 @@ def test_a_writer_stopped_past_its_lease_cannot_commit_after_it_resumes(
 ) -> None:
     w1, w2, a1 = _writer(live, "w1"), _writer(live, "w2"), _api(live, "a1")
     key = w1.add_key("robots")
-    _start_all(w1, a1)
+    start_all(w1, a1)
     robots = Robots([a1], key, ["s0"])
     robots.start(1)
     robots.wait_for(20)
     assert w1.proc is not None
     assert _pid_of(_owners(backend)["s0"][0]) == w1.proc.pid
-    _start_all(w2)
+    start_all(w2)
     os.kill(w1.proc.pid, signal.SIGSTOP)  # mid-burst: it may hold a batch in hand
     try:
         time.sleep(float(LEASE_S) + 2.0)
