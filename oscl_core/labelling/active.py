@@ -78,6 +78,7 @@ from ..cluster.exemplar import ExemplarClusterer
 from ..cluster.kernels import InverseCityBlock
 from ..exceptions import StateError
 from ._coarse import CoarseRows
+from ._controller import BudgetController
 from ._neighbours import NeighbourLists, top_k
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
 
@@ -159,8 +160,7 @@ class ActiveLearner(Estimator):
         self._coarse: CoarseRows | None = None
         # 8-bit copies of every row, for the answer's pass (built when it is long enough).
         self._every: CoarseRows | None = None
-        self._log_theta = math.nan  # novelty threshold (log L1); set by the first distance
-        self._log_margin = math.log(0.8)  # uncertainty threshold on log(D₁ / D₂)
+        self._control = BudgetController()  # θ and the uncertainty margin
         self._lists = NeighbourLists(self.k)  # per vertex, its k nearest answers
 
     # ----------------------------------------------------------- parameters
@@ -197,7 +197,7 @@ class ActiveLearner(Estimator):
     @property
     def threshold(self) -> float:
         """The novelty threshold θ (an L1 distance; NaN before the second object)."""
-        return math.exp(self._log_theta) if math.isfinite(self._log_theta) else math.nan
+        return self._control.threshold
 
     def predict(self, x: Any) -> Label:
         """The label a vector would get now, without inserting it."""
@@ -327,38 +327,26 @@ class ActiveLearner(Estimator):
         return ()
 
     # ------------------------------------------------------------- querying
-    def _steer(self, novelty: float, d: NDArray[np.float64], codes: NDArray[np.int64]) -> bool:
-        """Decide whether to ask; move each threshold toward its share of the budget.
-
-        Robbins–Monro on log θ: E[Δ] = step · (P(score > θ) − target) is zero exactly
-        when the ask rate equals the target, and the log scale makes it unit-free.
-        The step starts at 1/√t (θ's first value, the first distance seen, is only a
-        guess of the scale) and settles at ``rate``, which keeps tracking a stream
-        whose kinds of objects change.
-        """
-        log_n = math.log(max(novelty, 1e-300))
-        if not math.isfinite(self._log_theta):
-            self._log_theta = log_n  # the scale of the first distance seen
-        novel = log_n > self._log_theta
-        target = self.budget * (1.0 - self.uncertainty)
-        step = max(self.rate, 1.0 / math.sqrt(len(self.clusterer)))
-        self._log_theta += step * (float(novel) - target)
-        if self.uncertainty == 0.0 or d.size == 0:
-            return novel
-        nearest = int(np.argmin(d))
-        rival = d[codes != codes[nearest]]
-        if rival.size == 0:
-            return novel  # one label known: no boundary yet
-        d2 = float(rival.min())
-        margin = float(d[nearest]) / d2 if d2 > 0 else 1.0  # 1: halfway between two labels
-        unsure = math.log(max(margin, 1e-300)) > self._log_margin
-        step = float(unsure) - self.budget * self.uncertainty
-        self._log_margin = min(0.0, self._log_margin + self.rate * step)
-        return novel or unsure
+    def _steer(
+        self,
+        novelty: float,
+        d: NDArray[np.float64] | None = None,
+        codes: NDArray[np.int64] | None = None,
+    ) -> bool:
+        """Decide whether to ask; move the thresholds (``_controller.py``)."""
+        return self._control.steer(
+            novelty,
+            d,
+            codes,
+            t=len(self.clusterer),
+            budget=self.budget,
+            uncertainty=self.uncertainty,
+            rate=self.rate,
+        )
 
     def _coarse_ready(self, rows: int, dim: int) -> bool:
         """Whether to take the 16-bit pass (building its copies on first use)."""
-        if self.uncertainty > 0 or not math.isfinite(self._log_theta):
+        if self.uncertainty > 0 or not math.isfinite(self._control.log_theta):
             return False  # the boundary share needs every distance; the first θ, the exact one
         if rows * dim < self.coarse_min_work or dim < 64:
             return False
@@ -386,7 +374,7 @@ class ActiveLearner(Estimator):
         assert self._coarse is not None
         assert len(self._coarse) == covered.size
         lower, upper = self._coarse.bounds(X[v])
-        theta = math.exp(self._log_theta)
+        theta = self._control.threshold
         near, far = theta * (1.0 - 1e-9), theta * (1.0 + 1e-9)
         # The nearest covered row (what v stands with in the queue) is among those whose
         # lower bound is at most the smallest upper bound.
@@ -411,7 +399,7 @@ class ActiveLearner(Estimator):
             self._lists.put(v, *top_k(covered[open_rows][answered], d[answered], self.k))
         self._rep[v] = _nearest(covered[open_rows], d)
         nearest = settled if settled is not None else float(d.min())
-        return self._steer(nearest, np.empty(0), np.empty(0, dtype=np.int64))
+        return self._steer(nearest)
 
     def _cover(self, v: int) -> None:
         if v not in self._covered_set:
@@ -595,8 +583,7 @@ class ActiveLearner(Estimator):
 
     def controller_state(self) -> str:
         """The query controller as JSON: what a store keeps besides graph, labels, queries."""
-        theta = self._log_theta if math.isfinite(self._log_theta) else None
-        return json.dumps({"log_theta": theta, "log_margin": self._log_margin}, sort_keys=True)
+        return self._control.state()
 
     @classmethod
     def from_state(cls, state: Mapping[str, Any]) -> ActiveLearner:
@@ -678,9 +665,7 @@ class ActiveLearner(Estimator):
         for v in sorted(human):
             lr._set_human(v, check_label(human[v]))
         if controller:
-            c = json.loads(controller)
-            lr._log_theta = math.nan if c["log_theta"] is None else float(c["log_theta"])
-            lr._log_margin = float(c["log_margin"])
+            lr._control.load(controller)
         if neighbours is None:
             lr._rebuild(range(n))
             lr._lists.settle(n)
