@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -21,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +76,30 @@ WARM_UP_OBJECTS = 16
 
 class BenchError(Exception):
     """A failure that ends the benchmark with a one-line message."""
+
+
+@contextlib.contextmanager
+def fresh_database(admin: str, prefix: str) -> Iterator[tuple[str, str]]:
+    """A new database ``<prefix>_<random>`` on ``admin``'s PostgreSQL server, dropped after:
+    (the server's SQLAlchemy URL for it, a psycopg DSN)."""
+    try:
+        import psycopg
+    except ImportError as exc:
+        raise BenchError(f"PostgreSQL needs psycopg: {exc}") from None
+    name = f"{prefix}_{secrets.token_hex(4)}"
+    parts = urllib.parse.urlsplit(admin)
+    dsn = urllib.parse.urlunsplit(parts._replace(path=f"/{name}"))
+    url = urllib.parse.urlunsplit(parts._replace(scheme="postgresql+psycopg", path=f"/{name}"))
+    try:
+        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+    except psycopg.Error as exc:
+        raise BenchError(f"PostgreSQL at {admin}: {' '.join(str(exc).split())}") from None
+    try:
+        yield url, dsn
+    finally:
+        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 # --------------------------------------------------------------------------- statistics

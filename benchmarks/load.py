@@ -97,7 +97,6 @@ import queue
 import sqlite3
 import sys
 import time
-import urllib.parse
 from collections import Counter, deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -117,6 +116,7 @@ from _live import (
     Server,
     bearer_token,
     cpu_seconds,
+    fresh_database,
     latency_stats,
     process_tree,
     refusal,
@@ -659,26 +659,8 @@ def _database(store: str, admin: str) -> Iterator[tuple[dict[str, str], str | No
     if store == "sqlite":
         yield {}, None
         return
-    try:
-        import psycopg
-    except ImportError as exc:
-        raise BenchError(f"--store postgres needs psycopg: {exc}") from None
-    name = f"oscl_load_{os.getpid()}_{int(time.time())}"
-    parts = urllib.parse.urlsplit(admin)
-    dsn = urllib.parse.urlunsplit(parts._replace(path=f"/{name}"))
-    server_url = urllib.parse.urlunsplit(
-        parts._replace(scheme="postgresql+psycopg", path=f"/{name}")
-    )
-    try:
-        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'CREATE DATABASE "{name}"')
-    except psycopg.Error as exc:
-        raise BenchError(f"PostgreSQL at {admin}: {' '.join(str(exc).split())}") from None
-    try:
-        yield {"OSCL_DATABASE_URL": server_url}, dsn
-    finally:
-        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with fresh_database(admin, "oscl_load") as (url, dsn):
+        yield {"OSCL_DATABASE_URL": url}, dsn
 
 
 # --------------------------------------------------------------------------- figures

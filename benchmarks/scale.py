@@ -52,14 +52,12 @@ import contextlib
 import json
 import os
 import platform
-import secrets
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.parse
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +73,7 @@ from _live import (
     Server,
     cpu_seconds,
     feature_stream,
+    fresh_database,
     latency_stats,
     process_tree,
     rss_bytes,
@@ -141,27 +140,6 @@ def parse_configs(text: str) -> list[Config]:
 
 
 # --------------------------------------------------------------------------- the database
-
-
-@contextlib.contextmanager
-def fresh_database(admin: str) -> Iterator[tuple[str, str]]:
-    """A new database on ``admin``'s server, dropped after: (server URL, psycopg DSN)."""
-    import psycopg
-
-    name = f"oscl_scale_{secrets.token_hex(4)}"
-    parts = urllib.parse.urlsplit(admin)
-    dsn = urllib.parse.urlunsplit(parts._replace(path=f"/{name}"))
-    url = urllib.parse.urlunsplit(parts._replace(scheme="postgresql+psycopg", path=f"/{name}"))
-    try:
-        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'CREATE DATABASE "{name}"')
-    except psycopg.Error as exc:
-        raise BenchError(f"PostgreSQL at {admin}: {' '.join(str(exc).split())}") from None
-    try:
-        yield url, dsn
-    finally:
-        with psycopg.connect(admin, autocommit=True, connect_timeout=5) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def _sql(dsn: str, query: str) -> list[tuple[Any, ...]]:
@@ -529,7 +507,7 @@ def run_config(config: Config, args: argparse.Namespace, seed: int) -> dict[str,
     Xw, yw = feature_stream(n_warm, args.d, classes=4, seed=seed + 99)
     warm_work = requests(Xw, yw, streams, "w", 1)
     with (
-        fresh_database(args.postgres) as (url, dsn),
+        fresh_database(args.postgres, "oscl_scale") as (url, dsn),
         tempfile.TemporaryDirectory(prefix="oscl-scale-") as tmp,
     ):
         t_start = time.perf_counter()
