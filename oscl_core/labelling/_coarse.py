@@ -40,13 +40,15 @@ own exact arithmetic.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from numpy.typing import NDArray
 
 from ..cluster._store import RowStore
 from ..cluster.kernels import COARSE_ROUNDING, coarse_l1, quantise_row
 
-__all__ = ["CoarseRows"]
+__all__ = ["CoarseRows", "insertion_open_rows"]
 
 _BITS = (16, 8)
 
@@ -76,6 +78,14 @@ class CoarseRows:
         self._scale = np.zeros(0, dtype=np.float32)
         self._err = np.zeros(0, dtype=np.float64)  # ‖r − r̂‖₁
         self._norm = np.zeros(0, dtype=np.float64)  # ‖r̂‖₁, for the rounding slack
+
+    @classmethod
+    def of(cls, X: NDArray[np.floating], rows: Iterable[int], bits: int = 16) -> CoarseRows:
+        """Copies of the rows ``rows`` of ``X``, in that order."""
+        out = cls(X.shape[1], bits)
+        for u in rows:
+            out.append(X[u])
+        return out
 
     def __len__(self) -> int:
         return self._n
@@ -118,3 +128,42 @@ class CoarseRows:
             new = np.zeros(size, dtype=old.dtype)
             new[: self._n] = old[: self._n]
             setattr(self, name, new)
+
+
+def insertion_open_rows(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    theta: float,
+    labelled: NDArray[np.int64],
+    k: int,
+) -> tuple[NDArray[np.int64], float | None]:
+    """Which covered rows an insertion must measure exactly, from their bounds, so that
+    its decisions equal the full exact pass's; and, where the bounds settle novelty, a
+    stand-in distance that gives the same decision (else None: the exact minimum).
+
+    ``lower``/``upper`` bound the new row's distances to the covered rows, ``theta``
+    is the novelty threshold, ``labelled`` the positions of the answered rows among
+    them, ``k`` the length of a neighbour list. Open rows: for the nearest covered row,
+    those whose lower bound is at most the smallest upper bound; for novelty (is the
+    nearest covered row farther than θ?), the rows whose lower bound is below θ, unless
+    one upper bound settles it; for the k nearest answers, the answered rows whose lower
+    bound is below the k-th smallest upper bound (every other row is provably farther
+    than k of those). Decided thresholds keep a relative margin of 1e-9 so that the
+    caller's log-scale comparison with θ cannot round the other way.
+    """
+    near, far = theta * (1.0 - 1e-9), theta * (1.0 + 1e-9)
+    top = float(upper.min())
+    need = lower <= top
+    settled: float | None = None
+    if top < near:
+        settled = top  # some row is surely nearer than θ: not novel
+    elif float(lower.min()) > far:
+        settled = float(lower.min())  # every row is surely farther: novel
+    else:
+        need |= lower <= far
+    if labelled.size > k:
+        kth = float(np.partition(upper[labelled], k - 1)[k - 1])
+        need[labelled[lower[labelled] <= kth]] = True
+    else:
+        need[labelled] = True
+    return np.flatnonzero(need), settled

@@ -32,13 +32,9 @@ every label that changes is returned.
 Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
 asked so far (over their 16-bit copies once that pass is long, ``_coarse.py``:
 the same decisions, half the bytes). An answer has to find the objects it
-enters. In few dimensions the triangle inequality rules most out (an object u
-whose nearest answer p is at D₁ and k-th at D_k can gain the new answer a only
-if d(a, p) − D₁ < D_k) and the rest are measured exactly. In the dimensions of
-HMP features it rules out a tenth, so once the stream is long the answer reads
-8-bit copies of every object instead (a quarter of the bytes, and a quarter of
-the raw features' memory), whose certified lower bounds leave ~1–2 % of the
-objects to measure exactly: the same lists, labels and changes.
+enters (``_search.py``: the triangle inequality in few dimensions, 8-bit copies of
+every object in the dimensions of HMP features; the same lists either way), and is
+one pass over the stream.
 
 *Restarts.* The neighbour lists are what a restart would otherwise recompute, each
 from every answer (n · answers · d). The learner tells which lists a call moved
@@ -77,9 +73,10 @@ from ..cluster._graph import StreamGraph
 from ..cluster.exemplar import ExemplarClusterer
 from ..cluster.kernels import InverseCityBlock
 from ..exceptions import StateError
-from ._coarse import CoarseRows
+from ._coarse import CoarseRows, insertion_open_rows
 from ._controller import BudgetController
 from ._neighbours import NeighbourLists, top_k
+from ._search import AnswerSearch
 from .learner import PENDING, Insertion, Label, LabelChange, check_label
 
 __all__ = ["FIRST", "ActiveLearner"]
@@ -158,10 +155,9 @@ class ActiveLearner(Estimator):
         # 16-bit copies of the _covered rows, in the same order (see _coarse.py); built
         # when the pass over them is long enough to pay for it (coarse_min_work).
         self._coarse: CoarseRows | None = None
-        # 8-bit copies of every row, for the answer's pass (built when it is long enough).
-        self._every: CoarseRows | None = None
         self._control = BudgetController()  # θ and the uncertainty margin
         self._lists = NeighbourLists(self.k)  # per vertex, its k nearest answers
+        self._search = AnswerSearch(self._lists, self._metric)  # whose lists an answer enters
 
     # ----------------------------------------------------------- parameters
     # get_params / set_params / clone: Estimator. A new budget steers from the current
@@ -246,8 +242,7 @@ class ActiveLearner(Estimator):
         event = self.clusterer.insert(x)  # validates before it mutates
         v = event.vertex
         self._grow(v + 1)
-        if self._every is not None:
-            self._every.append(self.clusterer.features()[v])
+        self._search.inserted(self.clusterer.features(), v)
         ask = True  # nothing asked yet: everything is novel
         covered = self._covered_array()
         if covered.size:
@@ -282,10 +277,10 @@ class ActiveLearner(Estimator):
             old = {u: self._label(u) for u in [v, *touched.tolist()]}
             self._set_human(v, value)
             return self._diff(old)
-        if self._every_ready():
-            entering, dist = self._entering_coarse(v)
-        else:
-            entering, dist = self._entering(v, self._reach(v))
+        others = np.array([u for u in self._human if u != v], dtype=np.int64)
+        entering, dist = self._search.entering(
+            v, self.clusterer.features(), others, self.coarse_min_work
+        )
         old = {u: self._label(u) for u in [v, *entering.tolist()]}
         self._set_human(v, value)
         self._lists.admit(v, entering, dist)
@@ -351,55 +346,27 @@ class ActiveLearner(Estimator):
         if rows * dim < self.coarse_min_work or dim < 64:
             return False
         if self._coarse is None:
-            X = self.clusterer.features()
-            self._coarse = CoarseRows(dim)
-            for u in self._covered:
-                self._coarse.append(X[u])
+            self._coarse = CoarseRows.of(self.clusterer.features(), self._covered)
         return True
 
     def _measure_coarse(
         self, v: int, X: NDArray[np.floating[Any]], covered: NDArray[np.int64]
     ) -> bool:
         """The insertion's measurements, exactly as the full L1 pass would give them,
-        from the 16-bit bounds and an exact pass over the rows they leave open.
-
-        Open rows: for the nearest covered row, those whose lower bound is at most the
-        smallest upper bound; for novelty (is the nearest covered row farther than θ?),
-        the rows whose lower bound is below θ, unless one upper bound settles it; for
-        the k nearest answers, the answered rows whose lower bound is below the k-th
-        smallest upper bound (every other row is provably farther than k of those).
-        Decided thresholds keep a relative margin of 1e-9 so that the log-scale
-        comparison of :meth:`_steer` cannot round the other way.
-        """
+        from the 16-bit bounds and an exact pass over the rows they leave open
+        (:func:`~oscl_core.labelling._coarse.insertion_open_rows` says which)."""
         assert self._coarse is not None
         assert len(self._coarse) == covered.size
-        lower, upper = self._coarse.bounds(X[v])
-        theta = self._control.threshold
-        near, far = theta * (1.0 - 1e-9), theta * (1.0 + 1e-9)
-        # The nearest covered row (what v stands with in the queue) is among those whose
-        # lower bound is at most the smallest upper bound.
-        need = lower <= float(upper.min())
-        settled: float | None = None  # a stand-in distance that gives the same decision
-        if float(upper.min()) < near:
-            settled = float(upper.min())  # some row is surely nearer than θ: not novel
-        elif float(lower.min()) > far:
-            settled = float(lower.min())  # every row is surely farther: novel
-        else:
-            need |= lower <= far
         labelled = np.flatnonzero(self._code[covered] >= 0)
-        if labelled.size > self.k:
-            kth = float(np.partition(upper[labelled], self.k - 1)[self.k - 1])
-            need[labelled[lower[labelled] <= kth]] = True
-        else:
-            need[labelled] = True
-        open_rows = np.flatnonzero(need)
+        open_rows, settled = insertion_open_rows(
+            *self._coarse.bounds(X[v]), self._control.threshold, labelled, self.k
+        )
         d = self._metric.l1(X[v], X, covered[open_rows])
         if labelled.size:
             answered = self._code[covered[open_rows]] >= 0
             self._lists.put(v, *top_k(covered[open_rows][answered], d[answered], self.k))
         self._rep[v] = _nearest(covered[open_rows], d)
-        nearest = settled if settled is not None else float(d.min())
-        return self._steer(nearest)
+        return self._steer(settled if settled is not None else float(d.min()))
 
     def _cover(self, v: int) -> None:
         if v not in self._covered_set:
@@ -465,64 +432,6 @@ class ActiveLearner(Estimator):
         mass = np.zeros(size, dtype=np.int64)
         code[:m], queried[:m], rep[:m], mass[:m] = self._code, self._queried, self._rep, self._mass
         self._code, self._queried, self._rep, self._mass = code, queried, rep, mass
-
-    def _reach(self, a: int) -> NDArray[np.int64]:
-        """Vertices whose k nearest answers a new answer ``a`` may enter (a superset).
-
-        For u with nearest answer p at D₁ and k-th at D_k: d(a, u) ≥ d(a, p) − D₁
-        (triangle inequality), so ``a`` can enter only if d(a, p) − D₁ < D_k.
-        """
-        n = len(self.clusterer)
-        nn, nd = self._lists.idx[:n], self._lists.dist[:n]
-        reach = nd[:, -1] == np.inf  # fewer than k answers: always reachable
-        others = np.array([u for u in self._human if u != a], dtype=np.int64)
-        if others.size:
-            X = self.clusterer.features()
-            to_answer = np.full(n + 1, np.inf)  # index −1 (no answer) reads the last: inf
-            to_answer[others] = self._metric.l1(X[a], X, others)
-            reach |= to_answer[nn[:, 0]] - nd[:, 0] < nd[:, -1]
-        reach[a] = True
-        return np.flatnonzero(reach).astype(np.int64)
-
-    def _entering(
-        self, a: int, reach: NDArray[np.int64]
-    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """Of the vertices ``reach``, those whose k nearest answers a new answer ``a`` enters
-        (it beats their k-th by (distance, vertex)), with their distances to ``a``."""
-        if reach.size == 0:
-            return reach, np.empty(0)
-        X = self.clusterer.features()
-        d = self._metric.l1(X[a], X, reach)
-        last_i, last_d = self._lists.idx[reach, -1], self._lists.dist[reach, -1]
-        beats = (last_i < 0) | (d < last_d) | ((d == last_d) & (a < last_i))
-        return reach[beats], d[beats]
-
-    def _every_ready(self) -> bool:
-        """Whether the answer's pass goes through 8-bit copies of every row (building
-        them on first use: one pass over the stream, after a restart too)."""
-        X = self.clusterer.features()
-        n, dim = X.shape
-        if n * dim < self.coarse_min_work or dim < 64:
-            return False
-        if self._every is None:
-            self._every = CoarseRows(dim, bits=8)
-            for u in range(n):
-                self._every.append(X[u])
-        return True
-
-    def _entering_coarse(self, a: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """:meth:`_entering` of every vertex, exactly, from one pass over the 8-bit copies:
-        ``a`` can enter a list only where the lower bound of its distance is at most the
-        list's k-th (inf while it holds fewer), and only those rows are measured.
-
-        It reads a quarter of the bytes of the exact pass, without :meth:`_reach`'s pass
-        over the answers (which in high dimensions rules out only a tenth of the stream).
-        """
-        assert self._every is not None
-        X = self.clusterer.features()
-        n = X.shape[0]
-        lower, _ = self._every.bounds(X[a])
-        return self._entering(a, np.flatnonzero(lower <= self._lists.dist[:n, -1]).astype(np.int64))
 
     def _rebuild(self, rows: Iterable[int]) -> None:
         """Recompute the neighbour lists of ``rows`` from every answer (after an undo)."""

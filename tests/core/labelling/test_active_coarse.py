@@ -70,10 +70,10 @@ def _run(coarse_min_work: int, seed: int, n: int = 900, d: int = 256) -> ActiveL
 def test_the_coarse_pass_gives_exactly_the_exact_passs_learner(seed: int) -> None:
     exact, coarse = _run(OFF, seed), _run(0, seed)
     assert coarse._coarse is not None  # the coarse passes were taken
-    assert coarse._every is not None
-    assert len(coarse._every) == len(coarse)
+    assert coarse._search.every is not None
+    assert len(coarse._search.every) == len(coarse)
     assert exact._coarse is None
-    assert exact._every is None
+    assert exact._search.every is None
     assert exact.n_queries > 50
     np.testing.assert_array_equal(coarse.queried(), exact.queried())
     assert coarse.controller_state() == exact.controller_state()
@@ -136,6 +136,6 @@ def test_an_answer_near_the_lists_kth_distance_is_measured_exactly() -> None:
             lr.answer(v, f"c{v % 3}")
         results.append((lr._lists.idx[:10].tolist(), lr._lists.dist[:10].tolist(), lr.labels()))
     assert results[0] == results[1]
-    assert lr._every is not None
+    assert lr._search.every is not None
     nearest = 10 + np.argsort(order, kind="stable")[:3]
     assert results[0][0][0] == nearest.tolist()  # the three nearest answers, exactly
