@@ -190,6 +190,13 @@ class Settings(BaseSettings):
     heartbeat_s: float = Field(
         1.0, gt=0, description="how often a writer renews its stream leases (role writer)"
     )
+    import_chunk_rows: int = Field(
+        32,
+        ge=1,
+        description="rows of a label import applied per writer command: posts and answers "
+        "go on between two (a known label under the default learner is one pass over the "
+        "stream, 0.1–0.2 s at the paper's scale)",
+    )
     forward_timeout_s: float = Field(
         10.0,
         gt=0,

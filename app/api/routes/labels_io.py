@@ -11,9 +11,16 @@ writer as that person's relabels — they propagate and are pushed as
 ``labels.changed`` like an answer given on the labelling page — and its
 pre-annotations become the guess (``suggested``) of the object's label query. The
 file is checked row by row before anything is applied: with a bad row nothing is
-(422 listing the rows), unless ``partial=true`` asks to apply the others. The rows
-that pass are applied by the writer in one command, which checks every object and
-lease before it changes any: all of them, or none (409 naming the lease).
+(422 listing the rows), unless ``partial=true`` asks to apply the others.
+
+The rows that pass are applied by the writer in commands of ``import_chunk_rows``
+rows, one after the other, and not in one: under the default learner a known label
+is an answer, one pass over the stream, and 100,000 of them in one command would
+hold every post and answer of the process (and time out a forwarded write) for as
+long as they take. Each command checks its objects and leases before it changes any.
+So a lease met in the first chunk applies nothing (409 naming it); one met later,
+taken meanwhile, stops the import there: the 409 says how many rows were applied,
+and importing the same file again applies the rest (applied rows are unchanged).
 """
 
 from __future__ import annotations
@@ -32,10 +39,11 @@ from starlette.concurrency import run_in_threadpool
 
 from oscl_core.exceptions import InvalidInputError
 
-from ...errors import PayloadTooLarge
+from ...errors import PayloadTooLarge, ServiceError
 from ...services.labelset import LabelSet
 from ..bodies import large_body
 from ..deps import Services, ServiceState, SignedIn, Supervisor, known_stream, visible_stream
+from ..errors import status_of
 from ..label_files import (
     ImportRow,
     csv_chunks,
@@ -251,6 +259,24 @@ async def import_labels(
     if not items and not bad and not skipped:
         return JSONResponse({"detail": "the file holds no rows"}, status_code=422)
     done = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
-    if items:
-        done = await asyncio.wrap_future(svc.writer.import_labels(items, who.id))
+    chunk = svc.settings.import_chunk_rows
+    for start in range(0, len(items), chunk):
+        part = items[start : start + chunk]
+        try:
+            got = await asyncio.wrap_future(svc.writer.import_labels(part, who.id))
+        except ServiceError as exc:
+            if start == 0:
+                raise  # nothing applied: the refusal as it is
+            return JSONResponse(
+                {
+                    "detail": f"{exc}; the first {start} of {len(items)} rows were applied "
+                    "(import the file again to apply the rest: applied rows count as "
+                    "unchanged)",
+                    "applied": start,
+                    **done,
+                },
+                status_code=status_of(exc),
+            )
+        for key in done:
+            done[key] += got[key]
     return LabelsImported(**done, skipped=skipped, refused=len(bad), errors=bad[:1000])

@@ -333,6 +333,33 @@ def test_an_import_that_meets_another_supervisors_lease_applies_nothing(
     assert svc.get(sup, f"/api/v1/queries/{qa['id']}")["status"] == "pending"
 
 
+def test_an_import_goes_in_chunks_and_a_lease_met_later_stops_it_there(
+    make_service: Any,
+) -> None:
+    # One row per writer command: the first chunk applies; the second meets a lease
+    # another supervisor took, and the 409 says how far the import got.
+    s = make_service(import_chunk_rows=1)
+    robot, sup, sup2 = s.robot(), s.user("sup1"), s.user("sup2")
+    qa, qb = _two_queries(s, robot, sup)
+    r = s.client.post(f"/api/v1/queries/{qb['id']}/lease", headers=sup2)
+    assert r.status_code == 200, r.text
+    body = f"object_id,label\n{qa['object_id']},mug\n{qb['object_id']},bowl\n"
+    r = s.client.post(IMPORT, content=body.encode(), headers=sup)
+    assert r.status_code == 409, r.text
+    out = r.json()
+    assert "leased by another supervisor" in out["detail"]
+    assert "the first 1 of 2 rows were applied" in out["detail"]
+    assert (out["applied"], out["human"]) == (1, 1)
+    assert s.obj(robot, qa["object_id"])["label"] == "mug"
+    assert s.obj(robot, qb["object_id"])["label_source"] == "pending"
+    # The lease given back, the same file applies the rest; the first row is unchanged.
+    r = s.client.delete(f"/api/v1/queries/{qb['id']}/lease", headers=sup2)
+    assert r.status_code == 200, r.text
+    again = _import(s, sup, body)
+    assert (again["human"], again["unchanged"]) == (1, 1)
+    assert s.obj(robot, qb["object_id"])["label"] == "bowl"
+
+
 def test_parse_import_rows_and_limits(monkeypatch: pytest.MonkeyPatch) -> None:
     from app.api import label_files
 
