@@ -244,15 +244,42 @@ def run(kind: str, workers: int, args: argparse.Namespace, remote: bool = False)
     }
 
 
+def _segments(traces: list[tuple[float, ...]], results: list[float]) -> dict[str, float]:
+    """p50 ms of each leg of the crops' trips (``RemoteFeatureService.traces``, in
+    ``TRACE`` order; ``results``: when the caller had each feature)."""
+    from app.services.remote import TRACE
+
+    t = np.array(traces, dtype=np.float64)
+    at = {name: t[:, i] for i, name in enumerate(TRACE)}
+    legs = {
+        "outbox_encode": at["sent"] - at["posted"],
+        "publish_queue_deliver": at["delivered"] - at["sent"],
+        "publish_confirm": at["confirmed"] - at["sent"],
+        "worker_to_pipe": at["piped"] - at["delivered"],
+        "pipe_down": at["received"] - at["piped"],
+        "decode_lookup": at["started"] - at["received"],
+        "extraction": at["ended"] - at["started"],
+        "pipe_back": at["back"] - at["ended"],
+        "worker_to_publish": at["replied"] - at["back"],
+        "reply_transit": at["answered"] - at["replied"],
+    }
+    if len(results) == len(traces):
+        legs["to_caller"] = np.array(results) - at["answered"]
+    return {k: float(np.nanmedian(1e3 * v)) for k, v in legs.items()}
+
+
 def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
-    """The broker's overhead through RemoteFeatureService and one worker, two ways.
+    """The broker's overhead through RemoteFeatureService and one worker, three ways.
 
     Alone: ``--probe`` crops one after the other, each its own job; per crop the round
     trip less its extraction (the worker's own clock, in the reply): what one crop's
-    latency pays. In bursts: ``--probe`` crops in bursts of ``--burst`` posted at once
-    (as robots do at once), which the service sends as jobs of several crops; per burst
-    its wall time less the extraction of its crops (one worker codes them one after the
-    other), divided by the crops: what the pool costs per crop when crops wait.
+    latency pays, with the legs of its trip (``_segments``). In bursts: ``--probe``
+    crops in bursts of ``--burst`` posted at once, which the service sends as jobs of
+    several crops; per burst its wall time less the extraction of its crops (one worker
+    codes them one after the other), divided by the crops. Streamed: ``--probe`` crops
+    with ``--robots`` always waiting (as closed-loop robots keep them); the wall time
+    less every crop's extraction, over the crops: what the pool costs per crop when it
+    is busy, i.e. how long the worker's extraction process waits between crops.
     """
     from app.services.remote import RemoteFeatureService
     from app.settings import Settings
@@ -268,21 +295,30 @@ def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
         crops = clouds(args.seed)
         jobs = [("lidar", (crops[i % len(crops)][:, :3].copy(),)) for i in range(n)]
     rtt: list[float] = []
+    got_at: list[float] = []
     per_crop: list[float] = []
     burst_extract: list[float] = []
     try:
-        with remote_workers(1, env, args.startup_timeout):
+        with remote_workers(1, env, args.startup_timeout) as pids:
             svc = RemoteFeatureService(Settings(broker_url=args.broker_url, broker_queue=queue))
             try:
                 for i, (what, inputs) in enumerate(jobs):
                     if i == WARM_UP:
                         svc.overhead_ms.clear()
                         svc.extract_ms.clear()
+                        svc.traces.clear()
+                        cpu0 = sum(map(server_cpu, pids)) + _own_cpu()
+                        wall0 = time.perf_counter()
                     t0 = time.perf_counter()
                     getattr(svc, what)(*inputs).result(args.startup_timeout)
                     if i >= WARM_UP:
                         rtt.append(1e3 * (time.perf_counter() - t0))
+                        got_at.append(time.time())
+                alone_cpu = sum(map(server_cpu, pids)) + _own_cpu() - cpu0
+                alone_wall = time.perf_counter() - wall0
                 overhead = np.array(svc.overhead_ms)
+                alone_extract = np.array(svc.extract_ms)
+                legs = _segments(list(svc.traces), got_at)
                 svc.job_crops.clear()
                 for start in range(WARM_UP, n - args.burst + 1, args.burst):
                     svc.extract_ms.clear()
@@ -294,13 +330,13 @@ def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
                     burst_extract.extend(svc.extract_ms)
                     per_crop.append((wall - sum(svc.extract_ms)) / args.burst)
                 sizes = list(svc.job_crops)
+                stream = _stream(svc, jobs[WARM_UP:], args.robots, args.startup_timeout)
             finally:
                 svc.close()
     finally:
         _delete_queue(args.broker_url, queue)
     round_trip = np.array(rtt)
-    extract = round_trip - overhead
-    extract_p50 = float(np.median(extract))
+    extract_p50 = float(np.median(alone_extract))
     burst_p50 = float(np.median(per_crop))
     return {
         "kind": kind,
@@ -308,14 +344,72 @@ def broker_overhead(kind: str, args: argparse.Namespace) -> dict[str, Any]:
         "round_trip_ms_p50": float(np.median(round_trip)),
         "extract_ms_p50": extract_p50,
         "overhead_ms_p50": float(np.median(overhead)),
-        "overhead_ms_p90": float(np.percentile(overhead, 90)),
-        "overhead_share_p50": float(np.median(overhead / extract)),
+        "overhead_ms_p99": float(np.percentile(overhead, 99)),
+        "overhead_share_p50": float(np.median(overhead / alone_extract)),
+        "alone_cpu_ms_per_crop": 1e3 * alone_cpu / len(rtt),
+        "alone_wall_ms_per_crop": 1e3 * alone_wall / len(rtt),
+        "legs_ms_p50": legs,
         "burst": args.burst,
         "bursts": len(per_crop),
         "crops_per_job_mean": float(np.mean(sizes)) if sizes else 0.0,
         "burst_overhead_ms_per_crop_p50": burst_p50,
         "burst_extract_ms_p50": float(np.median(burst_extract)),
         "burst_overhead_share": burst_p50 / float(np.median(burst_extract)),
+        **stream,
+    }
+
+
+def _own_cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _stream(
+    svc: Any, jobs: list[tuple[str, tuple[Any, ...]]], waiting: int, timeout: float
+) -> dict[str, Any]:
+    """``jobs`` through ``svc`` with ``waiting`` crops always waiting; the wall time less
+    the crops' extraction, per crop (the pool's cost per crop when it is busy)."""
+    from app.services.remote import TRACE
+
+    svc.extract_ms.clear()
+    svc.job_crops.clear()
+    svc.traces.clear()
+    futures: list[Any] = []
+    t0 = time.perf_counter()
+    for what, inputs in jobs:
+        futures.append(getattr(svc, what)(*inputs))
+        if len(futures) >= waiting:
+            futures[len(futures) - waiting].result(timeout)
+    for f in futures:
+        f.result(timeout)
+    wall = 1e3 * (time.perf_counter() - t0)
+    extract = float(np.sum(svc.extract_ms))
+    # The extraction process's idle time before each crop: within a job (the pipe) and
+    # between jobs (the last reply's confirmation, the ack, the next delivery, the pipe).
+    t = np.array(sorted(svc.traces, key=lambda r: r[TRACE.index("started")]))
+    i_start, i_end, i_recv = (TRACE.index(k) for k in ("started", "ended", "received"))
+    idle = 1e3 * (t[1:, i_start] - t[:-1, i_end])
+    new_job = t[1:, i_recv] != t[:-1, i_recv]
+    prev, nxt = t[:-1][new_job], t[1:][new_job]
+    ix = {k: TRACE.index(k) for k in ("ended", "back", "replied", "delivered", "started")}
+    gap_legs = {
+        "pipe_back_and_reply": prev[:, ix["replied"]] - prev[:, ix["ended"]],
+        "confirm_ack_next_delivery": nxt[:, ix["delivered"]] - prev[:, ix["replied"]],
+        "pipe_down_decode": nxt[:, ix["started"]] - nxt[:, ix["delivered"]],
+    }
+    return {
+        "stream_gap_legs_ms_p50": {k: float(np.median(1e3 * v)) for k, v in gap_legs.items()},
+        "stream_idle_between_jobs_ms_p50": float(np.median(idle[new_job])) if new_job.any() else 0,
+        "stream_idle_within_job_ms_p50": float(np.median(idle[~new_job]))
+        if (~new_job).any()
+        else 0.0,
+        "stream_idle_ms_per_crop": float(np.mean(idle)),
+        "stream_waiting": waiting,
+        "stream_crops": len(jobs),
+        "stream_crops_per_job_mean": float(np.mean(svc.job_crops)) if svc.job_crops else 0.0,
+        "stream_overhead_ms_per_crop": (wall - extract) / len(jobs),
+        "stream_extract_ms_mean": extract / len(jobs),
+        "stream_overhead_share": (wall - extract) / extract,
     }
 
 
@@ -355,6 +449,9 @@ def main() -> None:
         default=[],
         help="also run with OSCL_BROKER_URL and K `oscl worker` processes, per K given",
     )
+    p.add_argument(
+        "--probe-only", action="store_true", help="only the broker-overhead probe (no HTTP runs)"
+    )
     p.add_argument("--broker-url", default="amqp://guest:guest@127.0.0.1:5672/")
     p.add_argument(
         "--probe", type=int, default=100, help="jobs of the broker-overhead probe (default 100)"
@@ -368,25 +465,39 @@ def main() -> None:
     args = p.parse_args()
     reports = []
     try:
-        for workers in args.feature_workers:
+        for workers in [] if args.probe_only else args.feature_workers:
             reports.append(run(args.kind, workers, args))
             _print(reports[-1])
-        for k in args.workers_remote:
+        for k in [] if args.probe_only else args.workers_remote:
             reports.append(run(args.kind, k, args, remote=True))
             _print(reports[-1])
-        if args.workers_remote:
+        if args.workers_remote or args.probe_only:
             o = broker_overhead(args.kind, args)
             reports.append(o)
+            legs = ", ".join(f"{k} {v:.2f}" for k, v in o["legs_ms_p50"].items())
             print(
-                f"broker overhead per {o['kind']} crop alone ({o['probe_jobs']} one at a time, "
-                f"1 worker): p50 {o['overhead_ms_p50']:.2f} ms, p90 {o['overhead_ms_p90']:.2f} "
-                f"ms; extraction p50 {o['extract_ms_p50']:.1f} ms, so the overhead is "
-                f"{100 * o['overhead_share_p50']:.1f} % of it\n"
+                f"broker overhead per {o['kind']} job (one crop, {o['probe_jobs']} one at a "
+                f"time, 1 worker; round trip less the worker's extraction): p50 "
+                f"{o['overhead_ms_p50']:.2f} ms, p99 {o['overhead_ms_p99']:.2f} ms; extraction "
+                f"p50 {o['extract_ms_p50']:.1f} ms, so the overhead is "
+                f"{100 * o['overhead_share_p50']:.1f} % of it (target 5 % of a LiDAR crop's); "
+                f"CPU {o['alone_cpu_ms_per_crop']:.1f} ms per crop (worker + this process) in "
+                f"{o['alone_wall_ms_per_crop']:.1f} ms wall\n"
+                f"  its legs, p50 ms: {legs}\n"
                 f"broker overhead per {o['kind']} crop in bursts of {o['burst']} "
                 f"({o['bursts']} bursts, {o['crops_per_job_mean']:.1f} crops a job): p50 "
                 f"{o['burst_overhead_ms_per_crop_p50']:.2f} ms; extraction p50 "
                 f"{o['burst_extract_ms_p50']:.1f} ms, so "
-                f"{100 * o['burst_overhead_share']:.1f} % of it",
+                f"{100 * o['burst_overhead_share']:.1f} % of it\n"
+                f"broker overhead per {o['kind']} crop streamed ({o['stream_crops']} crops, "
+                f"{o['stream_waiting']} always waiting, {o['stream_crops_per_job_mean']:.1f} "
+                f"crops a job): {o['stream_overhead_ms_per_crop']:.2f} ms; extraction mean "
+                f"{o['stream_extract_ms_mean']:.1f} ms, so "
+                f"{100 * o['stream_overhead_share']:.1f} % of it; the extraction process "
+                f"idle {o['stream_idle_ms_per_crop']:.2f} ms per crop (p50 "
+                f"{o['stream_idle_between_jobs_ms_p50']:.2f} ms between jobs, "
+                f"{o['stream_idle_within_job_ms_p50']:.2f} within one)\n  between jobs, p50 "
+                "ms: " + ", ".join(f"{k} {v:.2f}" for k, v in o["stream_gap_legs_ms_p50"].items()),
                 flush=True,
             )
     except BenchError as exc:

@@ -74,6 +74,21 @@ AHEAD = 1
 CONNECT_TIMEOUT_S = 3.0
 RECONNECT_EVERY_S = 1.0
 POLL_EVERY_S = 0.5
+#: The moments of a crop's trip (:attr:`RemoteFeatureService.traces`): here, on the
+#: worker (``trace`` in the reply, :mod:`app.worker.run`), here again.
+TRACE = (
+    "posted",  # the request's thread submitted it
+    "sent",  # its job encoded, the publish begins
+    "confirmed",  # the broker confirmed the publish (may come after the reply)
+    "delivered",  # the worker has the job
+    "piped",  # sent down the pipe to its extraction process
+    "received",  # which has it
+    "started",  # this crop's extraction begins
+    "ended",  # and ends
+    "back",  # the worker has the feature
+    "replied",  # the reply's publish begins
+    "answered",  # the reply is here (the broker loop)
+)
 
 
 @dataclass
@@ -82,6 +97,10 @@ class _Pending:
     deadline: float
     t0: float = field(default_factory=time.monotonic)
     job: str | None = None  # the job it was sent in, once sent
+    #: Wall clock (``time.time()``): posted, its job published, the publish confirmed.
+    posted: float = field(default_factory=time.time)
+    sent: float = math.nan
+    confirmed: float = math.nan
 
 
 @dataclass
@@ -158,6 +177,8 @@ class RemoteFeatureService:
         self.overhead_ms: deque[float] = deque(maxlen=1000)
         self.extract_ms: deque[float] = deque(maxlen=1000)
         self.job_crops: deque[int] = deque(maxlen=1000)
+        #: Per 200 reply, the wall clock (s) along its way, in :data:`TRACE` order.
+        self.traces: deque[tuple[float, ...]] = deque(maxlen=1000)
         self._outbox: list[_Crop] = []
         self._unanswered: dict[str, int] = {}  # job sent → its crops not answered yet
         self._dict_lock = threading.Lock()
@@ -391,8 +412,18 @@ class RemoteFeatureService:
                 expiration=self.settings.broker_reply_timeout_s,
             )
             self.job_crops.append(len(crops))
+            sent = time.time()
+            with self._lock:
+                waiting = [self._pending.get(c.ident) for c in crops]
+            for p in waiting:
+                if p is not None:
+                    p.sent = sent
             # Confirmed: the job is in the durable queue when this returns.
             await channel.default_exchange.publish(message, routing_key=self.settings.broker_queue)
+            confirmed = time.time()
+            for p in waiting:
+                if p is not None:
+                    p.confirmed = confirmed
         except Unavailable as exc:
             for c in crops:
                 self._fail(c.ident, exc)
@@ -401,6 +432,7 @@ class RemoteFeatureService:
                 self._fail(c.ident, Unavailable(f"could not queue the feature job: {exc}"))
 
     async def _on_reply(self, message: AbstractIncomingMessage) -> None:
+        answered = time.time()
         p = self._take(message.correlation_id or "")
         if p is None or p.future.done():
             return  # a second reply (the job ran twice), or one given up on
@@ -412,6 +444,11 @@ class RemoteFeatureService:
             if isinstance(extract_ms, int | float) and isinstance(job_ms, int | float):
                 self.overhead_ms.append(1e3 * (time.monotonic() - p.t0) - float(job_ms))
                 self.extract_ms.append(float(extract_ms))
+            trace = headers.get("trace")
+            if isinstance(trace, list) and len(trace) == len(TRACE) - 4:
+                worker = tuple(float(t) / 1e6 for t in trace if isinstance(t, int))
+                if len(worker) == len(trace):
+                    self.traces.append((p.posted, p.sent, p.confirmed, *worker, answered))
             p.future.set_result(np.frombuffer(message.body, dtype="<f4").astype(np.float32))
         elif status == 422:
             p.future.set_exception(InvalidInputError(_text(headers.get("error"))))

@@ -182,7 +182,10 @@ def _run_job(
     """One job: ``("loading",)`` and ``("loaded",)`` around the load of a set of
     dictionaries (that is not the job's time), then ``("job", status, message, loads)``
     if the job cannot run here, or per crop, as each is done, ``("crop", status, bytes
-    or message, loads, ms)``."""
+    or message, loads, ms, (received, started, ended))``: the last three are the wall
+    clock (``time.time()``) when the job came down the pipe and the crop's extraction
+    began and ended, which the reply carries for the broker's overhead breakdown."""
+    received = time.time()
     try:
         job = decode_job(body, headers)
     except ValueError as exc:
@@ -202,9 +205,10 @@ def _run_job(
     if loading:
         conn.send(("loaded",))  # the time limit runs from here
     for crop in job.crops:
-        t0 = time.perf_counter()
+        started, t0 = time.time(), time.perf_counter()
         status, payload = _extract(fx, crop)
-        conn.send(("crop", status, payload, cache.loads, 1e3 * (time.perf_counter() - t0)))
+        ms = 1e3 * (time.perf_counter() - t0)
+        conn.send(("crop", status, payload, cache.loads, ms, (received, started, time.time())))
 
 
 def serve_jobs(

@@ -91,9 +91,10 @@ class ExtractionProcess:
         if not mine.poll(START_TIMEOUT_S):
             proc.kill()
             raise RuntimeError(f"the extraction process did not start in {START_TIMEOUT_S} s")
-        mine.recv()  # ("ready", pid)
+        _, pid = mine.recv()  # ("ready", pid)
         self._proc, self._conn = proc, mine
         self.starts += 1
+        log.info("extraction process started", extra={"pid": pid, "starts": self.starts})
         return mine
 
     def _stop(self) -> None:
@@ -108,10 +109,12 @@ class ExtractionProcess:
 
     async def run(
         self, body: bytes, headers: dict[str, Any], crops: int, limit_s: float
-    ) -> AsyncIterator[tuple[int, Any, int, float]]:
+    ) -> AsyncIterator[tuple[int, Any, int, float, tuple[float, ...]]]:
         """Per crop of the job, as each is done: (status, feature bytes or message,
-        dictionary loads so far, extraction ms); a job that cannot run here gives the
-        same (status, message) for each crop. The time limit is per crop.
+        dictionary loads so far, extraction ms, wall-clock stamps: the job sent down the
+        pipe, received there, the crop's extraction begun and ended, its answer read
+        back here; empty where no crop ran); a job that cannot run here gives the same
+        (status, message) for each crop. The time limit is per crop.
 
         The event loop itself waits on the pipe (no thread in between: each hand-off
         costs a scheduling delay on a busy machine). Raises :class:`Crashed`.
@@ -123,6 +126,7 @@ class ExtractionProcess:
         done = 0
         try:
             conn.send((body, headers))
+            piped = time.time()
             wait = limit_s
             while done < crops:
                 if not await _readable(conn, wait):
@@ -139,13 +143,16 @@ class ExtractionProcess:
                     _, status, message, loads = reply
                     for _ in range(crops - done):
                         done += 1
-                        yield int(status), message, int(loads), 0.0
+                        yield int(status), message, int(loads), 0.0, ()
                     return
-                _, status, payload, loads, ms = reply
+                _, status, payload, loads, ms, child = reply
                 done += 1
-                yield int(status), payload, int(loads), float(ms)
+                yield int(status), payload, int(loads), float(ms), (piped, *child, time.time())
         except (EOFError, OSError, BrokenPipeError) as exc:
-            code = self._proc.exitcode if self._proc is not None else None
+            proc = self._proc
+            if proc is not None:  # gone: reaped at once, so its exit code can be told
+                await asyncio.to_thread(proc.join, 5)
+            code = proc.exitcode if proc is not None else None
             self._stop()
             raise Crashed(f"the extraction process died (exit code {code})") from exc
         finally:
@@ -186,8 +193,11 @@ async def _reply(
     payload: Any,
     extract_ms: float = 0.0,
     job_extract_ms: float = 0.0,
+    stamps: tuple[float, ...] = (),
 ) -> None:
-    """Publish a crop's reply and wait for the broker's confirmation."""
+    """Publish a crop's reply and wait for the broker's confirmation. ``stamps``: the
+    wall clock at the job's delivery here and through its extraction (``trace`` in the
+    reply, with the moment it is published last)."""
     if not reply_to:
         return
     if status == 200:
@@ -196,6 +206,8 @@ async def _reply(
             "extract_ms": round(extract_ms, 3),
             "job_extract_ms": round(job_extract_ms, 3),
         }
+        if stamps:  # µs integers: AMQP's table floats are single precision
+            headers["trace"] = [round(1e6 * t) for t in (*stamps, time.time())]
         msg = aio_pika.Message(payload, headers=headers, correlation_id=crop)
     else:
         msg = aio_pika.Message(
@@ -242,6 +254,7 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
         count = headers.get("x-delivery-count")
         delivery = count if isinstance(count, int) else 0
         ident = job.correlation_id
+        delivered = time.time()
         try:
             crops = crop_ids(headers)
         except ValueError as exc:
@@ -259,15 +272,16 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
             job_ms, loads = 0.0, 0
             try:
                 # Each crop is answered as soon as it is done, while the next is coded.
-                async for status, payload, loads, ms in extractor.run(  # noqa: B007
+                async for status, payload, loads, ms, stamps in extractor.run(  # noqa: B007
                     job.body, headers, len(crops), limit
                 ):
                     job_ms += ms
                     crop = crops[len(statuses)]
                     statuses.append(status)
+                    trace = (delivered, *stamps) if stamps else ()
                     replies.append(
                         asyncio.create_task(
-                            _reply(channel, job.reply_to, crop, status, payload, ms, job_ms)
+                            _reply(channel, job.reply_to, crop, status, payload, ms, job_ms, trace)
                         )
                     )
                     if status == MISMATCH and len(statuses) == 1:  # once per job
@@ -368,10 +382,12 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
             extra={"queue": queue_name, "time_limit_s": limit, "dictionaries": sets},
         )
         await stop.wait()
+        log.info("worker stopping: no new job is taken", extra={"busy": busy.locked()})
         await queue.cancel(tags[0])
         await dead.cancel(tags[1])
         async with busy:  # the running job is answered and acknowledged
             pass
+        log.info("worker stopped", extra={"jobs_done": done})
     finally:
         await connection.close()
         extractor.close()

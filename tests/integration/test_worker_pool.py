@@ -19,6 +19,10 @@ skipped, unless ``OSCL_REQUIRE_RABBITMQ=1`` (CI), where they fail.
   a 422 for that object, and the worker serves the next one.
 * A worker finds the server's dictionaries by their digest (its own copy at another
   path, its store); one without them answers 500 naming the digest, not retried.
+* A worker's extraction process killed alone mid-job: the worker lives on, the job is
+  delivered again (and stored once); killed on both deliveries, the object is a 422.
+* SIGTERM: the running job is finished, answered and acknowledged, no new job is taken
+  (the next one stays queued for another worker), and the worker exits 0.
 """
 
 from __future__ import annotations
@@ -193,6 +197,13 @@ class Worker:
             if time.monotonic() > deadline:
                 raise AssertionError(f"the worker never logged {needle!r} x{times}:\n{self.text()}")
             time.sleep(0.05)
+
+    def extraction_pid(self, starts: int) -> int:
+        """The pid of the worker's ``starts``-th extraction process, once it has started."""
+        needle = "extraction process started"
+        self.wait_for(needle, starts)
+        line = [ln for ln in self.text().splitlines() if needle in ln][starts - 1]
+        return int(line.split(" pid=")[1].split()[0])
 
     def kill9(self) -> None:
         """SIGKILL the worker and its extraction process, no goodbye to the broker."""
@@ -854,3 +865,102 @@ def test_crops_that_wait_for_a_busy_worker_leave_together_and_come_back_each_its
     with threadpool_limits(1):
         for x, points in zip(got, clouds, strict=True):
             assert np.array_equal(x, fx.lidar(points).astype(np.float32))
+
+
+# ------------------------------------------- the extraction process, SIGTERM
+def test_an_extraction_process_that_dies_alone_the_worker_lives_on(
+    live: Live,
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """SIGKILL the extraction process alone in the middle of a job: the worker logs the
+    crash, gives the job back, takes it again (delivery 2) in a new process and the
+    object is stored once. Killed on both deliveries: a 422 for that object, and the
+    same worker serves the next one."""
+    w = pool().start()
+    server = _server(live, queue, dictionaries, resolution_deg="0.1")  # seconds a crop
+    key = server.add_key("robot")
+    server.start()
+    slow = _sphere(150_000)
+    done: dict[str, Any] = {}
+    t = _post_later(server, key, _cloud_doc(slow, "crash", "c-1"), done)
+    w.wait_for("job started")
+    pid = w.extraction_pid(1)
+    time.sleep(0.5)
+    os.kill(pid, signal.SIGKILL)
+    w.wait_for("job crashed its extraction process")
+    t.join(WAIT_S)
+    assert done.get("status") == 201, done
+    assert w.proc.poll() is None, "the worker died with its extraction process"
+    text = w.text()
+    assert "delivery=2" in text.split("job crashed its extraction process")[1], text
+    assert "died (exit code -9)" in text, text
+    assert w.count("job done") == 1, text
+    assert [o["source_ref"] for o in _objects(server, key, "crash")] == ["c-1"]
+    assert _queue_depths(queue) == (0, 0)
+
+    # Both deliveries crash: the delivery limit ends it as a 422, not a loop.
+    t = _post_later(server, key, _cloud_doc(slow, "crash", "c-2"), done)
+    for delivery in (1, 2):  # process 2 took the job; process 3 its second delivery
+        w.wait_for("job started", 2 + delivery)
+        pid = w.extraction_pid(1 + delivery)
+        time.sleep(0.5)  # the job is in the process (it codes for seconds)
+        os.kill(pid, signal.SIGKILL)
+        w.wait_for("job crashed its extraction process", 1 + delivery)
+    t.join(WAIT_S)
+    assert done.get("status") == 422, done
+    assert "crashed a feature worker twice" in done["body"]["detail"]
+    assert w.proc.poll() is None
+    assert _queue_depths(queue) == (0, 0), "the poison job is still queued"
+    _, points = _lidar_objects()[0]
+    with server.robot(key) as robot:
+        ok(robot.post(OBJECTS, json=_cloud_doc(points, "crash", "c-3")), 201)
+    assert [o["source_ref"] for o in _objects(server, key, "crash")] == ["c-1", "c-3"]
+
+
+def test_sigterm_finishes_the_running_job_takes_no_other_and_exits_0(
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """Two jobs queued, SIGTERM while the first is coded: its feature comes back (the
+    offline one) and it is acknowledged, the second is not taken (it stays queued, no
+    second "job started"), the worker exits 0; another worker then serves the second."""
+    from app.services.remote import RemoteFeatureService
+    from app.settings import Settings
+
+    workers = pool()
+    first = workers.start()
+    svc = RemoteFeatureService(
+        Settings(broker_url=BROKER, broker_queue=queue, dictionaries=dictionaries)
+    )
+    slow, (fast,) = _sphere(150_000), _kitti_crops(1)
+    try:
+        running = svc.lidar(slow)
+        first.wait_for("job started")
+        queued = svc.lidar(fast)
+        deadline = time.monotonic() + WAIT_S
+        while _queue_depths(queue)[0] < 1:  # the second job waits in the broker
+            assert time.monotonic() < deadline, "the second job was never queued"
+            time.sleep(0.05)
+        assert "job done" not in first.text(), "the slow job was not slow enough"
+        first.proc.send_signal(signal.SIGTERM)
+        assert first.proc.wait(WAIT_S) == 0, first.text()
+        feature = running.result(0)  # answered before the worker exited
+        text = first.text()
+        assert text.count("job started") == 1, text
+        assert text.count("job done") == 1, text
+        assert "worker stopping" in text, text
+        assert "worker stopped jobs_done=1" in text, text
+        assert not queued.done()
+        assert _queue_depths(queue) == (1, 0), "the running job was not acknowledged"
+        workers.start()
+        other = queued.result(WAIT_S)
+    finally:
+        svc.close()
+    fx = FeatureExtractor(HMPDictionaries.load(dictionaries))
+    with threadpool_limits(1):
+        assert np.array_equal(feature, fx.lidar(slow).astype(np.float32))
+        assert np.array_equal(other, fx.lidar(fast).astype(np.float32))
+    assert _queue_depths(queue) == (0, 0)
