@@ -18,8 +18,12 @@ waits for that transaction to end, so a row is applied at most once.
 
 A forwarded write is never acknowledged unless stored, and a 503 means it was not:
 a caller that waited too long cancels its row (:meth:`Inbox.cancel`, which deletes
-it only while it is undone and unlocked); if it is locked (being committed) the
-caller waits for that commit's outcome instead.
+it only while it is undone, unlocked and not taken); if it is locked (being committed)
+or taken the caller waits for the outcome instead. The owner *takes* a row
+(:meth:`Inbox.take`, committed at once) before it applies a command whose effect is
+stored outside the group commit — a claim, lease or release of a query, which
+:class:`~app.db.claims.QueryClaims` writes in a transaction of its own — so that a
+caller can never be told "not stored" about a lease that was taken.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ log = logging.getLogger("oscl.inbox")
 INBOX_CHANNEL = "oscl_inbox"  # payload: the stream with a new row
 DONE_CHANNEL = "oscl_done"  # payload: the done rows' ids, comma-separated (or empty)
 _NOTIFY_MAX = 7900  # bytes of a NOTIFY payload (the server's limit is 8000)
+TAKEN = "taken"  # the ``batch`` of an undone row its owner has begun to apply
 
 
 @dataclass(frozen=True)
@@ -102,19 +107,30 @@ class Inbox:
         return Outcome(bool(row[1]), row[2])
 
     def cancel(self, row_id: int) -> bool | None:
-        """Delete the row if it is still undone and nobody is committing it: True (it
-        will never be applied); False if it is done (or gone); None if a commit holds it."""
+        """Delete the row if it is still undone, not taken and nobody is committing it:
+        True (it will never be applied); False if it is done (or gone); None if a commit
+        holds it or its owner took it (:meth:`take`): its outcome is to be waited for."""
         try:
             with self.engine.begin() as conn:
                 conn.execute(text("SET LOCAL lock_timeout = '200ms'"))
                 gone = conn.execute(
-                    text("DELETE FROM inbox WHERE id = :id AND done_at IS NULL"), {"id": row_id}
+                    text(
+                        "DELETE FROM inbox WHERE id = :id AND done_at IS NULL "
+                        "AND batch IS DISTINCT FROM :taken"
+                    ),
+                    {"id": row_id, "taken": TAKEN},
                 ).rowcount
+                if gone == 1:
+                    return True
+                taken = conn.execute(
+                    text("SELECT 1 FROM inbox WHERE id = :id AND done_at IS NULL"),
+                    {"id": row_id},
+                ).first()
         except DBAPIError as exc:
             if getattr(exc.orig, "sqlstate", None) == "55P03":  # lock_not_available
                 return None
             raise
-        return gone == 1
+        return None if taken is not None else False
 
     def forget(self, row_id: int) -> None:
         """Delete a done row once its caller has its answer."""
@@ -145,6 +161,23 @@ class Inbox:
                 {"names": names, "n": limit},
             ).all()
         return [InboxRow(int(r[0]), str(r[1]), str(r[2]), json.loads(r[3]), r[4]) for r in rows]
+
+    def take(self, ids: Iterable[int]) -> set[int]:
+        """Mark these undone rows taken, so that their callers can no longer cancel them
+        (committed before the owner applies them); the ids still undone (a row its
+        caller cancelled first is gone, and must not be applied)."""
+        wanted = sorted(set(ids))
+        if not wanted:
+            return set()
+        with self.engine.begin() as conn:
+            rows = conn.execute(
+                text(
+                    "UPDATE inbox SET batch = :taken WHERE id = ANY(CAST(:ids AS bigint[])) "
+                    "AND done_at IS NULL RETURNING id"
+                ),
+                {"ids": wanted, "taken": TAKEN},
+            ).scalars()
+            return {int(i) for i in rows}
 
     @staticmethod
     def finish(

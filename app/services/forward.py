@@ -12,8 +12,9 @@ answered only once the owner's commit is stored, with the owner's result or refu
 No owner within ``forward_timeout_s`` (none is running, or the stream's owner died
 and its lease has not expired yet): the row is cancelled and the caller gets 503
 with ``Retry-After``, which then means "not stored" (a row that is being committed
-at that moment is waited for instead, and answered as it ends). So a write is
-acknowledged iff it is stored, under the ids in its acknowledgement.
+at that moment, or a claim, lease or release the owner has begun to apply, is waited
+for instead, and answered as it ends). So a write is acknowledged iff it is stored,
+under the ids in its acknowledgement.
 
 In this role a command changes one stream: a request that spans streams (a batch of
 objects for several streams, labels for objects of several streams) is a 422. A

@@ -17,11 +17,16 @@ Three threads:
   as one group commit. Inside that commit's transaction (``Repository.fence_in``) it
   checks its lease of every stream the batch touches (owner, epoch, not expired), locks
   the rows, and marks each done with its result or refusal; the commit sends
-  ``NOTIFY oscl_done``. A refused lease (:class:`~app.db.leases.StreamsLost`) drops
-  those streams from memory and leaves their rows undone, for the new owner, which
-  reloads the graph from the store; a store fault reloads the touched streams and the
-  rows are tried again. Rows done are never applied again, whichever way the commit
-  was reported: "stored or not" is the rows' own state.
+  ``NOTIFY oscl_done``. A claim, lease or release of a query is stored at once, outside
+  that commit (:class:`~app.db.claims.QueryClaims`): its row is first *taken*
+  (:meth:`~app.db.inbox.Inbox.take`), so that its caller can no longer cancel it and
+  answer 503 ("not stored") about a lease that was taken; a taken row whose commit
+  fails is applied again, and its caller answered from the last application.
+  A refused lease (:class:`~app.db.leases.StreamsLost`) drops those streams from memory
+  and leaves their rows undone, for the new owner, which reloads the graph from the
+  store; a store fault reloads the touched streams and the rows are tried again. Rows
+  done are never applied again, whichever way the commit was reported: "stored or not"
+  is the rows' own state.
 * the **heartbeat** renews the held leases every ``heartbeat_s`` (a lease lasts
   ``stream_lease_s``) and lists the expired leases of other writers;
 * the **listener** (``LISTEN oscl_inbox``) wakes the writer thread.
@@ -62,6 +67,10 @@ __all__ = ["LeasedRepository", "StreamOwner"]
 
 log = logging.getLogger("oscl.writer")
 POLL_S = 0.25  # the writer thread looks at the inbox at least this often
+# Commands whose effect is stored outside the group commit (app.db.claims, at once):
+# their rows are taken before they are applied (Inbox.take), so no caller cancels one
+# that already leased a query.
+OUTSIDE_THE_COMMIT = frozenset({"Claim", "Lease", "Release"})
 RETRY_S = 1.0  # after a failed commit, before its rows are tried again
 SCAN_S = 1.0  # the inbox is scanned for streams nobody holds at least this often
 
@@ -306,6 +315,13 @@ class StreamOwner(Writer):
         """Apply ``rows`` as one group commit; whether it was stored."""
         if self._stale is not None and not self._reload():
             return False
+        outside = [row.id for row in rows if row.kind in OUTSIDE_THE_COMMIT]
+        if outside:
+            kept = self.inbox.take(outside)
+            # Cancelled by their callers meanwhile: gone, and not to be applied.
+            rows = [row for row in rows if row.kind not in OUTSIDE_THE_COMMIT or row.id in kept]
+            if not rows:
+                return True
         batch: list[Queued] = []
         refused: list[tuple[int, bool, str]] = []
         applied: list[InboxRow] = []
