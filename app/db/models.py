@@ -26,6 +26,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -58,6 +59,10 @@ _NAMING = {
 }
 
 
+# The labels no human gave: the rows of the review queue's partial index.
+_MACHINE_LABELS = "label_source IN ('propagated', 'predicted') AND label IS NOT NULL"
+
+
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=_NAMING)
 
@@ -85,6 +90,15 @@ class Object(Base):
     __table_args__ = (
         UniqueConstraint("stream_id", "vertex", name="uq_objects_stream_vertex"),
         Index("ix_objects_center", "center_id"),
+        # The review queue's (migration 0011; app.db.reads.review writes its terms alike).
+        Index(
+            "ix_objects_review_queue",
+            "stream_id",
+            "label_confidence",
+            "center_id",
+            sqlite_where=text(_MACHINE_LABELS),
+            postgresql_where=text(_MACHINE_LABELS),
+        ),
     )
     id: Mapped[int] = mapped_column(Id, primary_key=True)
     stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
@@ -186,7 +200,10 @@ class Review(Base):
     """
 
     __tablename__ = "reviews"
-    __table_args__ = (Index("ix_reviews_stream_verdict", "stream_id", "verdict"),)
+    __table_args__ = (
+        Index("ix_reviews_stream_verdict", "stream_id", "verdict"),
+        Index("ix_reviews_user", "user_id", "stream_id", "verdict", "object_id"),
+    )
     id: Mapped[int] = mapped_column(Id, primary_key=True)
     stream_id: Mapped[int] = mapped_column(ForeignKey("streams.id"))
     object_id: Mapped[int] = mapped_column(ForeignKey("objects.id"), index=True)

@@ -21,15 +21,38 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
-from sqlalchemy import Engine, Select, Table, and_, case, exists, func, select
+from sqlalchemy import (
+    ColumnElement,
+    Connection,
+    Engine,
+    Select,
+    Table,
+    and_,
+    case,
+    exists,
+    func,
+    literal_column,
+    select,
+)
 
 from ..models import Review
 from ..tables import objects_t, streams_t, users_t
 
-__all__ = ["MACHINE", "REASONS", "SAMPLE_EVERY", "VERDICTS", "ReviewReads", "rate", "reviews_t"]
+__all__ = [
+    "IN_QUEUE",
+    "LEVEL",
+    "MACHINE",
+    "QUEUE_INDEX",
+    "REASONS",
+    "SAMPLE_EVERY",
+    "VERDICTS",
+    "ReviewReads",
+    "rate",
+    "reviews_t",
+]
 
 reviews_t: Table = Review.__table__  # type: ignore[assignment]
 
@@ -37,6 +60,46 @@ reviews_t: Table = Review.__table__  # type: ignore[assignment]
 MACHINE = ("propagated", "predicted")
 REASONS = ("uncertain", "sampled")
 VERDICTS = ("agree", "correct", "skip")
+# The queue index (migration 0011): the machine labels of a stream by confidence, with
+# their cluster. Its predicate is written out as literals in every query here (no bound
+# parameters): SQLite uses a partial index only for a query whose terms match it as
+# written, and a generic PostgreSQL plan only where the predicate holds for every
+# parameter. (Plain columns, no coalesce: PostgreSQL reads an expression index's rows
+# from the table, not from the index alone.)
+QUEUE_INDEX = "ix_objects_review_queue"
+QUEUE_WHERE = "label_source IN ('propagated', 'predicted') AND label IS NOT NULL"
+
+
+def _in_queue(t: Table | Any) -> ColumnElement[bool]:
+    return and_(
+        t.c.label_source.in_([literal_column(f"'{m}'") for m in MACHINE]), t.c.label.is_not(None)
+    )
+
+
+def _at(t: Table | Any, level: float | None) -> ColumnElement[bool]:
+    """The labels of confidence ``level`` (None: stored without one)."""
+    c = t.c.label_confidence
+    return c.is_(None) if level is None else c == level
+
+
+def _among(column: Any, ids: Iterable[int], negate: bool = False) -> ColumnElement[bool]:
+    """``column IN (ids)`` (``NOT IN``) with the integers written into the statement:
+    SQLAlchemy's expanding parameters cost a few microseconds each per execution (2 ms
+    for 500), and an integer needs no quoting."""
+    listed: ColumnElement[Any] = literal_column("(" + ", ".join(str(int(i)) for i in ids) + ")")
+    return column.op("NOT IN" if negate else "IN", is_comparison=True)(listed)  # type: ignore[no-any-return]
+
+
+IN_QUEUE = _in_queue(objects_t)
+# (Made once: an alias builds its column collection on first use.)
+_AT_LEVEL = objects_t.alias("at_level")
+_MEMBER = objects_t.alias("member")
+# The queue's order's first key: the confidence, none counting as the least sure (-1).
+LEVEL = func.coalesce(objects_t.c.label_confidence, -1.0)
+# Centers per statement when the heaviest clusters tie (bound parameters stay few).
+_CHUNK = 500
+# Vertices drawn per probe of a sampled pick, before one walk of the queue.
+_PROBES = (32, 256)
 # Every SAMPLE_EVERY-th verdict of a reviewer is of a label drawn at random (1 in 5).
 SAMPLE_EVERY = 5
 # A two-sided 95 % Wilson interval for the agreement rate.
@@ -76,33 +139,37 @@ class ReviewReads:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
-    def _queue(self, stream_id: int, user_id: int, skip: Sequence[int] = ()) -> Select[Any]:
-        """The stream's reviewable objects (id, mass), most uncertain first, but those of
-        ``skip``."""
+    def _open(self, user_id: int, skip: Sequence[int] = ()) -> list[ColumnElement[bool]]:
+        """The terms that keep an object of the queue for ``user_id``: not skipped by them
+        with the label it has now, not one of ``skip``."""
         o, r = objects_t, reviews_t
-        mass = (
-            select(o.c.center_id, func.count().label("mass"))
-            .where(o.c.stream_id == stream_id)
-            .group_by(o.c.center_id)
-            .subquery()
-        )
         skipped = exists().where(
             r.c.object_id == o.c.id,
             r.c.user_id == user_id,
             r.c.verdict == "skip",
             r.c.shown_label == o.c.label,
         )
+        terms: list[ColumnElement[bool]] = [~skipped]
+        if skip:
+            terms.append(_among(o.c.id, skip, negate=True))
+        return terms
+
+    def _queue(self, stream_id: int, user_id: int, skip: Sequence[int] = ()) -> Select[Any]:
+        """The whole queue (id, mass) in its order: the rule written as one query, which
+        sorts every machine label of the stream. :meth:`next_item` finds its head and a
+        uniform draw without it; the tests hold the two to the same answer."""
+        o = objects_t
+        mass = (
+            select(o.c.center_id, func.count().label("mass"))
+            .where(o.c.stream_id == stream_id)
+            .group_by(o.c.center_id)
+            .subquery()
+        )
         return (
             select(o.c.id, mass.c.mass)
             .join(mass, mass.c.center_id == o.c.center_id)
-            .where(
-                o.c.stream_id == stream_id,
-                o.c.label_source.in_(MACHINE),
-                o.c.label.is_not(None),
-                ~skipped,
-                o.c.id.not_in(list(skip)),
-            )
-            .order_by(func.coalesce(o.c.label_confidence, -1.0), mass.c.mass.desc(), o.c.id)
+            .where(o.c.stream_id == stream_id, IN_QUEUE, *self._open(user_id, skip))
+            .order_by(LEVEL, mass.c.mass.desc(), o.c.id)
         )
 
     def stream(self, name: str) -> tuple[int, str | None] | None:
@@ -114,17 +181,21 @@ class ReviewReads:
 
     def verdicts_by(self, stream_id: int, user_id: int) -> int:
         """How many agreements and corrections ``user_id`` gave in the stream."""
-        r = reviews_t
         with self.engine.connect() as conn:
-            return int(
-                conn.execute(
-                    select(func.count()).where(
-                        r.c.stream_id == stream_id,
-                        r.c.user_id == user_id,
-                        r.c.verdict.in_(("agree", "correct")),
-                    )
-                ).scalar_one()
-            )
+            return self._verdicts_by(conn, stream_id, user_id)
+
+    @staticmethod
+    def _verdicts_by(conn: Connection, stream_id: int, user_id: int) -> int:
+        r = reviews_t
+        return int(
+            conn.execute(
+                select(func.count()).where(
+                    r.c.user_id == user_id,
+                    r.c.stream_id == stream_id,
+                    r.c.verdict.in_([literal_column("'agree'"), literal_column("'correct'")]),
+                )
+            ).scalar_one()
+        )
 
     def next_item(
         self, stream_id: int, user_id: int, pick: str | None = None, skip: Sequence[int] = ()
@@ -132,20 +203,186 @@ class ReviewReads:
         """``(object id, reason, mass, queue length)`` of what ``user_id`` reviews next
         (``pick``: force ``uncertain`` or ``sampled``; ``skip``: object ids to pass over);
         None when the queue is empty."""
-        queue = self._queue(stream_id, user_id, skip)
-        done = self.verdicts_by(stream_id, user_id)
-        reason = pick or ("sampled" if done % SAMPLE_EVERY == SAMPLE_EVERY - 1 else "uncertain")
+        open_ = self._open(user_id, skip)
         with self.engine.connect() as conn:
-            n = int(conn.execute(select(func.count()).select_from(queue.subquery())).scalar_one())
-            if n == 0:
+            done = self._verdicts_by(conn, stream_id, user_id)
+            reason = pick or ("sampled" if done % SAMPLE_EVERY == SAMPLE_EVERY - 1 else "uncertain")
+            n = self._length(conn, stream_id, user_id, skip)
+            head = None if n == 0 else self._head(conn, stream_id, open_)
+            if head is None:
                 return None
             if reason == "sampled" and n > 1:
                 # Uniform among the rest of the queue (the head is the uncertain pick).
-                at = random.Random(f"{user_id}:{stream_id}:{done}").randrange(1, n)
-            else:
-                at, reason = 0, "uncertain"
-            row = conn.execute(queue.offset(at).limit(1)).one()
-        return int(row[0]), reason, int(row[1]), n
+                rng = random.Random(f"{user_id}:{stream_id}:{done}")
+                drawn = self._draw(conn, stream_id, open_, head[0], n, rng)
+                if drawn is not None:
+                    return drawn, "sampled", self._mass(conn, drawn), n
+            return head[0], "uncertain", head[1], n
+
+    @staticmethod
+    def _head(
+        conn: Connection, stream_id: int, open_: list[ColumnElement[bool]]
+    ) -> tuple[int, int] | None:
+        """The queue's first (id, mass), without sorting it: the lowest confidence level
+        the queue reaches (the first open row of the queue index), the masses of the
+        clusters with a label at that level (counted on ``ix_objects_center``), then the
+        oldest open object of the heaviest of those clusters (the next heaviest if every
+        one of its labels at that level is closed to the caller)."""
+        o = objects_t
+        at = _AT_LEVEL
+        base = (o.c.stream_id == stream_id, IN_QUEUE)
+        # None first (the least sure), then the lowest confidence.
+        c = o.c.label_confidence
+        level: float | None = None
+        if conn.execute(select(o.c.id).where(*base, c.is_(None), *open_).limit(1)).first() is None:
+            lowest = conn.execute(
+                select(c).where(*base, c.is_not(None), *open_).order_by(c).limit(1)
+            ).first()
+            if lowest is None:
+                return None
+            level = float(lowest[0])
+        at_level = _at(o, level)
+        # Each cluster with a label at that level once (one range of the queue index,
+        # in center order), its mass counted on ix_objects_center.
+        member = _MEMBER
+        ranked = (
+            select(
+                at.c.center_id,
+                select(func.count())
+                .select_from(member)
+                .where(member.c.center_id == at.c.center_id)
+                .scalar_subquery()
+                .label("mass"),
+            )
+            .where(at.c.stream_id == stream_id, _in_queue(at), _at(at, level))
+            .group_by(at.c.center_id)
+            .subquery()
+        )
+        by_mass = select(ranked.c.center_id, ranked.c.mass).order_by(
+            ranked.c.mass.desc(), ranked.c.center_id
+        )
+        below: int | None = None
+        while True:
+            # The heaviest clusters left (all those of the heaviest mass left).
+            page = by_mass if below is None else by_mass.where(ranked.c.mass < below)
+            rows = conn.execute(page.limit(_CHUNK)).all()
+            if not rows:
+                return None  # pragma: no cover - the level's own row is open
+            top = int(rows[0][1])
+            group = [int(c) for c, m in rows if m == top]
+            if len(group) == _CHUNK:
+                group = [int(c) for c, _ in conn.execute(by_mass.where(ranked.c.mass == top))]
+            best: int | None = None
+            for i in range(0, len(group), _CHUNK):
+                found = conn.execute(
+                    select(o.c.id)
+                    .where(*base, at_level, _among(o.c.center_id, group[i : i + _CHUNK]), *open_)
+                    .order_by(o.c.id)
+                    .limit(1)
+                ).scalar()
+                if found is not None and (best is None or found < best):
+                    best = int(found)
+            if best is not None:
+                return best, top
+            below = top
+
+    @staticmethod
+    def _length(
+        conn: Connection,
+        stream_id: int,
+        user_id: int,
+        skip: Sequence[int],
+    ) -> int:
+        """How many objects the queue holds for ``user_id``: the stream's machine labels
+        (counted on the queue index alone) but those closed to the caller, which are
+        found from the caller's skips and ``skip`` (few) rather than row by row."""
+        o, r = objects_t, reviews_t
+        every = conn.execute(
+            select(func.count()).where(o.c.stream_id == stream_id, IN_QUEUE)
+        ).scalar_one()
+        closed = {
+            int(i)
+            for (i,) in conn.execute(
+                select(o.c.id)
+                .select_from(r.join(o, o.c.id == r.c.object_id))
+                .where(
+                    r.c.user_id == user_id,
+                    r.c.stream_id == stream_id,
+                    r.c.verdict == "skip",
+                    r.c.shown_label == o.c.label,
+                    o.c.stream_id == stream_id,
+                    IN_QUEUE,
+                )
+            )
+        }
+        if skip:
+            closed.update(
+                int(i)
+                for (i,) in conn.execute(
+                    select(o.c.id).where(_among(o.c.id, skip), o.c.stream_id == stream_id, IN_QUEUE)
+                )
+            )
+        return int(every) - len(closed)
+
+    @staticmethod
+    def _draw(
+        conn: Connection,
+        stream_id: int,
+        open_: list[ColumnElement[bool]],
+        head: int,
+        n: int,
+        rng: random.Random,
+    ) -> int | None:
+        """An object drawn uniformly among the ``n - 1`` open ones of the queue but
+        ``head``, by ``rng``; None if the queue changed under the draw.
+
+        Vertices are probed at random (the stream's ``(stream_id, vertex)`` key) and the
+        first one drawn that is in the queue is taken: a uniform pick among the queue
+        for as long as its objects are a fair share of the stream; where after
+        ``_PROBES`` no draw hit, one index-ordered walk of the queue takes the ``k``-th.
+        """
+        o = objects_t
+        top = conn.execute(select(func.max(o.c.vertex)).where(o.c.stream_id == stream_id)).scalar()
+        if top is not None:
+            for size in _PROBES:
+                drawn = [rng.randrange(int(top) + 1) for _ in range(size)]
+                hit = dict(
+                    conn.execute(
+                        select(o.c.vertex, o.c.id).where(
+                            o.c.stream_id == stream_id,
+                            _among(o.c.vertex, sorted(set(drawn))),
+                            IN_QUEUE,
+                            o.c.id != head,
+                            *open_,
+                        )
+                    ).all()
+                )
+                for v in drawn:
+                    if v in hit:
+                        return int(hit[v])
+        at = rng.randrange(n - 1)
+        found = conn.execute(
+            select(o.c.id)
+            .where(o.c.stream_id == stream_id, IN_QUEUE, o.c.id != head, *open_)
+            .order_by(o.c.label_confidence, o.c.center_id, o.c.id)
+            .offset(at)
+            .limit(1)
+        ).scalar()
+        return None if found is None else int(found)
+
+    @staticmethod
+    def _mass(conn: Connection, object_id: int) -> int:
+        o, c = objects_t, _MEMBER
+        return int(
+            conn.execute(
+                select(func.count())
+                .select_from(c)
+                .where(
+                    c.c.center_id
+                    == select(o.c.center_id).where(o.c.id == object_id).scalar_subquery()
+                )
+            ).scalar_one()
+        )
 
     def mass_of(self, center_id: int) -> int:
         o = objects_t
