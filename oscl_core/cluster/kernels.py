@@ -131,41 +131,63 @@ def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no co
 
 
 # The coarse pass over 16- or 8-bit rows (``coarse_l1``): float32 terms summed in
-# float32 over blocks of _BLOCK, the blocks in float64. Its rounding error is bounded
-# in ``coarse_l1``'s docstring; a block of fixed length lets LLVM vectorise the inner loop.
-_BLOCK = 256
+# float32 over blocks of a fixed length (so that LLVM vectorises the inner loop: a
+# block length passed at run time is not, and measured 8× slower), the blocks in
+# float64. Longer blocks cost less per element (the float32 sum of a block's vector
+# lanes comes once a block) and round more. 16 bits keep 256: their own error
+# (±0.003 % of a distance) is of the order of the rounding's, so longer blocks would
+# widen the intervals. 8 bits, whose error is ±0.75 %, take 1,024: 18 % less time a
+# row at d = 42,000 (4.6 → 3.7 µs, one thread, rows from memory), for a rounding bound
+# still 100× below their own. The bounds are in ``coarse_l1``'s docstring.
+_BLOCK16, _BLOCK8 = 256, 1024
 
 
-@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
-def _l1_coarse(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
-    n = x.shape[0]
-    full = n - n % _BLOCK
-    acc = 0.0
-    for j0 in range(0, full, _BLOCK):
+def _coarse_kernels(block: int) -> tuple[Any, Any]:
+    """The serial and the parallel coarse pass with float32 blocks of ``block`` terms."""
+
+    @numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+    def l1(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
+        n = x.shape[0]
+        full = n - n % block
+        acc = 0.0
+        for j0 in range(0, full, block):
+            part = np.float32(0.0)
+            for j in range(block):  # a constant trip count: one vectorised loop
+                part += abs(x[j0 + j] - scale * np.float32(q[j0 + j]))
+            acc += np.float64(part)
         part = np.float32(0.0)
-        for j in range(_BLOCK):  # a constant trip count: one vectorised loop
-            part += abs(x[j0 + j] - scale * np.float32(q[j0 + j]))
-        acc += np.float64(part)
-    part = np.float32(0.0)
-    for j in range(full, n):
-        part += abs(x[j] - scale * np.float32(q[j]))
-    return acc + np.float64(part)
+        for j in range(full, n):
+            part += abs(x[j] - scale * np.float32(q[j]))
+        return acc + np.float64(part)
+
+    @numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+    def serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+        for k in range(out.shape[0]):
+            out[k] = l1(x, Q[k], scale[k])
+
+    @numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+    def parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+        for k in numba.prange(out.shape[0]):
+            out[k] = l1(x, Q[k], scale[k])
+
+    return serial, parallel
 
 
-@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
-def _coarse_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
-    for k in range(out.shape[0]):
-        out[k] = _l1_coarse(x, Q[k], scale[k])
+_COARSE = {
+    np.dtype(np.int16): _coarse_kernels(_BLOCK16),
+    np.dtype(np.int8): _coarse_kernels(_BLOCK8),
+}
 
 
-@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
-def _coarse_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
-    for k in numba.prange(out.shape[0]):
-        out[k] = _l1_coarse(x, Q[k], scale[k])
+def _rounding(block: int) -> float:
+    """A relative bound of a coarse pass's rounding with float32 blocks of ``block``
+    terms, against ‖x‖₁ + ‖r̂‖₁, with a margin of 30 % (see coarse_l1)."""
+    return 1.3 * (block - 1 + 2.01) * 2.0**-24
 
 
-# Relative bound of the coarse pass's rounding, against ‖x‖₁ + ‖r̂‖₁ (see coarse_l1).
-COARSE_ROUNDING = 2e-5
+#: Relative bound of the coarse pass's rounding against ‖x‖₁ + ‖r̂‖₁, by the rows'
+#: integer type (see coarse_l1): 2.0e-5 for int16, 8.0e-5 for int8.
+COARSE_ROUNDING = {np.dtype(np.int16): _rounding(_BLOCK16), np.dtype(np.int8): _rounding(_BLOCK8)}
 
 
 def coarse_l1(
@@ -179,10 +201,11 @@ def coarse_l1(
 
     Computed in float32 (twice the SIMD width of float64) and therefore not exact: each term
     ``|x_j − s·q_j|`` is off by at most 2⁻²⁴·(|x_j| + 2.01·|s·q_j|), and a block sum
-    of 256 such terms, in whatever order, by at most 255·2⁻²⁴ of its terms' sum,
-    which is ≤ ‖x‖₁ + ‖r̂‖₁. So the result is within ``COARSE_ROUNDING`` ·
-    (‖x‖₁ + ‖r̂‖₁) of the exact L1 distance to ``r̂`` (2e-5 holds that with a margin
-    of 30 %). :class:`~oscl_core.labelling._coarse.CoarseRows` adds that to its bounds.
+    of B such terms (256 for int16, 1,024 for int8), in whatever order, by at most
+    (B − 1)·2⁻²⁴ of its terms' sum, which is ≤ ‖x‖₁ + ‖r̂‖₁. So the result is within
+    ``COARSE_ROUNDING[Q.dtype]`` · (‖x‖₁ + ‖r̂‖₁) of the exact L1 distance to ``r̂``
+    ((B + 1.01)·2⁻²⁴ with a margin of 30 %).
+    :class:`~oscl_core.labelling._coarse.CoarseRows` adds that to its bounds.
     """
     if x.dtype != np.float32 or x.ndim != 1 or Q.ndim != 2 or Q.shape[1] != x.shape[0]:
         raise DimensionMismatchError(
@@ -194,7 +217,8 @@ def coarse_l1(
     if n:
         # (the same threshold in bytes read as the float32 kernels')
         parallel = n > 1 and n * Q.shape[1] * Q.itemsize >= 4 * _PARALLEL_MIN_WORK
-        (_coarse_parallel if parallel else _coarse_serial)(Q[:n], scale[:n], x, out)
+        serial, threads = _COARSE[Q.dtype]
+        (threads if parallel else serial)(Q[:n], scale[:n], x, out)
     return out
 
 
@@ -456,5 +480,5 @@ def warm_up() -> None:
     for qt in (np.int16, np.int8):
         for dt in (np.float32, np.float64):
             _quantise(np.zeros(4, dtype=dt), 127, np.zeros(4, dtype=qt))
-        for coarse in (_coarse_serial, _coarse_parallel):
+        for coarse in _COARSE[np.dtype(qt)]:
             coarse(np.zeros((2, 4), dtype=qt), scale, np.zeros(4, dtype=np.float32), np.empty(2))

@@ -54,7 +54,7 @@ _BITS = (16, 8)
 
 # Added to the relative rounding slack: the float64 sums of e and of the exact L1
 # pass (≤ d · 2⁻⁵³ of their terms' sum) are far below it, but a bound must hold.
-_SLACK = COARSE_ROUNDING + 1e-9
+_EXTRA_SLACK = 1e-9
 
 
 class CoarseRows:
@@ -74,6 +74,7 @@ class CoarseRows:
         # The copies grow without copying (a reserved mapping, as the features'): a
         # copy of every row of a paper-scale stream is 1.8 GB at 8 bits.
         self._q = RowStore(self.dim, np.dtype(np.int16 if bits == 16 else np.int8))
+        self._slack = COARSE_ROUNDING[self._q.dtype] + _EXTRA_SLACK
         self._row = np.zeros(self.dim, dtype=self._q.dtype)  # a blank row to append
         self._scale = np.zeros(0, dtype=np.float32)
         self._err = np.zeros(0, dtype=np.float64)  # ‖r − r̂‖₁
@@ -118,7 +119,7 @@ class CoarseRows:
         xv = np.ascontiguousarray(x64, dtype=np.float32)
         x32 = xv.astype(np.float64)
         approx = coarse_l1(xv, self._q.view(), self._scale, self._n)
-        slack = _SLACK * (float(np.abs(x32).sum()) + self._norm[: self._n])
+        slack = self._slack * (float(np.abs(x32).sum()) + self._norm[: self._n])
         width = self._err[: self._n] + slack + float(np.abs(x64 - x32).sum())
         return approx - width, approx + width
 
