@@ -57,7 +57,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from _live import free_port, process_tree, rss_bytes  # noqa: E402
+from _live import cpu_meter, free_port, process_tree, rss_bytes  # noqa: E402
 
 from oscl_core.evaluation.synthetic import stream_chunks  # noqa: E402
 
@@ -390,7 +390,8 @@ def main(argv: list[str] | None = None) -> int:
             f"({args.store}), {args.robots} robots, 1 supervisor",
             flush=True,
         )
-        with MemoryMeter(server.proc.pid) as mem:
+        cpu: dict[str, Any] = {}
+        with MemoryMeter(server.proc.pid) as mem, cpu_meter(server.proc.pid, cpu):
             run = asyncio.run(drive(server, key, token, args))
             drained = time.perf_counter()
             peak = mem.peak_hwm()
@@ -431,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
         "answers": len(run.answers),
         "answers_refused_409": len(run.refused),
         "answer_ms": {"p50": pct(run.answers, 50), "p99": pct(run.answers, 99)},
+        "server_cpu_s": cpu["server_cpu_s"],  # the server process, every thread
+        "client_cpu_s": cpu["client_cpu_s"],
         "startup_s": startup_s,
         "raw_feature_bytes": raw,
         "peak_rss_bytes": peak,
@@ -459,6 +462,12 @@ def main(argv: list[str] | None = None) -> int:
         f"ack latency ms: p50 {out['ack_ms']['p50']:.1f}  p99 {out['ack_ms']['p99']:.1f}  "
         f"max {out['ack_ms']['max']:.1f}"
     )
+    if out["server_cpu_s"] is not None:
+        print(
+            f"server CPU {out['server_cpu_s']:.0f} s "
+            f"({1000 * out['server_cpu_s'] / max(len(run.acked), 1):.2f} ms per object, "
+            f"answers included); client CPU {out['client_cpu_s']:.0f} s"
+        )
     print(
         f"answers {out['answers']}: p50 {out['answer_ms']['p50']:.1f} ms, "
         f"p99 {out['answer_ms']['p99']:.1f} ms; {len(run.refused)} refused with 409 "
