@@ -23,8 +23,9 @@ reviewers 300 more. Then, on the schema before migration 0011 with the code befo
 sampled pick) and on the schema after it with :class:`app.db.reads.review.ReviewReads`,
 ``--repeat`` calls each of an uncertain and a sampled pick (each call with a new
 verdict count, so the sampled draws differ) are timed: the median and p90 wall time of
-a call and the CPU seconds of this process per call (PostgreSQL's own backend CPU is not
-in it; SQLite runs in this process). Before and after must give the same uncertain pick
+a call, the CPU milliseconds per call of this process (``cpu ms``: SQLite runs in it)
+and of the database's PostgreSQL backends (``db cpu``, from ``/proc``; clock ticks of
+10 ms, so read it over the 20 calls). Before and after must give the same uncertain pick
 (the rule is the same; the sampled pick is a different uniform draw), else exit 1.
 PostgreSQL tables are ``VACUUM ANALYZE``d after loading, as autovacuum would do to a
 table of that size. Use ``NUMBA_NUM_THREADS=1`` and a quiet machine; the load average is
@@ -209,15 +210,36 @@ def load(engine: Engine, n: int, kind: str, seed: int = 0) -> dict[str, int]:
 # --------------------------------------------------------------------------- timing
 
 
-def _time(call: Any, repeat: int) -> tuple[list[float], float, list[Any]]:
-    """Wall seconds of each call, the process CPU seconds per call, the answers."""
+def _backend_cpu(engine: Engine) -> float:
+    """CPU seconds so far of this database's PostgreSQL backends (``/proc``: the server
+    runs on this machine); 0 on SQLite, which runs in this process."""
+    if engine.dialect.name != "postgresql":
+        return 0.0
+    with engine.connect() as conn:
+        pids = conn.execute(
+            text("SELECT pid FROM pg_stat_activity WHERE datname = current_database()")
+        ).scalars()
+        total = 0
+        for pid in pids:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            total += int(fields[11]) + int(fields[12])  # utime, stime (ticks)
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def _time(engine: Engine, call: Any, repeat: int) -> tuple[list[float], float, float, list[Any]]:
+    """Wall seconds of each call, this process's and the database backends' CPU seconds
+    per call, the answers."""
     walls, out = [], []
-    cpu0 = time.process_time()
+    cpu0, db0 = time.process_time(), _backend_cpu(engine)
     for i in range(repeat):
         t0 = time.perf_counter()
         out.append(call(i))
         walls.append(time.perf_counter() - t0)
-    return walls, (time.process_time() - cpu0) / repeat, out
+    cpu, db = time.process_time() - cpu0, _backend_cpu(engine) - db0
+    return walls, cpu / repeat, db / repeat, out
 
 
 def _ms(walls: Sequence[float]) -> str:
@@ -258,11 +280,11 @@ def measure(engine: Engine, n: int, kind: str, repeat: int) -> tuple[list[str], 
                     return reads.next_item(1, REVIEWER, pick)
 
             call(0)  # warm: connection, plan caches
-            walls, cpu, out = _time(call, repeat)
+            walls, cpu, db, out = _time(engine, call, repeat)
             results[f"{phase}:{pick}"] = out
             rows.append(
                 f"{store:10} {kind:6} {n:7d} {counts['queue']:6d} {phase:6} {pick:9} "
-                f"{_ms(walls)} {1000 * cpu:8.2f}"
+                f"{_ms(walls)} {1000 * cpu:8.2f} {1000 * db:8.2f}"
             )
     before, after = results["before:uncertain"][0], results["after:uncertain"][0]
     if before[:2] != after[:2] or before[3] != after[3] or before[2] != after[2]:
@@ -332,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS', '-')}")
     print(
         f"{'store':10} {'kind':6} {'n':>7} {'queue':>6} {'code':6} {'pick':9} "
-        f"{'p50 ms':>8} {'p90 ms':>8} {'cpu ms':>8}"
+        f"{'p50 ms':>8} {'p90 ms':>8} {'cpu ms':>8} {'db cpu':>8}"
     )
     ok = True
     for store in args.stores.split(","):

@@ -273,11 +273,14 @@ class ReviewReads:
             if len(group) == _CHUNK:
                 group = [int(c) for c, _ in conn.execute(by_mass.where(ranked.c.mass == top))]
             best: int | None = None
+            # (By ``id + 0``: ordered by the bare id, PostgreSQL walks the primary key
+            # from the start and filters; this way it takes these clusters' range of
+            # the queue index and sorts the few rows it finds.)
             for i in range(0, len(group), _CHUNK):
                 found = conn.execute(
                     select(o.c.id)
                     .where(*base, at_level, _among(o.c.center_id, group[i : i + _CHUNK]), *open_)
-                    .order_by(o.c.id)
+                    .order_by(o.c.id + 0)
                     .limit(1)
                 ).scalar()
                 if found is not None and (best is None or found < best):
@@ -409,9 +412,8 @@ class ReviewReads:
             ).all()
             waiting: dict[int, int] = dict(
                 conn.execute(
-                    select(o.c.stream_id, func.count())
-                    .where(o.c.label_source.in_(MACHINE), o.c.label.is_not(None))
-                    .group_by(o.c.stream_id)
+                    # (On the queue index: IN_QUEUE is its predicate, as written.)
+                    select(o.c.stream_id, func.count()).where(IN_QUEUE).group_by(o.c.stream_id)
                 ).all()
             )
         out = []
