@@ -1,9 +1,10 @@
 """``oscl worker``: takes feature jobs from RabbitMQ, answers each job's server.
 
 One worker takes one job (one or more crops) at a time (prefetch 1), answers each crop
-as soon as it is coded, and acknowledges the job only after every reply is confirmed by
-the broker (acks late): a worker killed mid-job, or before the acknowledgement, leaves
-the job to be delivered again, to it or another worker. The crops are coded in a child
+as soon as it is coded, and acknowledges the job only after every reply (acks late),
+on the same channel, which the broker handles in order: once it takes the ack, the
+replies are in their queue. A worker killed mid-job, or before the acknowledgement,
+leaves the job to be delivered again, to it or another worker. The crops are coded in a child
 process (:mod:`app.worker.extract`) under the time limit, per crop; a child that dies or
 runs past it is replaced and the job given back to the queue, which delivers it once
 more and then dead-letters it (:mod:`app.worker.protocol`): every worker also reads the
@@ -195,7 +196,8 @@ async def _reply(
     job_extract_ms: float = 0.0,
     stamps: tuple[float, ...] = (),
 ) -> None:
-    """Publish a crop's reply and wait for the broker's confirmation. ``stamps``: the
+    """Publish a crop's reply: returns once it is written to the broker's connection (on
+    a channel with publisher confirms, once the broker confirmed it). ``stamps``: the
     wall clock at the job's delivery here and through its extraction (``trace`` in the
     reply, with the moment it is published last)."""
     if not reply_to:
@@ -306,7 +308,11 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                 )
                 await job.reject(requeue=True)
                 return
-            await asyncio.gather(*replies)  # every reply confirmed, then the ack
+            # Every reply written, then the ack, on the same channel: the broker handles
+            # a channel's frames in order, so the replies are in their queue when it takes
+            # the ack. No confirm is awaited (it would add a round trip between jobs, while
+            # the extraction process waits, and a transient reply it confirmed is no safer).
+            await asyncio.gather(*replies)
             await job.ack()
             done += 1
             log.info(
@@ -351,7 +357,7 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                         delivery_mode=aio_pika.DeliveryMode.PERSISTENT,
                         expiration=ttl,
                     )
-                    await channel.default_exchange.publish(message, routing_key=queue_name)
+                    await dead_channel.default_exchange.publish(message, routing_key=queue_name)
                 log.warning(
                     "a job that crashed workers twice is split into one job per crop",
                     extra={"job": job.correlation_id, "crops": len(crops)},
@@ -363,18 +369,23 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
             f"(or ran past the job time limit of {limit:g} s twice); it is not retried"
         )
         for crop in crops:
-            await _reply(channel, job.reply_to, crop, REFUSED, refusal)
+            await _reply(dead_channel, job.reply_to, crop, REFUSED, refusal)
         log.warning("poison job answered with 422", extra={"job": job.correlation_id})
         await job.ack()
 
     connection = await aio_pika.connect_robust(settings.broker_url)
     try:
-        channel = await connection.channel(publisher_confirms=True)
+        # Jobs and their replies on one channel (no publisher confirms: see on_job); the
+        # dead letters on another, whose split jobs must be confirmed in the durable queue
+        # before the dead letter is acknowledged.
+        channel = await connection.channel(publisher_confirms=False)
         await channel.set_qos(prefetch_count=1)
         queue = await channel.declare_queue(
             queue_name, durable=True, arguments=job_queue_arguments(queue_name)
         )
-        dead = await channel.declare_queue(dead_queue(queue_name), durable=True)
+        dead_channel = await connection.channel(publisher_confirms=True)
+        await dead_channel.set_qos(prefetch_count=1)
+        dead = await dead_channel.declare_queue(dead_queue(queue_name), durable=True)
         tags = [await queue.consume(on_job), await dead.consume(on_dead)]
         sets = ", ".join(f"{p} ({d[:12]}…)" for d, p in own.items()) or "none"
         log.info(
