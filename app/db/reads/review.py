@@ -234,9 +234,14 @@ class ReviewReads:
         # None first (the least sure), then the lowest confidence.
         c = o.c.label_confidence
         level: float | None = None
-        if conn.execute(select(o.c.id).where(*base, c.is_(None), *open_).limit(1)).first() is None:
+        # (Ordered as the index is: else PostgreSQL, seeing the pending rows' NULL
+        # confidences in its statistics, may walk ix_objects_center or the table for a
+        # machine label without one where the queue index's range of them is empty.)
+        in_order = (c, o.c.center_id)
+        first_none = select(o.c.id).where(*base, c.is_(None), *open_).order_by(*in_order)
+        if conn.execute(first_none.limit(1)).first() is None:
             lowest = conn.execute(
-                select(c).where(*base, c.is_not(None), *open_).order_by(c).limit(1)
+                select(c).where(*base, c.is_not(None), *open_).order_by(*in_order).limit(1)
             ).first()
             if lowest is None:
                 return None
