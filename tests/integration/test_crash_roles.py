@@ -7,15 +7,16 @@ without one (the row is then cancelled: not stored). The harness's robots and
 supervisors (:mod:`tests.integration._crash`) are spread over both replicas, each
 client on one replica per life, drawn at random. At the moment the plan draws, a
 writer that owns a stream is SIGKILLed (one round in four both writers, so that
-writes find no owner at all), and one round in three an api replica too. The
-clients keep working for up to 3 s (through the takeover: the survivor claims the
-dead writer's streams once their leases expire, and loads their graphs from the
-store), then the dead processes are started again — a writer's restart itself
-killed at a random moment of its start-up one time in four — the robots finish
-their budget, the supervisors stop, the inbox drains (a forwarded write whose api
-replica died is still applied by the owner), and the harness's checks run,
-``OSCL_CRASH_ROLES_KILLS`` times (6 by default: about two minutes on two loaded
-cores). ``OSCL_CRASH_SEED`` replays a plan (the processes' timing aside).
+writes find no owner at all), and one round in three an api replica too (each of
+these at least once in a run of three kills or more). The clients keep working for
+up to 3 s (through the takeover: the survivor claims the dead writer's streams once
+their leases expire, and loads their graphs from the store), then the dead
+processes are started again — a writer's restart itself killed at a random moment
+of its start-up one time in four — the robots finish their budget, the supervisors
+stop, the inbox drains (a forwarded write whose api replica died is still applied
+by the owner), and the harness's checks run. ``OSCL_CRASH_ROLES_KILLS`` rounds (6
+by default: two to three minutes on two loaded cores); ``OSCL_CRASH_SEED`` replays
+a plan (the processes' timing aside).
 
 What differs from one process, and how it is handled:
 
@@ -44,6 +45,7 @@ from __future__ import annotations
 import random
 import signal
 import time
+from collections import Counter
 from typing import TYPE_CHECKING
 
 import httpx
@@ -90,7 +92,8 @@ class Fleet:
         self.apis = apis
         self.dead: list[LiveServer] = []  # killed, not started again yet
         self.killed: list[LiveServer] = []  # killed in this round
-        self.startup_kills = 0
+        self.rounds = 0
+        self.counts: Counter[str] = Counter()
 
     def owned(self) -> dict[int, list[str]]:
         """pid → the streams whose live lease it holds."""
@@ -107,13 +110,15 @@ class Fleet:
         """SIGKILL an owning writer (sometimes both), sometimes an api replica; what died."""
         owned = self.owned()
         owners = [w for w in self.writers if w.proc is not None and w.proc.pid in owned]
-        victims = (
-            list(self.writers)
-            if rng.random() < BOTH_WRITERS_P
-            else [rng.choice(owners or self.writers)]
-        )
-        if rng.random() < API_KILL_P:
+        self.rounds += 1
+        # Each at random, and each at least once in a run of 3 kills or more.
+        both = rng.random() < BOTH_WRITERS_P or (self.rounds == 2 and not self.counts["both"])
+        api = rng.random() < API_KILL_P or (self.rounds == 3 and not self.counts["api"])
+        victims = list(self.writers) if both else [rng.choice(owners or self.writers)]
+        self.counts["both"] += both
+        if api:
             victims.append(rng.choice(self.apis))
+            self.counts["api"] += 1
         said = []
         for v in victims:
             streams = owned.get(v.proc.pid, []) if v.proc is not None else []
@@ -133,7 +138,7 @@ class Fleet:
             w.start(wait=False)
             time.sleep(delay)
             w.kill9()
-            self.startup_kills += 1
+            self.counts["start-up"] += 1
             said = f", {w.data_dir.name} again {delay:.2f} s into its restart"
         start_all(*self.dead)
         self.dead = []
@@ -234,7 +239,12 @@ def test_random_sigkills_of_writers_and_replicas_lose_nothing_acknowledged(
         plans,
         led,
         before["events"][0],
-        f"{fleet.startup_kills} kills during a restart; highest lease epoch {epoch}; "
+        f"{fleet.counts['both']} kills of both writers, {fleet.counts['api']} of an api "
+        f"replica, {fleet.counts['start-up']} during a writer's restart; highest lease "
+        f"epoch {epoch}; "
         f"rounds took {', '.join(f'{t:.0f}' for t in took)} s; ",
     )
     assert int(epoch) >= 2, "no stream ever changed hands"
+    if kills >= 3:
+        assert fleet.counts["both"], fleet.counts
+        assert fleet.counts["api"], fleet.counts
