@@ -36,6 +36,7 @@ from sqlalchemy import (
     func,
     literal_column,
     select,
+    union,
 )
 
 from ..models import Review
@@ -205,16 +206,15 @@ class ReviewReads:
         None when the queue is empty."""
         open_ = self._open(user_id, skip)
         with self.engine.connect() as conn:
-            done = self._verdicts_by(conn, stream_id, user_id)
+            done, n, top = self._counts(conn, stream_id, user_id, skip)
             reason = pick or ("sampled" if done % SAMPLE_EVERY == SAMPLE_EVERY - 1 else "uncertain")
-            n = self._length(conn, stream_id, user_id, skip)
             head = None if n == 0 else self._head(conn, stream_id, open_)
             if head is None:
                 return None
             if reason == "sampled" and n > 1:
                 # Uniform among the rest of the queue (the head is the uncertain pick).
                 rng = random.Random(f"{user_id}:{stream_id}:{done}")
-                drawn = self._draw(conn, stream_id, open_, head[0], n, rng)
+                drawn = self._draw(conn, stream_id, open_, head[0], n, top, rng)
                 if drawn is not None:
                     return drawn, "sampled", self._mass(conn, drawn), n
             return head[0], "uncertain", head[1], n
@@ -238,14 +238,24 @@ class ReviewReads:
         # confidences in its statistics, may walk ix_objects_center or the table for a
         # machine label without one where the queue index's range of them is empty.)
         in_order = (c, o.c.center_id)
-        first_none = select(o.c.id).where(*base, c.is_(None), *open_).order_by(*in_order)
-        if conn.execute(first_none.limit(1)).first() is None:
-            lowest = conn.execute(
-                select(c).where(*base, c.is_not(None), *open_).order_by(*in_order).limit(1)
-            ).first()
+        first_none, lowest = conn.execute(
+            select(
+                select(o.c.id)
+                .where(*base, c.is_(None), *open_)
+                .order_by(*in_order)
+                .limit(1)
+                .scalar_subquery(),
+                select(c)
+                .where(*base, c.is_not(None), *open_)
+                .order_by(*in_order)
+                .limit(1)
+                .scalar_subquery(),
+            )
+        ).one()
+        if first_none is None:
             if lowest is None:
                 return None
-            level = float(lowest[0])
+            level = float(lowest)
         at_level = _at(o, level)
         # Each cluster with a label at that level once (one range of the queue index,
         # in center order), its mass counted on ix_objects_center.
@@ -295,42 +305,49 @@ class ReviewReads:
             below = top
 
     @staticmethod
-    def _length(
-        conn: Connection,
-        stream_id: int,
-        user_id: int,
-        skip: Sequence[int],
-    ) -> int:
-        """How many objects the queue holds for ``user_id``: the stream's machine labels
-        (counted on the queue index alone) but those closed to the caller, which are
-        found from the caller's skips and ``skip`` (few) rather than row by row."""
+    def _counts(
+        conn: Connection, stream_id: int, user_id: int, skip: Sequence[int]
+    ) -> tuple[int, int, int | None]:
+        """In one statement: how many agreements and corrections ``user_id`` gave in the
+        stream, how many objects its queue holds for them, and its highest vertex.
+
+        The queue's length is the stream's machine labels (counted on the queue index
+        alone) less those closed to the caller, which are found from the caller's skips
+        and ``skip`` (few) rather than row by row."""
         o, r = objects_t, reviews_t
-        every = conn.execute(
-            select(func.count()).where(o.c.stream_id == stream_id, IN_QUEUE)
-        ).scalar_one()
-        closed = {
-            int(i)
-            for (i,) in conn.execute(
-                select(o.c.id)
-                .select_from(r.join(o, o.c.id == r.c.object_id))
-                .where(
-                    r.c.user_id == user_id,
-                    r.c.stream_id == stream_id,
-                    r.c.verdict == "skip",
-                    r.c.shown_label == o.c.label,
-                    o.c.stream_id == stream_id,
-                    IN_QUEUE,
-                )
+        every = select(func.count()).where(o.c.stream_id == stream_id, IN_QUEUE)
+        closed: Any = (
+            select(o.c.id)
+            .select_from(r.join(o, o.c.id == r.c.object_id))
+            .where(
+                r.c.user_id == user_id,
+                r.c.stream_id == stream_id,
+                r.c.verdict == "skip",
+                r.c.shown_label == o.c.label,
+                o.c.stream_id == stream_id,
+                IN_QUEUE,
             )
-        }
+        )
         if skip:
-            closed.update(
-                int(i)
-                for (i,) in conn.execute(
-                    select(o.c.id).where(_among(o.c.id, skip), o.c.stream_id == stream_id, IN_QUEUE)
-                )
+            named = select(o.c.id).where(_among(o.c.id, skip), o.c.stream_id == stream_id, IN_QUEUE)
+            closed = union(closed, named)  # (each object once)
+        else:
+            closed = closed.distinct()
+        verdicts = select(func.count()).where(
+            r.c.user_id == user_id,
+            r.c.stream_id == stream_id,
+            r.c.verdict.in_([literal_column("'agree'"), literal_column("'correct'")]),
+        )
+        top = select(func.max(o.c.vertex)).where(o.c.stream_id == stream_id)
+        row = conn.execute(
+            select(
+                verdicts.scalar_subquery(),
+                every.scalar_subquery()
+                - select(func.count()).select_from(closed.subquery()).scalar_subquery(),
+                top.scalar_subquery(),
             )
-        return int(every) - len(closed)
+        ).one()
+        return int(row[0]), int(row[1]), None if row[2] is None else int(row[2])
 
     @staticmethod
     def _draw(
@@ -339,6 +356,7 @@ class ReviewReads:
         open_: list[ColumnElement[bool]],
         head: int,
         n: int,
+        top: int | None,
         rng: random.Random,
     ) -> int | None:
         """An object drawn uniformly among the ``n - 1`` open ones of the queue but
@@ -350,7 +368,6 @@ class ReviewReads:
         ``_PROBES`` no draw hit, one index-ordered walk of the queue takes the ``k``-th.
         """
         o = objects_t
-        top = conn.execute(select(func.max(o.c.vertex)).where(o.c.stream_id == stream_id)).scalar()
         if top is not None:
             for size in _PROBES:
                 drawn = [rng.randrange(int(top) + 1) for _ in range(size)]

@@ -195,7 +195,7 @@ def test_a_sampled_pick_is_uniform_over_the_rest_and_never_the_head(engine: Engi
     with engine.connect() as conn:
         open_ = reads._open(1)
         for k in range(draws):
-            got = reads._draw(conn, 1, open_, head, len(queue), random.Random(k))
+            got = reads._draw(conn, 1, open_, head, len(queue), len(ids) - 1, random.Random(k))
             assert got is not None
             seen[got] += 1
     assert head not in seen
