@@ -142,40 +142,53 @@ def _cos_parallel(X: Any, rows: Any, x: Any, out: Any) -> None:  # pragma: no co
 _BLOCK16, _BLOCK8 = 256, 1024
 
 
-def _coarse_kernels(block: int) -> tuple[Any, Any]:
-    """The serial and the parallel coarse pass with float32 blocks of ``block`` terms."""
-
-    @numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
-    def l1(x: Any, q: Any, scale: Any) -> float:  # pragma: no cover - compiled
-        n = x.shape[0]
-        full = n - n % block
-        acc = 0.0
-        for j0 in range(0, full, block):
-            part = np.float32(0.0)
-            for j in range(block):  # a constant trip count: one vectorised loop
-                part += abs(x[j0 + j] - scale * np.float32(q[j0 + j]))
-            acc += np.float64(part)
+@numba.njit(fastmath=_FASTMATH, inline="always", cache=True)
+def _l1_coarse(x: Any, q: Any, scale: Any, block: int) -> float:  # pragma: no cover
+    # Inlined into callers that pass a module constant: ``block`` is then a constant
+    # trip count that LLVM vectorises. (A closure per block length would too, but
+    # numba's cache cannot key closures over other jitted functions stably: they
+    # were compiled again in every process.)
+    n = x.shape[0]
+    full = n - n % block
+    acc = 0.0
+    for j0 in range(0, full, block):
         part = np.float32(0.0)
-        for j in range(full, n):
-            part += abs(x[j] - scale * np.float32(q[j]))
-        return acc + np.float64(part)
+        for j in range(block):
+            part += abs(x[j0 + j] - scale * np.float32(q[j0 + j]))
+        acc += np.float64(part)
+    part = np.float32(0.0)
+    for j in range(full, n):
+        part += abs(x[j] - scale * np.float32(q[j]))
+    return acc + np.float64(part)
 
-    @numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
-    def serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
-        for k in range(out.shape[0]):
-            out[k] = l1(x, Q[k], scale[k])
 
-    @numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
-    def parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
-        for k in numba.prange(out.shape[0]):
-            out[k] = l1(x, Q[k], scale[k])
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _coarse16_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(out.shape[0]):
+        out[k] = _l1_coarse(x, Q[k], scale[k], _BLOCK16)
 
-    return serial, parallel
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _coarse16_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(out.shape[0]):
+        out[k] = _l1_coarse(x, Q[k], scale[k], _BLOCK16)
+
+
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _coarse8_serial(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(out.shape[0]):
+        out[k] = _l1_coarse(x, Q[k], scale[k], _BLOCK8)
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _coarse8_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(out.shape[0]):
+        out[k] = _l1_coarse(x, Q[k], scale[k], _BLOCK8)
 
 
 _COARSE = {
-    np.dtype(np.int16): _coarse_kernels(_BLOCK16),
-    np.dtype(np.int8): _coarse_kernels(_BLOCK8),
+    np.dtype(np.int16): (_coarse16_serial, _coarse16_parallel),
+    np.dtype(np.int8): (_coarse8_serial, _coarse8_parallel),
 }
 
 

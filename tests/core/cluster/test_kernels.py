@@ -92,3 +92,29 @@ print(json.dumps([before, dtypes()]))
     before, after = json.loads(done.stdout)
     assert before == [[]] * 6
     assert after == [["float32", "float64"]] * 6
+
+
+_CACHE_PROBE = """
+import numba
+from oscl_core.cluster import kernels
+kernels.warm_up()
+missed = sorted(
+    name
+    for name, fn in vars(kernels).items()
+    if isinstance(fn, numba.core.registry.CPUDispatcher) and fn.stats.cache_misses
+)
+print(",".join(missed))
+"""
+
+
+@pytest.mark.slow
+def test_a_second_process_loads_every_kernel_from_numbas_cache() -> None:
+    # The first process may compile (a cold cache); the second must find every kernel
+    # in the cache, or each start of the service and each feature process compiles
+    # them again (a kernel numba cannot cache stably, such as a closure over another
+    # jitted function, misses every time).
+    for _ in range(2):
+        out = subprocess.run(
+            [sys.executable, "-c", _CACHE_PROBE], capture_output=True, text=True, check=True
+        )
+    assert out.stdout.strip() == "", f"compiled again in a new process: {out.stdout.strip()}"
