@@ -19,11 +19,16 @@ processes). ``benchmarks/features.py`` is the same extraction without HTTP.
 CPU counted over the server and its workers; then, in this process, a
 :class:`~app.services.remote.RemoteFeatureService` with one worker times
 ``--probe`` jobs one after the other: the broker's overhead per job is the round
-trip less the worker's extraction time (encoding, publishing with its
-confirmation, delivery, the worker's hand-off to its extraction process, the
-confirmed reply), for crops one at a time (each its own job) and for bursts of
-``--burst`` crops posted at once (jobs of several crops; the overhead per crop is
-the burst's wall time less its crops' extraction, over the crops).
+trip less the worker's extraction time (encoding, publishing, delivery, the
+worker's hand-off to its extraction process, the reply), for crops one at a time
+(each its own job: p50 / p99, its share of the extraction, and the legs of the trip
+from the stamps the reply carries), for bursts of ``--burst`` crops posted at once
+(jobs of several crops; the overhead per crop is the burst's wall time less its
+crops' extraction, over the crops), and streamed with
+``--robots`` crops always waiting (per crop, and the extraction process's idle time
+between jobs and within one). ``--probe-only`` runs the probe alone::
+
+    python benchmarks/ingest.py --kind lidar --probe-only --probe 100
 """
 
 from __future__ import annotations

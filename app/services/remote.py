@@ -81,7 +81,7 @@ TRACE = (
     "sent",  # its job encoded, the publish begins
     "confirmed",  # the broker confirmed the publish (may come after the reply)
     "delivered",  # the worker has the job
-    "piped",  # sent down the pipe to its extraction process
+    "piped",  # handed to the pipe to its extraction process
     "received",  # which has it
     "started",  # this crop's extraction begins
     "ended",  # and ends

@@ -112,7 +112,7 @@ class ExtractionProcess:
         self, body: bytes, headers: dict[str, Any], crops: int, limit_s: float
     ) -> AsyncIterator[tuple[int, Any, int, float, tuple[float, ...]]]:
         """Per crop of the job, as each is done: (status, feature bytes or message,
-        dictionary loads so far, extraction ms, wall-clock stamps: the job sent down the
+        dictionary loads so far, extraction ms, wall-clock stamps: the job handed to the
         pipe, received there, the crop's extraction begun and ended, its answer read
         back here; empty where no crop ran); a job that cannot run here gives the same
         (status, message) for each crop. The time limit is per crop.
@@ -126,8 +126,8 @@ class ExtractionProcess:
             conn = await asyncio.to_thread(self._start)
         done = 0
         try:
-            conn.send((body, headers))
             piped = time.time()
+            conn.send((body, headers))
             wait = limit_s
             while done < crops:
                 if not await _readable(conn, wait):

@@ -334,3 +334,35 @@ def test_a_second_reply_resolves_nothing() -> None:
     assert svc._pending == {}
     assert list(svc.extract_ms) == [2.0]  # one reply counted; its wait less 5 ms of its job
     assert len(svc.overhead_ms) == 1
+
+
+def test_a_replys_trace_is_kept_with_the_servers_own_stamps() -> None:
+    """The worker's µs stamps (``trace``) come back as seconds, between the server's
+    posted/sent/confirmed and answered, in ``TRACE`` order; a malformed trace is left out."""
+    from app.services.remote import TRACE
+
+    worker = [1_000_000_000_000_000 + 1000 * k for k in range(len(TRACE) - 4)]
+
+    class Reply:
+        body = np.zeros(2, "<f4").tobytes()
+
+        def __init__(self, ident: str, trace: Any) -> None:
+            self.correlation_id = ident
+            self.headers = {"status": 200, "extract_ms": 1.0, "job_extract_ms": 1.0}
+            self.headers["trace"] = trace
+
+    svc = RemoteFeatureService(Settings(broker_url="amqp://guest:guest@127.0.0.1:9/"))
+    try:
+        for ident in ("a", "b"):
+            svc._pending[ident] = _Pending(Future(), deadline=float("inf"), sent=5.0)
+        before = time.time()
+        asyncio.run(svc._on_reply(Reply("a", worker)))  # type: ignore[arg-type]
+        asyncio.run(svc._on_reply(Reply("b", worker[:-1])))  # type: ignore[arg-type]
+    finally:
+        svc.close()
+    [trace] = svc.traces
+    assert len(trace) == len(TRACE)
+    at = dict(zip(TRACE, trace, strict=True))
+    assert at["sent"] == 5.0
+    assert at["posted"] <= before <= at["answered"]
+    assert [at[k] for k in TRACE[3:-1]] == [t / 1e6 for t in worker]
