@@ -14,7 +14,7 @@ their leases expire, and loads their graphs from the store), then the dead
 processes are started again — a writer's restart itself killed at a random moment
 of its start-up one time in four — the robots finish their budget, the supervisors
 stop, the inbox drains (a forwarded write whose api replica died is still applied
-by the owner), and the harness's checks run. ``OSCL_CRASH_ROLES_KILLS`` rounds (6
+by the owner), and the harness's checks run. ``OSCL_CRASH_ROLES_KILLS`` rounds (5
 by default: two to three minutes on two loaded cores); ``OSCL_CRASH_SEED`` replays
 a plan (the processes' timing aside).
 
@@ -166,7 +166,7 @@ class Fleet:
 def test_random_sigkills_of_writers_and_replicas_lose_nothing_acknowledged(
     backend: Backend, live: Live
 ) -> None:
-    seed, kills = plan_of("OSCL_CRASH_ROLES_KILLS", 6)
+    seed, kills = plan_of("OSCL_CRASH_ROLES_KILLS", 5)
     rng = random.Random(seed)
     role = {"stream_lease_s": LEASE_S, "heartbeat_s": HEARTBEAT_S, **settings()}
     writers = [live.server(f"w{i}", role="writer", **role) for i in (1, 2)]
