@@ -23,6 +23,7 @@ skipped, unless ``OSCL_REQUIRE_RABBITMQ=1`` (CI), where they fail.
   delivered again (and stored once); killed on both deliveries, the object is a 422.
 * SIGTERM: the running job is finished, answered and acknowledged, no new job is taken
   (the next one stays queued for another worker), and the worker exits 0.
+* A worker cut off from the broker reconnects by itself and codes what was queued.
 """
 
 from __future__ import annotations
@@ -963,4 +964,49 @@ def test_sigterm_finishes_the_running_job_takes_no_other_and_exits_0(
     with threadpool_limits(1):
         assert np.array_equal(feature, fx.lidar(slow).astype(np.float32))
         assert np.array_equal(other, fx.lidar(fast).astype(np.float32))
+    assert _queue_depths(queue) == (0, 0)
+
+
+def test_a_worker_that_loses_the_broker_takes_jobs_again_once_it_is_back(
+    pool: Callable[..., Pool],
+    queue: str,
+    dictionaries: Path,  # noqa: F811
+) -> None:
+    """The worker reaches RabbitMQ through a relay that is closed and opened again: the
+    same process reconnects by itself and codes the job queued while it was away."""
+    from app.services.remote import RemoteFeatureService
+    from app.settings import Settings
+
+    proxy = _Proxy()
+    port = proxy.port
+    w = pool(broker_url=f"amqp://guest:guest@127.0.0.1:{port}/").start()
+    svc = RemoteFeatureService(
+        Settings(broker_url=BROKER, broker_queue=queue, dictionaries=dictionaries)
+    )
+    a, b = _kitti_crops(2)
+    try:
+        first = svc.lidar(a).result(WAIT_S)
+        w.wait_for("job done")
+        time.sleep(0.5)  # its ack through the relay (else the job comes again: at least once)
+        proxy.close()
+        queued = svc.lidar(b)  # the server reaches the broker; no worker does
+        deadline = time.monotonic() + WAIT_S
+        while _queue_depths(queue)[0] < 1:
+            assert time.monotonic() < deadline, "the job was never queued"
+            time.sleep(0.05)
+        time.sleep(1.0)
+        assert not queued.done()
+        assert w.proc.poll() is None, w.text()
+        proxy = _Proxy(port)
+        second = queued.result(WAIT_S)
+    finally:
+        proxy.close()
+        svc.close()
+    assert w.proc.poll() is None, w.text()
+    assert w.count("worker ready") == 1, "the worker was started again"
+    assert w.count("job done") == 2, w.text()
+    fx = FeatureExtractor(HMPDictionaries.load(dictionaries))
+    with threadpool_limits(1):
+        assert np.array_equal(first, fx.lidar(a).astype(np.float32))
+        assert np.array_equal(second, fx.lidar(b).astype(np.float32))
     assert _queue_depths(queue) == (0, 0)
