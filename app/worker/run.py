@@ -2,9 +2,9 @@
 
 One worker takes one job (one or more crops) at a time (prefetch 1), answers each crop
 as soon as it is coded, and acknowledges the job only after every reply (acks late),
-on the same channel, which the broker handles in order: once it takes the ack, the
-replies are in their queue. A worker killed mid-job, or before the acknowledgement,
-leaves the job to be delivered again, to it or another worker. The crops are coded in a child
+on the same channel, which the broker handles in order: it has routed the replies
+before it takes the ack. A worker killed mid-job, or before the acknowledgement, leaves
+the job to be delivered again, to it or another worker. The crops are coded in a child
 process (:mod:`app.worker.extract`) under the time limit, per crop; a child that dies or
 runs past it is replaced and the job given back to the queue, which delivers it once
 more and then dead-letters it (:mod:`app.worker.protocol`): every worker also reads the
@@ -309,9 +309,10 @@ async def work(settings: Settings, stop: asyncio.Event) -> None:
                 await job.reject(requeue=True)
                 return
             # Every reply written, then the ack, on the same channel: the broker handles
-            # a channel's frames in order, so the replies are in their queue when it takes
-            # the ack. No confirm is awaited (it would add a round trip between jobs, while
-            # the extraction process waits, and a transient reply it confirmed is no safer).
+            # a channel's frames in order, so it has routed the replies to their queue
+            # before it takes the ack. No confirm is awaited (it would add a round trip
+            # between jobs, while the extraction process waits, and a transient reply it
+            # confirmed is no safer).
             await asyncio.gather(*replies)
             await job.ack()
             done += 1
