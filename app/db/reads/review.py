@@ -15,6 +15,13 @@ of verdicts, so asking again (a reload) shows the same object until a verdict is
 A reviewer's skip holds while the object keeps the label that was skipped. Agreeing
 and correcting make the label a human one (:mod:`app.api.routes.review`), so a reviewed
 object leaves the queue by itself.
+
+Nothing here sorts the queue (:meth:`ReviewReads.next_item`; migration 0011's partial
+index of the machine labels by stream, confidence and cluster): the least sure
+confidence is the first open entry of the stream's range, masses are counted only for
+the clusters with a label at that confidence, and a sampled pick probes random vertices.
+Where labels carry no confidence (the paper's method) all of them tie and every cluster
+with a machine label is counted: that pass stays linear in the queue, on indexes only.
 """
 
 from __future__ import annotations
