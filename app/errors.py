@@ -9,6 +9,7 @@ __all__ = [
     "Misconfigured",
     "NotFound",
     "NotOwner",
+    "OutcomeUnknown",
     "PayloadTooLarge",
     "ServiceError",
     "Unavailable",
@@ -25,6 +26,10 @@ class NotFound(ServiceError):
 
 class Conflict(ServiceError):
     """The request is valid but the state forbids it (answered, withdrawn, leased)."""
+
+
+class OutcomeUnknown(ServiceError):
+    """A write whose outcome could not be learnt in time: it may or may not be stored."""
 
 
 class AuthError(ServiceError):

@@ -13,8 +13,9 @@ No owner within ``forward_timeout_s`` (none is running, or the stream's owner di
 and its lease has not expired yet): the row is cancelled and the caller gets 503
 with ``Retry-After``, which then means "not stored" (a row that is being committed
 at that moment, or a claim, lease or release the owner has begun to apply, is waited
-for instead, and answered as it ends). So a write is acknowledged iff it is stored,
-under the ids in its acknowledgement.
+for instead, and answered as it ends; if no writer ends it within
+:data:`OUTCOME_WAIT_S` more, the answer is 504: the outcome is unknown). So a write is
+acknowledged iff it is stored, under the ids in its acknowledgement.
 
 In this role a command changes one stream: a request that spans streams (a batch of
 objects for several streams, labels for objects of several streams) is a 422. A
@@ -38,7 +39,7 @@ from oscl_core.exceptions import InvalidInputError
 
 from ..db.faults import StoreHealth, classify
 from ..db.inbox import DONE_CHANNEL, Inbox, Listener
-from ..errors import NotFound, Unavailable
+from ..errors import NotFound, OutcomeUnknown, Unavailable
 from ..settings import Settings
 from . import commands as c
 from .apply import _vector
@@ -49,6 +50,12 @@ __all__ = ["Forwarder"]
 log = logging.getLogger("oscl.forward")
 POLL_S = 0.5  # a waiter reads its row at least this often (a NOTIFY may be missed)
 THREADS = 64  # commands waiting at once per process
+# How long a caller waits, past its bound, for a row that a writer is committing or has
+# taken (a lease operation it began to apply): long enough for the stream's takeover
+# (the lease's expiry, the new owner's load of the graph, the row applied again) when
+# that writer died. Past it the outcome is unknown, and the caller hears so (504)
+# rather than waiting for good (and holding a thread, and the process's stop).
+OUTCOME_WAIT_S = 120.0
 
 
 class Forwarder(c.Commands):
@@ -132,6 +139,7 @@ class Forwarder(c.Commands):
             self._waiters[row_id] = event
         bound = self.settings.forward_timeout_s
         deadline = time.monotonic() + bound
+        unknown_at: float | None = None
         try:
             while True:
                 out = self.inbox.outcome(row_id)
@@ -153,7 +161,16 @@ class Forwarder(c.Commands):
                         )
                     if cancelled is False and self.inbox.outcome(row_id) is None:
                         raise Unavailable(f"the write to stream {stream!r} was lost in the inbox")
-                    deadline = time.monotonic() + POLL_S  # being committed: its outcome
+                    now = time.monotonic()  # being committed, or taken: its outcome
+                    if unknown_at is None:
+                        unknown_at = now + OUTCOME_WAIT_S
+                    elif now > unknown_at:
+                        raise OutcomeUnknown(
+                            f"a writer began to apply the write to stream {stream!r} and no "
+                            f"writer has finished it within {bound + OUTCOME_WAIT_S:g} s; it "
+                            "may or may not be stored (read it back before trying again)"
+                        )
+                    deadline = now + POLL_S
                     continue
                 event.wait(min(POLL_S, left))
                 event.clear()

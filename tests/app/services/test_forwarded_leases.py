@@ -12,7 +12,9 @@ outcome instead. The crash harness of the roles deployment
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -92,3 +94,38 @@ def test_a_lease_operation_its_caller_cancels_mid_batch_is_applied_whole_or_not_
         assert (leased_by, done) == (uid, [(True,)])
     assert cancelled == [None], "a row being applied could be cancelled"
     owner._halt.set()
+
+
+def test_a_caller_of_a_row_taken_by_a_writer_that_died_hears_504_not_forever(
+    pg: tuple[Engine, Settings], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A writer took a lease row (so that its caller could not cancel it) and died
+    # before its commit; no writer comes back. The caller may not say "not stored"
+    # (503): it waits for a takeover, and past OUTCOME_WAIT_S says the outcome is unknown.
+    from app.errors import OutcomeUnknown
+    from app.services import forward
+    from app.services.forward import Forwarder
+
+    engine, settings = pg
+    monkeypatch.setattr(forward, "OUTCOME_WAIT_S", 1.0)
+    uid = Accounts(engine).add_user("sup", "supervisor", "not a hash")
+    fw = Forwarder(engine, settings)
+    row = fw.inbox.enqueue("s", *encode(c.Lease(1, uid)))
+    assert fw.inbox.take([row]) == {row}
+    fw.start()
+    try:
+        # (On a daemon thread: a wait without its bound fails the test, not hangs it.)
+        waiting: Future[Any] = Future()
+
+        def wait() -> None:
+            try:
+                waiting.set_result(fw._wait(row, "s"))
+            except Exception as exc:
+                waiting.set_exception(exc)
+
+        threading.Thread(target=wait, daemon=True).start()
+        with pytest.raises(OutcomeUnknown, match="may or may not be stored"):
+            waiting.result(timeout=30)
+    finally:
+        fw.stop()
+    assert _q(engine, f"SELECT id FROM inbox WHERE id = {row}") == [(row,)]  # still pending
