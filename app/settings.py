@@ -191,11 +191,14 @@ class Settings(BaseSettings):
         1.0, gt=0, description="how often a writer renews its stream leases (role writer)"
     )
     import_chunk_rows: int = Field(
-        32,
-        ge=1,
-        description="rows of a label import applied per writer command: posts and answers "
-        "go on between two (a known label under the default learner is one pass over the "
-        "stream, 0.1–0.2 s at the paper's scale)",
+        1024, ge=1, description="most rows of a label import sent in one writer command"
+    )
+    import_slice_s: float = Field(
+        0.2,
+        ge=0,
+        description="how long one writer command of a label import applies rows before it "
+        "gives the writer back (posts and answers go first; the import's next command goes "
+        "on): under the default learner a known label is an answer, one pass over the stream",
     )
     forward_timeout_s: float = Field(
         10.0,

@@ -1,16 +1,18 @@
 """How long a label import holds the writer: a robot's posts while known labels go in.
 
     python benchmarks/import_hold.py                        # n = 3,000, d = 2,000
-    python benchmarks/import_hold.py --n 5000 --chunks 32,1000000
+    python benchmarks/import_hold.py --n 5000 --slices 0.05,0.2,100000
 
-For each value of ``--chunks`` (``OSCL_IMPORT_CHUNK_ROWS``: rows a writer command
-applies; 1,000,000 puts a whole file in one command, as the import did before) an
+For each value of ``--slices`` (``OSCL_IMPORT_SLICE_S``: how long one writer command
+of an import applies rows before the writer serves what was queued meanwhile;
+100,000 s, with ``OSCL_IMPORT_CHUNK_ROWS`` as large, puts a whole file in one
+command, as the import did before) an
 ``oscl serve`` on SQLite with the default learner gets ``--n`` objects of the
 synthetic stream of ``insertion.py`` (batches of 64, nobody answering), then one
-supervisor imports every object's ground truth as a known label (CSV by object id)
+supervisor imports every object's ground truth as a known label (CSV by object id, one request)
 while a robot posts single objects of the same stream in a closed loop. Under the
 default learner each known label is an answer, one pass over the stream, so the
-import takes a while either way; what the chunks change is whether the robot is
+import takes a while either way; what the slices change is whether the robot is
 served meanwhile.
 
 Prints per setting: the import's wall time and its rows per second, the robot's
@@ -126,15 +128,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--d", type=int, default=2000)
     p.add_argument("--classes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunks", default="32,1000000", help="OSCL_IMPORT_CHUNK_ROWS values")
+    p.add_argument("--slices", default="0.2,100000", help="OSCL_IMPORT_SLICE_S values")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     results: dict[str, Any] = {}
-    for chunk in (int(c) for c in args.chunks.split(",")):
-        env = {"OSCL_IMPORT_CHUNK_ROWS": str(chunk), "OSCL_LOG_LEVEL": "WARNING"}
+    for slice_s in (float(c) for c in args.slices.split(",")):
+        env = {
+            "OSCL_IMPORT_SLICE_S": str(slice_s),
+            "OSCL_IMPORT_CHUNK_ROWS": str(max(args.n, 1024)),
+            "OSCL_LOG_LEVEL": "WARNING",
+        }
         with start_server(env=env) as server:
             res = asyncio.run(_run(server, args))
-        results[str(chunk)] = res
+        results[str(slice_s)] = res
         ack = res["ack_ms"]
         acks = (
             "no post was answered during it"
@@ -142,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             else f"p50 {ack['p50_ms']:.0f}, p99 {ack['p99_ms']:.0f}, max {ack['max_ms']:.0f} ms"
         )
         print(
-            f"chunks of {chunk}: {args.n} known labels in {res['import_s']:.1f} s "
+            f"slices of {slice_s:g} s: {args.n} known labels in {res['import_s']:.1f} s "
             f"({res['rows_per_s']:.0f} rows/s); the robot's posts meanwhile: "
             f"{res['posts_during']}, {acks}",
             flush=True,

@@ -19,6 +19,7 @@ supervisor holds in the store is refused (409), as the sessions refuse one they 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from datetime import datetime, timedelta
@@ -262,15 +263,24 @@ class Sessions:
         self, items: Iterable[tuple[int, str, str]], user_id: int | None, now: datetime
     ) -> Applied:
         """Known labels (as a supervisor's relabels: they propagate and are pushed) and
-        pre-annotations (the guess a query shows), checked whole before any is applied."""
+        pre-annotations (the guess a query shows), checked whole before any is applied.
+
+        Applied in order for ``import_slice_s`` at most (one row at least): the result's
+        ``applied`` says how many, and the caller sends the rest in its next command, so
+        that a long import does not hold every post and answer of the stream's writer.
+        """
+        until = time.monotonic() + self.settings.import_slice_s
         for oid, label, _ in items:
             st = self.of_object(oid)
             st.check_lease_of(oid, user_id, now)
             st.labels.canonical(label)  # a closed set refuses a label it lacks
         human: dict[str, dict[int, str]] = {}  # per stream, as the rows apply
-        result = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
+        result = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0, "applied": 0}
         out: list[Change] = []
         for oid, label, kind in items:
+            if result["applied"] and time.monotonic() > until:
+                break  # the rest in the caller's next command
+            result["applied"] += 1
             st = self.of_object(oid)
             v = st.vertex[oid]
             known = human.get(st.name)

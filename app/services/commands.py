@@ -98,7 +98,9 @@ class LabelMany(_Base):
 
 @dataclass(frozen=True)
 class ImportLabels(_Base):
-    """``(object id, label, "human" | "suggestion")`` rows, all or none."""
+    """``(object id, label, "human" | "suggestion")`` rows, all checked before any is
+    applied; applied in order for the writer's ``import_slice_s`` (its result's
+    ``applied`` says how many: the caller sends the rest again)."""
 
     items: tuple[tuple[int, str, str], ...]
     user_id: int | None
@@ -216,7 +218,8 @@ class Commands:
     def import_labels(
         self, items: Sequence[tuple[int, str, str]], user_id: int | None
     ) -> Future[dict[str, Any]]:
-        """``(object id, label, "human" | "suggestion")`` rows, applied all or none."""
+        """``(object id, label, "human" | "suggestion")`` rows, checked all or none and
+        applied from the first for up to ``import_slice_s`` (``applied`` in the result)."""
         return self.submit(ImportLabels(tuple(items), user_id))
 
     def lease(self, query_id: int, user_id: int) -> Future[Any]:

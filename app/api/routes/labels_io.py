@@ -13,11 +13,13 @@ pre-annotations become the guess (``suggested``) of the object's label query. Th
 file is checked row by row before anything is applied: with a bad row nothing is
 (422 listing the rows), unless ``partial=true`` asks to apply the others.
 
-The rows that pass are applied by the writer in commands of ``import_chunk_rows``
-rows, one after the other, and not in one: under the default learner a known label
-is an answer, one pass over the stream, and 100,000 of them in one command would
-hold every post and answer of the process (and time out a forwarded write) for as
-long as they take. Each command checks its objects and leases before it changes any.
+The rows that pass are applied by the writer in commands, one after the other, and
+not in one: under the default learner a known label is an answer, one pass over the
+stream, and 100,000 of them in one command would hold every post and answer of the
+stream's writer (and time out a forwarded write) for as long as they take. A command
+carries ``import_chunk_rows`` rows at most and applies them for ``import_slice_s`` (at
+least one row); the next command starts where it stopped, after whatever was queued
+meanwhile. Each command checks its objects and leases before it changes any.
 So a lease met in the first chunk applies nothing (409 naming it); one met later,
 taken meanwhile, stops the import there: the 409 says how many rows were applied,
 and importing the same file again applies the rest (applied rows are unchanged).
@@ -259,8 +261,8 @@ async def import_labels(
     if not items and not bad and not skipped:
         return JSONResponse({"detail": "the file holds no rows"}, status_code=422)
     done = {"human": 0, "suggestions": 0, "unchanged": 0, "changed": 0}
-    chunk = svc.settings.import_chunk_rows
-    for start in range(0, len(items), chunk):
+    chunk, start = svc.settings.import_chunk_rows, 0
+    while start < len(items):
         part = items[start : start + chunk]
         try:
             got = await asyncio.wrap_future(svc.writer.import_labels(part, who.id))
@@ -277,6 +279,7 @@ async def import_labels(
                 },
                 status_code=status_of(exc),
             )
+        start += int(got.pop("applied", len(part)))  # as many as the writer's slice allowed
         for key in done:
             done[key] += got[key]
     return LabelsImported(**done, skipped=skipped, refused=len(bad), errors=bad[:1000])

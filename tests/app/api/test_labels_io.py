@@ -360,6 +360,26 @@ def test_an_import_goes_in_chunks_and_a_lease_met_later_stops_it_there(
     assert s.obj(robot, qb["object_id"])["label"] == "bowl"
 
 
+def test_a_writer_command_of_an_import_applies_rows_for_its_slice_and_the_route_the_rest(
+    make_service: Any,
+) -> None:
+    # A slice of 0 s: each command applies one row (at least one, so the import goes on)
+    # and says so; the route sends the rest until every row is applied.
+    s = make_service(import_slice_s=0.0)
+    robot, sup = s.robot(), s.user("sup1")
+    objs = [s.post(robot, vec(n)) for n in "ABE"]
+    items = [(o["id"], lab, "human") for o, lab in zip(objs, ("mug", "box", "cup"), strict=True)]
+    got = s.state.writer.import_labels(items, None).result()
+    assert (got["applied"], got["human"]) == (1, 1)
+    assert s.obj(robot, objs[0]["id"])["label"] == "mug"
+    assert s.obj(robot, objs[1]["id"])["label_source"] != "human"
+    body = "object_id,label\n" + "".join(f"{i},{lab}\n" for i, lab, _ in items)
+    out = _import(s, sup, body)
+    assert (out["human"], out["unchanged"]) == (2, 1)
+    assert "applied" not in out
+    assert [s.obj(robot, o["id"])["label"] for o in objs] == ["mug", "box", "cup"]
+
+
 def test_parse_import_rows_and_limits(monkeypatch: pytest.MonkeyPatch) -> None:
     from app.api import label_files
 
