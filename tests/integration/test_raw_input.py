@@ -102,6 +102,7 @@ def _lidar_objects() -> list[tuple[dict[str, Any], Any]]:
 
 def _rgbd_objects() -> list[tuple[dict[str, Any], Any]]:
     apple = read_rgbd_crop(need(APPLE), label="apple")
+    assert apple.loc is not None  # the sample ships its _loc.txt
     crops = [(apple.rgb, apple.depth, apple.loc)]
     for rgb, depth in synthetic_scenes(N_RGBD - 1, size=60, seed=11):
         crops.append((rgb, depth, (120, 200)))
