@@ -8,6 +8,9 @@ writer, and two crops use both cores.
 
 from __future__ import annotations
 
+import multiprocessing
+import multiprocessing.connection
+import os
 import threading
 from collections.abc import AsyncIterator, Awaitable, Callable
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -27,6 +30,32 @@ from ..settings import Settings
 from .dictionaries import default_dictionaries_path, load_dictionaries
 
 __all__ = ["FeatureService"]
+
+
+def _exit_with_parent() -> None:
+    """End this feature process as soon as the server that started it is gone.
+
+    A pool's worker that has coded a crop does not notice by itself that its parent
+    died without shutting the pool down (SIGKILL, the OOM killer): it stayed, idle for
+    good with its dictionaries (~300 MiB), and multiprocessing's resource tracker with
+    it. The parent's sentinel becomes readable when the parent ends, so a daemon
+    thread waits on it (no polling) and ends the process.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="oscl-parent-watch", daemon=True).start()
+
+
+def _init_worker(dictionaries_path: str, resolution_deg: float) -> None:
+    """A feature process: gone with the server, then the core's worker set-up."""
+    _exit_with_parent()
+    init_worker(dictionaries_path, resolution_deg)
 
 
 def _rgbd(
@@ -81,7 +110,7 @@ class FeatureService:
                 self._pool = ProcessPoolExecutor(
                     self.settings.feature_processes,
                     mp_context=get_context("spawn"),
-                    initializer=init_worker,
+                    initializer=_init_worker,
                     initargs=(str(self._dictionaries_path()), self.settings.resolution_deg),
                 )
             return self._pool
