@@ -662,10 +662,7 @@ def check_restarted(
     assert set(by_ref) <= led.stored, f"objects nobody sent: {sorted(set(by_ref) - led.stored)}"
     assert not led.never & set(by_ref)
     pairs = [(led.payloads[r], led.acked.get(r, by_ref[r])) for r in sorted(led.stored)]
-    if dense:
-        check_acknowledged(objs, pairs)
-    else:
-        check_acknowledged_sparse(objs, pairs)
+    check_acknowledged(objs, pairs, dense_ids=dense)
 
     # The log: 1..N (increasing ids), append-only, and a superset of what was pushed.
     ids = [e["id"] for e in events]
@@ -774,32 +771,6 @@ def check_restarted(
     led.events = events
     led.objects = by_id
     led.queries = queries
-
-
-def check_acknowledged_sparse(
-    objs: list[dict[str, Any]], acked: list[tuple[dict[str, Any], dict[str, Any]]]
-) -> None:
-    """:func:`~tests.support.api.check_acknowledged` where ids may have gaps: every
-    acknowledged object stored once, under its acknowledged id; each stream's vertices
-    without holes and its ids increasing with them (a takeover never reuses an id)."""
-    by_id = {o["id"]: o for o in objs}
-    for p, rec in acked:
-        o = by_id.get(rec["id"])
-        assert o is not None, f"acknowledged object {rec['id']} is lost"
-        assert (o["stream"], o["vertex"], o["source_ref"], o["ground_truth"]) == (
-            rec["stream"],
-            rec["vertex"],
-            p["source_ref"],
-            p["ground_truth"],
-        )
-    assert len(by_id) == len(objs), "an object id listed twice"
-    for name in {o["stream"] for o in objs}:
-        mine = sorted((o["vertex"], o["id"]) for o in objs if o["stream"] == name)
-        assert [v for v, _ in mine] == list(range(len(mine))), f"{name}: vertices with holes"
-        oids = [i for _, i in mine]
-        assert oids == sorted(oids), f"{name}: ids that do not grow with the vertices"
-    refs = [o["source_ref"] for o in objs]
-    assert len(set(refs)) == len(refs), "an object stored twice"
 
 
 def _settled(row: dict[str, Any]) -> dict[str, Any]:

@@ -233,9 +233,15 @@ def burst(
 
 
 def check_acknowledged(
-    objs: list[dict[str, Any]], acked: list[tuple[dict[str, Any], dict[str, Any]]]
+    objs: list[dict[str, Any]],
+    acked: list[tuple[dict[str, Any], dict[str, Any]]],
+    *,
+    dense_ids: bool = True,
 ) -> None:
-    """Every acknowledged object is stored as it was acknowledged; ids have no holes."""
+    """Every acknowledged object is stored as it was acknowledged, once; each stream's
+    vertices have no holes. ``dense_ids``: the ids have none either (one writer hands
+    them out in commit order); else (writers that reserve ids in blocks) they are
+    distinct and grow with each stream's vertices (a takeover never reuses one)."""
     by_id = {o["id"]: o for o in objs}
     for p, rec in acked:
         o = by_id.get(rec["id"])
@@ -246,13 +252,21 @@ def check_acknowledged(
             p["source_ref"],
             p["ground_truth"],
         )
-    # What is stored is a prefix of the commit order: ids and vertices without holes.
-    assert sorted(by_id) == list(range(1, len(by_id) + 1))
-    for name in {o["stream"] for o in objs}:
-        vertices = [o["vertex"] for o in objs if o["stream"] == name]
-        assert vertices == list(range(len(vertices))), name
+    if dense_ids:
+        # What is stored is a prefix of the commit order: ids and vertices without holes.
+        assert sorted(by_id) == list(range(1, len(by_id) + 1))
+        for name in {o["stream"] for o in objs}:
+            vertices = [o["vertex"] for o in objs if o["stream"] == name]
+            assert vertices == list(range(len(vertices))), name
+    else:
+        assert len(by_id) == len(objs), "an object id listed twice"
+        for name in {o["stream"] for o in objs}:
+            mine = sorted((o["vertex"], o["id"]) for o in objs if o["stream"] == name)
+            assert [v for v, _ in mine] == list(range(len(mine))), f"{name}: vertices with holes"
+            oids = [i for _, i in mine]
+            assert oids == sorted(oids), f"{name}: ids that do not grow with the vertices"
     refs = [o["source_ref"] for o in objs]
-    assert len(set(refs)) == len(refs)
+    assert len(set(refs)) == len(refs), "an object stored twice"
 
 
 def stripped(value: Any) -> Any:
