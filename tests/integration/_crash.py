@@ -141,6 +141,7 @@ class Ledger:
     cut: list[list[str]] = field(default_factory=list)
     answers: dict[int, tuple[str, str]] = field(default_factory=dict)  # query → label, who
     answers_cut: dict[int, tuple[str, str]] = field(default_factory=dict)
+    answered: int = 0  # answers acknowledged in the whole run, later undone or not
     changed: dict[int, int] = field(default_factory=dict)  # query → labels its answer changed
     withdrawn: set[int] = field(default_factory=set)  # a 409 said so
     undone: dict[int, int] = field(default_factory=dict)  # query → its object, answer withdrawn
@@ -226,6 +227,10 @@ class Life:
             for n in SUPERVISORS
         ]
         mode = self.rng.choice(("acks", "answers", "delay"))
+        if not self.ledger.answered:
+            # Until some answer has been acknowledged, a life lasts until one is: a
+            # short run must still test answers across a kill.
+            mode = "answers"
         if mode == "delay":
             delay = self.rng.uniform(0.0, 1.0)
             plan = f"after {delay:.3f} s"
@@ -407,6 +412,7 @@ class Life:
                         if (got["query"]["status"], got["query"]["answer"]) != ("answered", label):
                             return self._error(f"answered {q['id']} with {label!r}: {got}")
                         led.answers[q["id"]] = (label, name)
+                        led.answered += 1
                         led.undone.pop(q["id"], None)
                         led.uncertain.discard(q["id"])  # this answer is the state now
                         led.changed[q["id"]] = got["changed"]
@@ -842,7 +848,7 @@ def check_did_its_job(
         f"{kinds['query.withdrawn']} queries withdrawn; {extra}{dict(led.counts)}"
     )
     # The harness did what it is for: answers happened, and kills cut requests off.
-    assert led.answers
+    assert led.answered, "no answer was acknowledged in the whole run"
     if kills >= 10:  # (a short run may draw too few answers for these)
         assert led.counts["relabel"] > 0, dict(led.counts)
         assert led.counts["undo"] > 0, dict(led.counts)
