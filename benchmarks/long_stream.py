@@ -348,6 +348,12 @@ def main(argv: list[str] | None = None) -> int:
         default="active",
         help="the stream's learner (OSCL_LEARNER of the server; default: the default learner)",
     )
+    p.add_argument(
+        "--budget",
+        type=float,
+        help="the default learner's share of objects to ask about (OSCL_BUDGET; default: "
+        "the server's): match exemplar's queries to compare the two at equal answers",
+    )
     p.add_argument("--data-dir", type=Path, help="keep the store here (default: a temp dir)")
     p.add_argument("--json", type=Path, help="write the figures here")
     args = p.parse_args(argv)
@@ -362,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
         env.update(
             {"OSCL_LOG_FORMAT": "text", "OSCL_LOG_LEVEL": "WARNING", "OSCL_LEARNER": args.learner}
         )
+        if args.budget is not None:
+            env["OSCL_BUDGET"] = str(args.budget)
         pg_db = None
         if args.store == "postgres":
             pg_db = stack.enter_context(postgres_database())
