@@ -148,6 +148,27 @@ class Sessions:
         return st
 
     # ------------------------------------------------------------ commands
+    def prepare(self, commands: Iterable[Command]) -> None:
+        """A hint before a batch of commands: the vectors its insertions bring, per
+        stream, so that the default learner measures them in one pass
+        (:meth:`~oscl_core.labelling.active.ActiveLearner.prepare`). Objects whose
+        features are still being extracted are left out."""
+        ahead: dict[str, list[NDArray[Any]]] = {}
+        for cmd in commands:
+            if not isinstance(cmd, Insert):
+                continue
+            for o in cmd.objects:
+                x = o.vector
+                if isinstance(x, Future):
+                    if not x.done() or x.exception() is not None:
+                        continue
+                    x = x.result()
+                ahead.setdefault(o.stream, []).append(x)
+        for name, xs in ahead.items():
+            st = self.by_name.get(name)
+            if st is not None and st.active is not None:
+                st.active.prepare(xs)
+
     def apply(self, cmd: Command, now: datetime) -> Applied:
         """Apply one command; its result and changes. A refusal changes nothing."""
         try:

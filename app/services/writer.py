@@ -230,6 +230,10 @@ class Writer(c.Commands):
         ws = WriteSet()
         results: list[_Result] = []
         touched: set[int] = set()
+        try:
+            self.sessions.prepare([q.command for q in batch])
+        except Exception:  # a hint only: the batch goes on without it
+            log.exception("could not measure a batch's insertions ahead")
         for q in batch:
             try:
                 result, changes = self.sessions.apply(q.command, utcnow())

@@ -186,9 +186,33 @@ def _coarse8_parallel(Q: Any, scale: Any, x: Any, out: Any) -> None:  # pragma: 
         out[k] = _l1_coarse(x, Q[k], scale[k], _BLOCK8)
 
 
-_COARSE = {
+# Several queries against the same 16-bit rows (``coarse_l1`` with a 2-D ``x``): each
+# row is read from memory once for all of them. One query at a time, a pass over the
+# rows of a long stream runs at the speed of memory (6.2 µs a row at d = 42,000, one
+# thread, rows out of cache); four queries a row take 4.4 µs each, near the kernel's
+# arithmetic (measured 2026-12-18). Each entry is ``_l1_coarse`` of one query and one
+# row, as in the single-query kernels.
+@numba.njit(fastmath=_FASTMATH, cache=True, nogil=True)
+def _coarse16_many_serial(Q: Any, scale: Any, xs: Any, out: Any) -> None:  # pragma: no cover
+    for k in range(out.shape[1]):
+        for b in range(xs.shape[0]):
+            out[b, k] = _l1_coarse(xs[b], Q[k], scale[k], _BLOCK16)
+
+
+@numba.njit(fastmath=_FASTMATH, parallel=True, cache=True, nogil=True)
+def _coarse16_many_parallel(Q: Any, scale: Any, xs: Any, out: Any) -> None:  # pragma: no cover
+    for k in numba.prange(out.shape[1]):
+        for b in range(xs.shape[0]):
+            out[b, k] = _l1_coarse(xs[b], Q[k], scale[k], _BLOCK16)
+
+
+_CoarseKernels = dict[np.dtype[Any], tuple[Any, Any]]
+_COARSE: _CoarseKernels = {
     np.dtype(np.int16): (_coarse16_serial, _coarse16_parallel),
     np.dtype(np.int8): (_coarse8_serial, _coarse8_parallel),
+}
+_COARSE_MANY: _CoarseKernels = {
+    np.dtype(np.int16): (_coarse16_many_serial, _coarse16_many_parallel)
 }
 
 
@@ -210,7 +234,8 @@ def coarse_l1(
     n: int,
 ) -> NDArray[np.float64]:
     """L1 distances of float32 ``x`` to the first ``n`` rows ``scale[k] · Q[k]`` (int16
-    or int8: a half or a quarter of the memory traffic of a float32 pass).
+    or int8: a half or a quarter of the memory traffic of a float32 pass); for a 2-D
+    ``x`` (int16 rows only) those of each of its rows, shape (len(x), n), in one pass.
 
     Computed in float32 (twice the SIMD width of float64) and therefore not exact: each term
     ``|x_j − s·q_j|`` is off by at most 2⁻²⁴·(|x_j| + 2.01·|s·q_j|), and a block sum
@@ -220,18 +245,20 @@ def coarse_l1(
     ((B + 1.01)·2⁻²⁴ with a margin of 30 %).
     :class:`~oscl_core.labelling._coarse.CoarseRows` adds that to its bounds.
     """
-    if x.dtype != np.float32 or x.ndim != 1 or Q.ndim != 2 or Q.shape[1] != x.shape[0]:
+    if x.dtype != np.float32 or x.ndim not in (1, 2) or Q.ndim != 2 or Q.shape[1] != x.shape[-1]:
         raise DimensionMismatchError(
             f"query of shape {x.shape} ({x.dtype}) does not match coarse rows of shape {Q.shape}"
         )
-    if Q.dtype not in (np.int16, np.int8):
-        raise DimensionMismatchError(f"coarse rows of {Q.dtype}, expected int16 or int8")
-    out = np.empty(n, dtype=np.float64)
-    if n:
+    kernels = _COARSE if x.ndim == 1 else _COARSE_MANY
+    if Q.dtype not in kernels:
+        want = "int16 or int8" if x.ndim == 1 else "int16 for several queries"
+        raise DimensionMismatchError(f"coarse rows of {Q.dtype}, expected {want}")
+    out = np.empty((*x.shape[:-1], n), dtype=np.float64)
+    if n and out.size:
         # (the same threshold in bytes read as the float32 kernels')
         parallel = n > 1 and n * Q.shape[1] * Q.itemsize >= 4 * _PARALLEL_MIN_WORK
-        serial, threads = _COARSE[Q.dtype]
-        (threads if parallel else serial)(Q[:n], scale[:n], x, out)
+        serial, threads = kernels[Q.dtype]
+        (threads if parallel else serial)(Q[:n], scale[:n], np.ascontiguousarray(x), out)
     return out
 
 
@@ -495,3 +522,6 @@ def warm_up() -> None:
             _quantise(np.zeros(4, dtype=dt), 127, np.zeros(4, dtype=qt))
         for coarse in _COARSE[np.dtype(qt)]:
             coarse(np.zeros((2, 4), dtype=qt), scale, np.zeros(4, dtype=np.float32), np.empty(2))
+    for many in _COARSE_MANY[np.dtype(np.int16)]:
+        xs = np.zeros((3, 4), dtype=np.float32)
+        many(np.zeros((2, 4), dtype=np.int16), scale, xs, np.empty((3, 2)))

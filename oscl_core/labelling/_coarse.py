@@ -56,6 +56,10 @@ _BITS = (16, 8)
 # pass (≤ d · 2⁻⁵³ of their terms' sum) are far below it, but a bound must hold.
 _EXTRA_SLACK = 1e-9
 
+# Queries that bounds_many sends through one pass over the 16-bit rows: 8 of 42,000
+# float32 are 1.3 MB, about what the caches keep beside the row being read.
+_QUERIES_A_PASS = 8
+
 
 class CoarseRows:
     """Rows ``append``-ed one at a time, kept as 16- or 8-bit copies with their L1 error.
@@ -109,18 +113,40 @@ class CoarseRows:
         self._scale[i], self._err[i], self._norm[i] = quantise_row(r, self._q.row(i))
         self._n += 1
 
-    def bounds(self, x: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(lower, upper)`` with ``lower[i] ≤ ‖x − row_i‖₁ ≤ upper[i]`` for every row.
+    def bounds(
+        self, x: NDArray[np.floating], start: int = 0
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(lower, upper)`` with ``lower[i] ≤ ‖x − row_i‖₁ ≤ upper[i]`` for every row
+        from ``start`` on.
 
         The pass compares ``x`` rounded to float32; for a float64 ``x`` the rounding's
         own L1 size widens the interval.
         """
-        x64 = np.asarray(x, dtype=np.float64)
+        lower, upper = self.bounds_many(np.asarray(x)[None, :], start)
+        return lower[0], upper[0]
+
+    def bounds_many(
+        self, xs: NDArray[np.floating], start: int = 0
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`bounds` of each row of ``xs``, as two arrays of shape (len(xs), rows),
+        in one pass over the copies (16-bit ones: ``coarse_l1`` of several queries)."""
+        x64 = np.asarray(xs, dtype=np.float64)
         xv = np.ascontiguousarray(x64, dtype=np.float32)
         x32 = xv.astype(np.float64)
-        approx = coarse_l1(xv, self._q.view(), self._scale, self._n)
-        slack = self._slack * (float(np.abs(x32).sum()) + self._norm[: self._n])
-        width = self._err[: self._n] + slack + float(np.abs(x64 - x32).sum())
+        rows = slice(start, self._n)
+        Q, scale = self._q.view()[rows], self._scale[rows]
+        if xv.shape[0] == 1 or self.bits == 8:
+            approx = np.stack([coarse_l1(x, Q, scale, Q.shape[0]) for x in xv])
+        else:  # (queries a pass at a time: beyond a few, they would not stay in cache)
+            approx = np.concatenate(
+                [
+                    coarse_l1(xv[i : i + _QUERIES_A_PASS], Q, scale, Q.shape[0])
+                    for i in range(0, xv.shape[0], _QUERIES_A_PASS)
+                ]
+            )
+        x_norm = np.abs(x32).sum(axis=1)[:, None]
+        slack = self._slack * (x_norm + self._norm[rows])
+        width = self._err[rows] + slack + np.abs(x64 - x32).sum(axis=1)[:, None]
         return approx - width, approx + width
 
     def _grow(self, size: int) -> None:

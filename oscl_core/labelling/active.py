@@ -61,7 +61,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -155,6 +155,9 @@ class ActiveLearner(Estimator):
         # 16-bit copies of the _covered rows, in the same order (see _coarse.py); built
         # when the pass over them is long enough to pay for it (coarse_min_work).
         self._coarse: CoarseRows | None = None
+        # Bounds measured ahead for insertions announced by prepare(): per vector (as
+        # stored, float32), its bounds to the first m coarse rows.
+        self._ahead: list[tuple[NDArray[Any], NDArray[np.float64], NDArray[np.float64]]] = []
         self._control = BudgetController()  # θ and the uncertainty margin
         self._lists = NeighbourLists(self.k)  # per vertex, its k nearest answers
         self._search = AnswerSearch(self._lists, self._metric)  # whose lists an answer enters
@@ -266,6 +269,44 @@ class ActiveLearner(Estimator):
         event = dataclasses.replace(event, queries=(v,) if ask else ())
         return Insertion(event, self._label(v), ())
 
+    def prepare(self, xs: Sequence[Any]) -> None:
+        """A hint: the next insertions will be of ``xs``, in this order. Measures them
+        against the asked objects in one pass over the 16-bit copies, which reads each
+        copy once for all of them (``coarse_l1`` of several queries) instead of once per
+        insertion; :meth:`insert` then measures only the rows asked since.
+
+        Nothing else changes: every decision is still settled by the same exact
+        distances, and a hint that turns out wrong (another vector, a refused one) is
+        dropped. Below two vectors, or while the insertions take the exact pass, it does
+        nothing.
+        """
+        self._ahead = []
+        covered = self._covered_array()
+        dim = self.clusterer.dim
+        if len(xs) < 2 or dim is None or not self._coarse_ready(covered.size, dim):
+            return
+        dtype = self.clusterer.features().dtype
+        rows = [np.asarray(x, dtype=dtype).reshape(-1) for x in xs]
+        if any(r.shape != (dim,) or not np.isfinite(r).all() for r in rows):
+            return  # (the insertion refuses it: a hint is no place to say so)
+        assert self._coarse is not None
+        lower, upper = self._coarse.bounds_many(np.stack(rows))
+        self._ahead = [(r, lo, up) for r, lo, up in zip(rows, lower, upper, strict=True)]
+
+    def _bounds(self, x: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The 16-bit bounds of ``x`` to every asked object: measured ahead by
+        :meth:`prepare` where it announced ``x`` (the rows asked since measured now),
+        else measured now."""
+        assert self._coarse is not None
+        for i, (r, lower, upper) in enumerate(self._ahead):
+            if r.dtype == x.dtype and np.array_equal(r, x):
+                del self._ahead[: i + 1]  # (those before it were not inserted)
+                if lower.size == len(self._coarse):
+                    return lower, upper
+                late = self._coarse.bounds(x, start=lower.size)
+                return np.concatenate([lower, late[0]]), np.concatenate([upper, late[1]])
+        return self._coarse.bounds(x)
+
     def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
         """Record a human label for ``vertex``; returns every label that changed."""
         v = self.clusterer.check_vertex(vertex)
@@ -359,7 +400,7 @@ class ActiveLearner(Estimator):
         assert len(self._coarse) == covered.size
         labelled = np.flatnonzero(self._code[covered] >= 0)
         open_rows, settled = insertion_open_rows(
-            *self._coarse.bounds(X[v]), self._control.threshold, labelled, self.k
+            *self._bounds(X[v]), self._control.threshold, labelled, self.k
         )
         d = self._metric.l1(X[v], X, covered[open_rows])
         if labelled.size:
@@ -381,6 +422,7 @@ class ActiveLearner(Estimator):
         self._covered_set.discard(v)
         self._covered_a = None
         self._coarse = None  # rebuilt from _covered when next needed (an undo: rare)
+        self._ahead = []  # (measured against rows that moved)
 
     def _covered_array(self) -> NDArray[np.int64]:
         if self._covered_a is None:

@@ -553,3 +553,51 @@ def test_a_refused_configure_changes_nothing_in_memory_or_in_the_store(
     assert w._reload_streams({st.id})
     assert w._streams[STREAM] is not st
     assert (w._streams[STREAM].labels, w._streams[STREAM].archived) == (wider, True)
+
+
+def test_a_batch_measured_ahead_stores_exactly_what_one_at_a_time_does(
+    tmp_path: Path, open_writer: Opener, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The default learner's coarse pass from the start (COARSE_MIN_WORK 0, 64 dims), so
+    # that the writer's hint (Sessions.prepare) measures each group of queued inserts in
+    # one pass; then the same commands with the hint switched off.
+    from app.services.apply import Sessions
+    from oscl_core.labelling import active
+
+    monkeypatch.setattr(active, "COARSE_MIN_WORK", 0)
+    means = np.random.default_rng(7).normal(0.0, 3.0, (5, 64))
+    rng = np.random.default_rng(8)
+    xs = [
+        (means[rng.integers(5)] + rng.normal(0.0, 0.5, 64)).astype(np.float32) for _ in range(240)
+    ]
+    measured_ahead: list[bool] = []
+    original = active.ActiveLearner._bounds
+
+    def counting(self: active.ActiveLearner, x: np.ndarray) -> Any:
+        measured_ahead.append(bool(self._ahead))
+        return original(self, x)
+
+    monkeypatch.setattr(active.ActiveLearner, "_bounds", counting)
+
+    def run(db: Path) -> dict[str, list[dict[str, Any]]]:
+        gate = Gate()
+        w, repo = open_writer(db, publish=gate, learner="active", budget=0.2)
+        for i in range(0, 240, 40):
+            gate.hold_next()
+            first = w.insert([_obj(xs[i])])
+            gate.wait_held()  # the next 39 queue up: one batch
+            rest = [w.insert([_obj(x)]) for x in xs[i + 1 : i + 40]]
+            gate.release()
+            for f in [first, *rest]:
+                f.result(WAIT_S)
+        w.stop()
+        return {t: _table(repo, t) for t in ("objects", "queries", "object_neighbours")}
+
+    ahead = run(tmp_path / "ahead.db")
+    assert sum(measured_ahead) > 100
+    monkeypatch.setattr(Sessions, "prepare", lambda self, commands: None)
+    measured_ahead.clear()
+    plain = run(tmp_path / "plain.db")
+    assert not any(measured_ahead)
+    assert ahead == plain
+    assert len(ahead["queries"]) > 10

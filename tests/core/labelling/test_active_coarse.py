@@ -139,3 +139,71 @@ def test_an_answer_near_the_lists_kth_distance_is_measured_exactly() -> None:
     assert lr._search.every is not None
     nearest = 10 + np.argsort(order, kind="stable")[:3]
     assert results[0][0][0] == nearest.tolist()  # the three nearest answers, exactly
+
+
+def _run_prepared(seed: int, n: int = 900, d: int = 256) -> tuple[ActiveLearner, int]:
+    """``_run``'s stream with the coarse passes, inserted in batches announced to
+    ``prepare`` first: some hints right, some with a vector that never comes or comes
+    out of order, answers and undos between the insertions of a batch."""
+    X, y = make_stream(n, d, n_classes=6, seed=seed)
+    X = X.astype(np.float32)
+    X[200] = X[150]
+    lr = ActiveLearner(ExemplarClusterer(omega=5), budget=0.15, k=3)
+    lr.coarse_min_work = 0
+    rng = np.random.default_rng(seed)
+    answered: list[int] = []
+    used = 0
+    i = 0
+    while i < n:
+        batch = list(range(i, min(n, i + int(rng.integers(1, 7)))))
+        hint = [X[j] for j in batch]
+        if rng.random() < 0.2:
+            hint.insert(int(rng.integers(len(hint) + 1)), rng.normal(size=d))  # never comes
+        if rng.random() < 0.1:
+            hint.reverse()
+        lr.prepare(hint)
+        for j in batch:
+            used += bool(lr._ahead)
+            ins = lr.insert(X[j])
+            if ins.ask:
+                lr.answer(ins.vertex, f"c{y[j]}")
+                answered.append(ins.vertex)
+            if j % 97 == 96 and answered:
+                lr.forget(answered.pop(0))
+            if j % 131 == 130:
+                lr.answer(j, f"c{y[j]}")
+        i = batch[-1] + 1
+    return lr, used
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_insertions_measured_ahead_give_exactly_the_same_learner(seed: int) -> None:
+    plain, (ahead, used) = _run(0, seed), _run_prepared(seed)
+    assert used > 300  # most insertions had bounds measured ahead
+    np.testing.assert_array_equal(ahead.queried(), plain.queried())
+    assert ahead.controller_state() == plain.controller_state()
+    assert ahead.labels() == plain.labels()
+    n = len(plain)
+    np.testing.assert_array_equal(ahead._lists.idx[:n], plain._lists.idx[:n])
+    np.testing.assert_array_equal(ahead._lists.dist[:n], plain._lists.dist[:n])
+    assert [ahead.represented_by(v) for v in range(n)] == [
+        plain.represented_by(v) for v in range(n)
+    ]
+
+
+def test_bounds_of_several_queries_equal_one_at_a_time() -> None:
+    rng = np.random.default_rng(6)
+    d = 700
+    rows = rng.normal(size=(40, d)).astype(np.float32)
+    coarse = CoarseRows.of(rows, range(40), bits=16)
+    xs = rng.normal(size=(11, d)).astype(np.float32)  # more than one pass's worth
+    lower, upper = coarse.bounds_many(xs, start=5)
+    assert lower.shape == upper.shape == (11, 35)
+    exact = InverseCityBlock(xi=0.0)
+    for x, lo, up in zip(xs, lower, upper, strict=True):
+        one = coarse.bounds(x, start=5)
+        np.testing.assert_allclose(lo, one[0], rtol=1e-12)
+        np.testing.assert_allclose(up, one[1], rtol=1e-12)
+        true = exact.l1(x, rows[5:])
+        assert np.all(lo <= true)
+        assert np.all(true <= up)
