@@ -31,7 +31,9 @@ every label that changes is returned.
 
 Cost: an insertion is the clusterer's plus one fused L1 pass over the objects
 asked so far (over their 16-bit copies once that pass is long, ``_coarse.py``:
-the same decisions, half the bytes). An answer has to find the objects it
+the same decisions, half the bytes; insertions announced together by
+:meth:`ActiveLearner.prepare`, as the service's writer does for a batch, share
+one pass). An answer has to find the objects it
 enters (``_search.py``: the triangle inequality in few dimensions, 8-bit copies of
 every object in the dimensions of HMP features; the same lists either way), and is
 one pass over the stream.
