@@ -160,7 +160,7 @@ class Sessions:
             for o in cmd.objects:
                 x = o.vector
                 if isinstance(x, Future):
-                    if not x.done() or x.exception() is not None:
+                    if not x.done() or x.cancelled() or x.exception() is not None:
                         continue
                     x = x.result()
                 ahead.setdefault(o.stream, []).append(x)
