@@ -94,6 +94,9 @@ FIRST = 1e6  # the value of a question while nothing is answered (finite: it goe
 # and 43 % at 3,000, and gain nothing at 60 rows; at d = 2,000 the exact pass, mostly
 # in cache, was as fast or faster up to 5,000 rows (10 M).
 COARSE_MIN_WORK = 1 << 23
+# Insertions that prepare() measures ahead, at most: 64 × 4,000 asked objects × 16 bytes
+# of bounds is 4 MB; the rest of a longer batch is measured one at a time.
+PREPARE_MAX = 64
 
 
 class ActiveLearner(Estimator):
@@ -280,7 +283,7 @@ class ActiveLearner(Estimator):
         Nothing else changes: every decision is still settled by the same exact
         distances, and a hint that turns out wrong (another vector, a refused one) is
         dropped. Below two vectors, or while the insertions take the exact pass, it does
-        nothing.
+        nothing; beyond :data:`PREPARE_MAX` the rest are measured at their insertion.
         """
         self._ahead = []
         covered = self._covered_array()
@@ -288,7 +291,8 @@ class ActiveLearner(Estimator):
         if len(xs) < 2 or dim is None or not self._coarse_ready(covered.size, dim):
             return
         dtype = self.clusterer.features().dtype
-        rows = [np.asarray(x, dtype=dtype).reshape(-1) for x in xs]
+        # (the first PREPARE_MAX only: the bounds held are vectors × asked objects)
+        rows = [np.asarray(x, dtype=dtype).reshape(-1) for x in xs[:PREPARE_MAX]]
         if any(r.shape != (dim,) or not np.isfinite(r).all() for r in rows):
             return  # (the insertion refuses it: a hint is no place to say so)
         assert self._coarse is not None

@@ -9,6 +9,7 @@ import pytest
 from oscl_core import ActiveLearner, ExemplarClusterer
 from oscl_core.cluster.kernels import InverseCityBlock
 from oscl_core.evaluation.synthetic import make_stream
+from oscl_core.labelling import active
 from oscl_core.labelling._coarse import CoarseRows
 
 OFF = 1 << 62  # coarse_min_work that no pass reaches
@@ -207,3 +208,24 @@ def test_bounds_of_several_queries_equal_one_at_a_time() -> None:
         true = exact.l1(x, rows[5:])
         assert np.all(lo <= true)
         assert np.all(true <= up)
+
+
+def test_a_long_batch_is_measured_ahead_up_to_its_cap_and_the_rest_at_insertion() -> None:
+    X, y = make_stream(300, 128, n_classes=6, seed=4)
+    X = X.astype(np.float32)
+    learners = []
+    for hint in (True, False):
+        lr = ActiveLearner(ExemplarClusterer(omega=5), budget=0.2, k=3)
+        lr.coarse_min_work = 0
+        for i in range(200):
+            if lr.insert(X[i]).ask:
+                lr.answer(i, f"c{y[i]}")
+        if hint:
+            lr.prepare(list(X[200:]))
+            assert len(lr._ahead) == active.PREPARE_MAX < 100
+        for x in X[200:]:
+            lr.insert(x)
+        learners.append(lr)
+    np.testing.assert_array_equal(learners[0].queried(), learners[1].queried())
+    assert learners[0].labels() == learners[1].labels()
+    np.testing.assert_array_equal(learners[0]._lists.idx[:300], learners[1]._lists.idx[:300])
