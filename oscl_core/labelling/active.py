@@ -75,6 +75,7 @@ from ..cluster._graph import StreamGraph
 from ..cluster.exemplar import ExemplarClusterer
 from ..cluster.kernels import InverseCityBlock
 from ..exceptions import StateError
+from ._ahead import Ahead
 from ._coarse import CoarseRows, insertion_open_rows
 from ._controller import BudgetController
 from ._neighbours import NeighbourLists, top_k
@@ -94,9 +95,6 @@ FIRST = 1e6  # the value of a question while nothing is answered (finite: it goe
 # and 43 % at 3,000, and gain nothing at 60 rows; at d = 2,000 the exact pass, mostly
 # in cache, was as fast or faster up to 5,000 rows (10 M).
 COARSE_MIN_WORK = 1 << 23
-# Insertions that prepare() measures ahead, at most: 64 × 4,000 asked objects × 16 bytes
-# of bounds is 4 MB; the rest of a longer batch is measured one at a time.
-PREPARE_MAX = 64
 
 
 class ActiveLearner(Estimator):
@@ -160,9 +158,7 @@ class ActiveLearner(Estimator):
         # 16-bit copies of the _covered rows, in the same order (see _coarse.py); built
         # when the pass over them is long enough to pay for it (coarse_min_work).
         self._coarse: CoarseRows | None = None
-        # Bounds measured ahead for insertions announced by prepare(): per vector (as
-        # stored, float32), its bounds to the first m coarse rows.
-        self._ahead: list[tuple[NDArray[Any], NDArray[np.float64], NDArray[np.float64]]] = []
+        self._ahead = Ahead()  # bounds of the insertions prepare() announced
         self._control = BudgetController()  # θ and the uncertainty margin
         self._lists = NeighbourLists(self.k)  # per vertex, its k nearest answers
         self._search = AnswerSearch(self._lists, self._metric)  # whose lists an answer enters
@@ -275,43 +271,19 @@ class ActiveLearner(Estimator):
         return Insertion(event, self._label(v), ())
 
     def prepare(self, xs: Sequence[Any]) -> None:
-        """A hint: the next insertions will be of ``xs``, in this order. Measures them
-        against the asked objects in one pass over the 16-bit copies, which reads each
-        copy once for all of them (``coarse_l1`` of several queries) instead of once per
-        insertion; :meth:`insert` then measures only the rows asked since.
-
-        Nothing else changes: every decision is still settled by the same exact
-        distances, and a hint that turns out wrong (another vector, a refused one) is
-        dropped. Below two vectors, or while the insertions take the exact pass, it does
-        nothing; beyond :data:`PREPARE_MAX` the rest are measured at their insertion.
-        """
-        self._ahead = []
-        covered = self._covered_array()
-        dim = self.clusterer.dim
+        """A hint: the next insertions will be of ``xs``, in this order; they share one
+        pass over the 16-bit copies (``_ahead.py``). Nothing else changes; below two
+        vectors, or while the insertions take the exact pass, it does nothing."""
+        self._ahead.clear()
+        covered, dim = self._covered_array(), self.clusterer.dim
         if len(xs) < 2 or dim is None or not self._coarse_ready(covered.size, dim):
             return
-        dtype = self.clusterer.features().dtype
-        # (the first PREPARE_MAX only: the bounds held are vectors × asked objects)
-        rows = [np.asarray(x, dtype=dtype).reshape(-1) for x in xs[:PREPARE_MAX]]
-        if any(r.shape != (dim,) or not np.isfinite(r).all() for r in rows):
-            return  # (the insertion refuses it: a hint is no place to say so)
         assert self._coarse is not None
-        lower, upper = self._coarse.bounds_many(np.stack(rows))
-        self._ahead = [(r, lo, up) for r, lo, up in zip(rows, lower, upper, strict=True)]
+        self._ahead.measure(self._coarse, xs, self.clusterer.features().dtype)
 
     def _bounds(self, x: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The 16-bit bounds of ``x`` to every asked object: measured ahead by
-        :meth:`prepare` where it announced ``x`` (the rows asked since measured now),
-        else measured now."""
         assert self._coarse is not None
-        for i, (r, lower, upper) in enumerate(self._ahead):
-            if r.dtype == x.dtype and np.array_equal(r, x):
-                del self._ahead[: i + 1]  # (those before it were not inserted)
-                if lower.size == len(self._coarse):
-                    return lower, upper
-                late = self._coarse.bounds(x, start=lower.size)
-                return np.concatenate([lower, late[0]]), np.concatenate([upper, late[1]])
-        return self._coarse.bounds(x)
+        return self._ahead.bounds(self._coarse, x)
 
     def answer(self, vertex: int, label: str) -> tuple[LabelChange, ...]:
         """Record a human label for ``vertex``; returns every label that changed."""
@@ -428,7 +400,7 @@ class ActiveLearner(Estimator):
         self._covered_set.discard(v)
         self._covered_a = None
         self._coarse = None  # rebuilt from _covered when next needed (an undo: rare)
-        self._ahead = []  # (measured against rows that moved)
+        self._ahead.clear()  # (measured against rows that moved)
 
     def _covered_array(self) -> NDArray[np.int64]:
         if self._covered_a is None:

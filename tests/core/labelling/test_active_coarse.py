@@ -9,7 +9,7 @@ import pytest
 from oscl_core import ActiveLearner, ExemplarClusterer
 from oscl_core.cluster.kernels import InverseCityBlock
 from oscl_core.evaluation.synthetic import make_stream
-from oscl_core.labelling import active
+from oscl_core.labelling import _ahead
 from oscl_core.labelling._coarse import CoarseRows
 
 OFF = 1 << 62  # coarse_min_work that no pass reaches
@@ -222,7 +222,7 @@ def test_a_long_batch_is_measured_ahead_up_to_its_cap_and_the_rest_at_insertion(
                 lr.answer(i, f"c{y[i]}")
         if hint:
             lr.prepare(list(X[200:]))
-            assert len(lr._ahead) == active.PREPARE_MAX < 100
+            assert len(lr._ahead) == _ahead.PREPARE_MAX < 100
         for x in X[200:]:
             lr.insert(x)
         learners.append(lr)
